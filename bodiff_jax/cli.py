@@ -1,0 +1,60 @@
+"""The `bodiff` command: a thin dispatcher to `bodiff_jax.commands.<name>.main(argv)`.
+
+Each subcommand lives in its own module and parses its own arguments, so `bodiff --help`
+imports nothing heavy. `python -m bodiff_jax <cmd>` is the same entry point.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+# name -> one-line description (kept here so `bodiff --help` needs no imports)
+COMMANDS: dict[str, str] = {
+    "demo": "build the synthetic set, train BoDiffusion and AvatarPoser briefly, evaluate, animate",
+    "prepare": "turn AMASS (or synthetic) .npz files into training/test arrays",
+    "train": "train a model from a config (`--config tiny|official`, dotted overrides)",
+    "evaluate": "evaluate a checkpoint on a prepared split (metrics JSON + Markdown)",
+    "sample": "sample full-body motion for a sparse signal or an AMASS file",
+    "stream": "online streaming from tracker frames (stdin JSON lines, UDP, or a recording)",
+    "bench": "run the benchmarks in benchmarks/",
+    "fk": "forward kinematics of a motion on the default skeleton and its sparse signal",
+}
+
+
+def _usage() -> str:
+    lines = ["usage: bodiff <command> [options]", "", "commands:"]
+    width = max(len(n) for n in COMMANDS)
+    for name, desc in COMMANDS.items():
+        lines.append(f"  {name:<{width}}  {desc}")
+    lines += ["", "`bodiff <command> --help` shows a command's options."]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help", "help"):
+        print(_usage())
+        return 0
+    if argv[0] in ("-V", "--version"):
+        from bodiff_jax import __version__
+
+        print(__version__)
+        return 0
+    name, rest = argv[0], argv[1:]
+    if name not in COMMANDS:
+        print(f"bodiff: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
+        return 2
+    try:
+        module = importlib.import_module(f"bodiff_jax.commands.{name}")
+    except ModuleNotFoundError as err:
+        if err.name == f"bodiff_jax.commands.{name}":
+            print(f"bodiff: command {name!r} is not available in this build", file=sys.stderr)
+            return 2
+        raise
+    result = module.main(rest)
+    return int(result or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
