@@ -1,0 +1,745 @@
+"""AMASS (or synthetic) sequences -> training/test arrays, resumable and atomic.
+
+Per sequence (official protocol-1 preprocessing, REFERENCE.md sections 3 and 4), from the
+60 fps poses of :func:`~bodiff_jax.data.amass.load_amass_sequence`:
+
+* local rotations of the 22 body joints from the axis-angle poses (root = global orientation,
+  AMASS Z-up world as is), forward kinematics with the body model's rest offsets (betas 0) and
+  the root translation -> global rotations;
+* ground-truth joint positions ``BodyModel.joints`` (checked against the FK positions);
+* for frames 1..N-1 (frame 0 only feeds the first velocity): ``x0`` local 6D (T, 22, 6),
+  ``sparse`` the 54-D tracker signal (T, 54), ``positions`` (T, 22, 3), ``head_global``
+  (T, 4, 4) head rotation and position, ``pose_aa`` (T, 22, 3) and ``trans`` (T, 3); T = N - 1.
+
+Sequences with fewer than 42 frames at 60 fps are skipped (as the official code does: they
+give no 41-frame training window).
+
+On disk (``out_dir``)::
+
+    cache/<split>/<safe_name>.npz        one per prepared sequence (resume: never redone)
+    cache/<split>/<safe_name>.skip.json  why a file was skipped (redone if the file changes)
+    <split>/{x0,sparse,positions,pose_aa,head_global,trans}.npy  all sequences concatenated
+    <split>/offsets.npy (S + 1,) int64   sequence s = rows offsets[s]:offsets[s + 1]
+    <split>/names.json, <split>/meta.json
+    summary.json                          the last run's counts and skipped files
+
+Every file is written to a temporary name in the same folder and moved into place with
+``os.replace`` (a split folder as a whole), so a killed run leaves no half-written output;
+temporaries left by a killed run are removed by the next one. A cached sequence is valid while
+its source file (size, mtime), the body model and the preprocessing version are unchanged.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import re
+import shutil
+import sys
+import time
+import zipfile
+import zlib
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bodiff_jax.data.amass import (
+    SPLITS,
+    AmassFormatError,
+    AmassSequence,
+    SkipSequence,
+    load_amass_sequence,
+    protocol1_relpaths,
+    read_split_file,
+    resolve_amass_path,
+)
+
+PREP_VERSION = 1
+MIN_FRAMES = 42  # official: sequences shorter than 42 frames (41 prepared) are skipped
+FIELDS = ("x0", "sparse", "positions", "pose_aa", "head_global", "trans")
+FIELD_SHAPES = {
+    "x0": (22, 6),
+    "sparse": (54,),
+    "positions": (22, 3),
+    "pose_aa": (22, 3),
+    "head_global": (4, 4),
+    "trans": (3,),
+}
+HEAD = 15
+CHUNK = 256  # frames per device call: one compiled shape for every sequence length
+# FK of the body model's rest offsets and BodyModel.joints are the same computation; allow
+# float32 rounding at AMASS distances (tens of metres from the origin at most): 0.1 mm.
+_FK_AGREEMENT_TOL_M = 1e-4
+_TMP_RE = re.compile(r"^\..*\.tmp$")
+
+
+# ----------------------------------------------------------------------------- one sequence
+
+
+def _features_fn(body_model):
+    """A jitted chunk function of one body model: (C,22,3) aa, (C,3) trans, (22,3) offsets ->
+    6D (C,22,6), global rotmats (C,22,3,3), FK positions, model positions (C,22,3), sparse
+    (C-1,54). One compile per body model (by fingerprint: reloading the same file reuses it),
+    dtype and chunk size."""
+    import jax
+
+    from bodiff_jax import kinematics, rotations, tracking
+
+    key = (type(body_model).__qualname__, body_model_fingerprint(body_model))
+    hit = _FEATURE_FNS.get(key)
+    if hit is not None:
+        return hit[1]
+
+    def fn(pose_aa, trans, offsets):
+        local = rotations.axis_angle_to_matrix(pose_aa)  # (C, 22, 3, 3)
+        glob, fk_pos = kinematics.forward_kinematics(local, offsets, root_translation=trans)
+        positions = body_model.joints(pose_aa, trans)  # (C, 22, 3)
+        sparse = tracking.sparse_signal(glob, positions)  # (C - 1, 54)
+        return rotations.matrix_to_sixd(local), glob, fk_pos, positions, sparse
+
+    jitted = jax.jit(fn)
+    if len(_FEATURE_FNS) > 8:
+        _FEATURE_FNS.clear()
+    _FEATURE_FNS[key] = (body_model, jitted)
+    return jitted
+
+
+_FEATURE_FNS: dict[tuple[str, str], tuple[Any, Any]] = {}
+
+
+def prepare_sequence(
+    seq: AmassSequence | Mapping[str, Any], body_model, *, chunk: int = CHUNK
+) -> dict[str, np.ndarray]:
+    """Training arrays of one 60 fps sequence (frame 0 dropped, T = N - 1).
+
+    seq: an AmassSequence or a mapping with ``poses`` (N, >=66) and ``trans`` (N, 3).
+    Returns float32 x0 (T,22,6), sparse (T,54), positions (T,22,3), head_global (T,4,4),
+    pose_aa (T,22,3), trans (T,3). Computed in float64, chunked so that every sequence
+    length reuses the same compiled functions.
+    """
+    import jax
+
+    poses = np.asarray(seq.poses if isinstance(seq, AmassSequence) else seq["poses"], np.float64)
+    trans = np.asarray(seq.trans if isinstance(seq, AmassSequence) else seq["trans"], np.float64)
+    name = seq.path if isinstance(seq, AmassSequence) else seq.get("path", "sequence")
+    n = poses.shape[0]
+    if poses.ndim != 2 or poses.shape[1] < 66 or trans.shape != (n, 3):
+        raise ValueError(
+            f"{name}: poses {poses.shape} / trans {trans.shape}, expected (N, >=66) and (N, 3)"
+        )
+    if n < 2:
+        raise ValueError(f"{name}: {n} frame(s); need at least 2 (frame 0 is dropped)")
+    if chunk < 2:
+        raise ValueError(f"chunk must be >= 2, got {chunk}")
+    pose_aa = poses[:, :66].reshape(n, 22, 3)
+    outs = {k: [] for k in ("sixd", "glob", "fk", "pos", "sparse")}
+    features = _features_fn(body_model)
+    with jax.enable_x64(True):
+        offsets = np.asarray(body_model.rest_offsets(None), np.float64)  # (22, 3)
+        start = 0
+        while True:  # chunks [start, start + chunk) overlap by one frame (for the velocity)
+            stop = min(start + chunk, n)
+            idx = np.minimum(np.arange(start, start + chunk), n - 1)  # pad with the last frame
+            sixd, glob, fk, pos, sparse = (
+                np.asarray(a) for a in features(pose_aa[idx], trans[idx], offsets)
+            )
+            keep = slice(1, stop - start)  # frames start+1 .. stop-1
+            for k, v in zip(("sixd", "glob", "fk", "pos"), (sixd, glob, fk, pos)):
+                outs[k].append(v[keep])
+            outs["sparse"].append(sparse[: stop - start - 1])
+            if stop == n:
+                break
+            start = stop - 1
+    sixd, glob, fk, pos, sparse = (np.concatenate(outs[k]) for k in outs)
+    err = float(np.max(np.abs(fk - pos)))
+    if not err <= _FK_AGREEMENT_TOL_M:
+        raise ValueError(
+            f"{name}: body model joints disagree with forward kinematics of its rest offsets "
+            f"by {err:.3g} m (tolerance {_FK_AGREEMENT_TOL_M} m): inconsistent body model"
+        )
+    t = n - 1
+    head = np.zeros((t, 4, 4))
+    head[:, :3, :3] = glob[:, HEAD]
+    head[:, :3, 3] = pos[:, HEAD]
+    head[:, 3, 3] = 1.0
+    out = {
+        "x0": sixd,
+        "sparse": sparse,
+        "positions": pos,
+        "head_global": head,
+        "pose_aa": pose_aa[1:],
+        "trans": trans[1:],
+    }
+    return {k: np.ascontiguousarray(v, dtype=np.float32) for k, v in out.items()}
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def safe_name(relpath: str) -> str:
+    """'CMU/142/142_19_poses.npz' -> 'CMU__142__142_19_poses' (a flat, portable file name)."""
+    stem = relpath.removesuffix(".npz")
+    return re.sub(r"[^A-Za-z0-9._-]", "_", stem.strip("/").replace("/", "__"))
+
+
+def _tmp_path(path: Path) -> Path:
+    return path.with_name(f".{path.name}.{os.getpid()}.tmp")
+
+
+def _atomic_write_bytes(path: Path, data: bytes) -> None:
+    tmp = _tmp_path(path)
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _atomic_write_json(path: Path, obj: Any) -> None:
+    _atomic_write_bytes(path, (json.dumps(obj, indent=1, sort_keys=True) + "\n").encode())
+
+
+def _atomic_savez(path: Path, arrays: Mapping[str, np.ndarray]) -> None:
+    """Atomic against a killed process (no fsync: a cache file damaged by a power cut fails
+    to load and is simply redone, and fsync per sequence costs more than preparing it)."""
+    tmp = _tmp_path(path)
+    with open(tmp, "wb") as f:
+        np.savez(f, **arrays)
+    os.replace(tmp, path)
+
+
+def _remove_stale_tmp(folder: Path) -> int:
+    """Delete temporaries ('.<name>.<pid>.tmp' files, '.<split>.tmp-*' folders) of killed runs."""
+    removed = 0
+    if not folder.is_dir():
+        return 0
+    for p in folder.iterdir():
+        if _TMP_RE.match(p.name) and p.is_file():
+            p.unlink(missing_ok=True)
+            removed += 1
+        elif p.is_dir() and p.name.startswith(".") and (".tmp-" in p.name or ".old-" in p.name):
+            shutil.rmtree(p, ignore_errors=True)
+            removed += 1
+    return removed
+
+
+def _source_stamp(path: Path) -> list[int] | None:
+    try:
+        st = path.stat()
+    except OSError:
+        return None
+    return [int(st.st_size), int(st.st_mtime_ns)]
+
+
+def _digest(obj: Any) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _listed_digest(root: Path, relpaths: Sequence[str]) -> str:
+    """A hash of the listed files and their (size, mtime): changes when any source does."""
+    return _digest([[r, _source_stamp(resolve_amass_path(root, r))] for r in relpaths])
+
+
+def body_model_fingerprint(body_model) -> str:
+    """A short hash of what the preprocessing uses from a body model (rest offsets, rest
+    joints): cached sequences of another model are redone."""
+    import jax
+
+    with jax.enable_x64(True):
+        offsets = np.asarray(body_model.rest_offsets(None), np.float64)  # (22, 3)
+        if hasattr(body_model, "rest_joints"):  # (Jm, 3): the body joints at zero pose
+            rest = np.asarray(body_model.rest_joints(None), np.float64)[:22]
+        else:
+            rest = np.asarray(body_model.joints(np.zeros((1, 22, 3)), np.zeros((1, 3))))
+    h = hashlib.sha256()
+    for a in (offsets, rest):
+        h.update(np.round(a, 7).astype(np.float64).tobytes())
+    return f"{h.hexdigest()[:16]}-v{PREP_VERSION}"
+
+
+def _load_body_model(body_model):
+    if isinstance(body_model, (str, os.PathLike)) or body_model is None:
+        from bodiff_jax.body_model import load_body_model
+
+        return load_body_model(body_model), str(body_model)
+    return body_model, type(body_model).__name__
+
+
+def resolve_splits(
+    amass_root: str | os.PathLike,
+    splits: str | os.PathLike | Mapping[str, Sequence[str]] | None = None,
+) -> dict[str, list[str]]:
+    """Split name -> relative paths under amass_root.
+
+    splits: None (the root's own ``splits/{train,test}_split.txt`` when present, as the
+    synthetic set has, else protocol 1), ``"protocol1"``, a folder holding
+    ``{train,test}_split.txt``, or a mapping split -> relative paths.
+    """
+    if isinstance(splits, Mapping):
+        return {str(k): [str(p) for p in v] for k, v in splits.items()}
+    if splits is None:
+        own = Path(amass_root) / "splits"
+        splits = own if (own / "train_split.txt").is_file() else "protocol1"
+    if str(splits) == "protocol1":
+        return {s: protocol1_relpaths(s) for s in SPLITS}
+    folder = Path(splits)
+    if not folder.is_dir():
+        raise ValueError(
+            f"{folder}: splits must be 'protocol1' or a folder holding "
+            "train_split.txt and test_split.txt"
+        )
+    return {s: read_split_file(folder / f"{s}_split.txt") for s in SPLITS}
+
+
+# ----------------------------------------------------------------------------- summary
+
+
+@dataclasses.dataclass(kw_only=True)
+class SplitSummary:
+    split: str
+    listed: int = 0
+    prepared: int = 0  # newly prepared this run
+    reused: int = 0  # taken from the cache
+    num_frames: int = 0
+    skipped: list[tuple[str, str]] = dataclasses.field(default_factory=list)
+    missing: list[str] = dataclasses.field(default_factory=list)
+    consolidated: str = "none"  # "written", "up to date" or "none"
+
+    @property
+    def num_sequences(self) -> int:
+        return self.prepared + self.reused
+
+
+@dataclasses.dataclass(kw_only=True)
+class PrepareSummary:
+    out_dir: str
+    amass_root: str
+    splits: dict[str, SplitSummary]
+    seconds: float = 0.0
+
+    @property
+    def num_sequences(self) -> int:
+        return sum(s.num_sequences for s in self.splits.values())
+
+    def format(self, max_items: int = 15) -> str:
+        lines = [f"prepared {self.amass_root} -> {self.out_dir} in {self.seconds:.1f} s"]
+        for s in self.splits.values():
+            lines.append(
+                f"  {s.split}: {s.num_sequences} sequences ({s.prepared} new, {s.reused} cached),"
+                f" {s.num_frames} frames ({s.num_frames / 60.0 / 60.0:.1f} min at 60 fps);"
+                f" {len(s.skipped)} skipped, {len(s.missing)} missing of {s.listed} listed;"
+                f" arrays {s.consolidated}"
+            )
+            for rel, reason in s.skipped[:max_items]:
+                lines.append(f"    skipped {rel}: {reason}")
+            if len(s.skipped) > max_items:
+                lines.append(f"    ... and {len(s.skipped) - max_items} more skipped")
+            if s.missing:
+                by_folder: dict[str, int] = {}
+                for rel in s.missing:
+                    top = rel.split("/", 1)[0]
+                    by_folder[top] = by_folder.get(top, 0) + 1
+                counts = ", ".join(f"{k} {v}" for k, v in by_folder.items())
+                lines.append(f"    missing by folder: {counts}")
+            for rel in s.missing[: min(max_items, 3)]:
+                lines.append(f"    missing {rel}")
+            if len(s.missing) > min(max_items, 3):
+                lines.append(f"    ... and {len(s.missing) - min(max_items, 3)} more missing")
+        lines.append(f"  full list: {Path(self.out_dir) / 'summary.json'}")
+        return "\n".join(lines)
+
+    def to_json(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+# ----------------------------------------------------------------------------- dataset
+
+
+def _cached_entry(cache_file: Path, stamp, fingerprint: str) -> int | None:
+    """Frame count of a valid cached sequence, or None (absent, stale or unreadable)."""
+    if not cache_file.is_file():
+        return None
+    try:
+        with np.load(cache_file, allow_pickle=False) as z:
+            if (
+                str(z["fingerprint"]) != fingerprint
+                or z["stamp"].tolist() != stamp
+                or int(z["version"]) != PREP_VERSION
+            ):
+                return None
+            return int(z["num_frames"])
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, zlib.error):
+        # a damaged cache file is simply redone
+        return None
+
+
+def _cached_skip(skip_file: Path, stamp, min_frames: int) -> str | None:
+    if not skip_file.is_file():
+        return None
+    try:
+        info = json.loads(skip_file.read_text())
+    except (OSError, ValueError):
+        return None
+    if info.get("stamp") != stamp or info.get("version") != PREP_VERSION:
+        return None
+    if info.get("min_frames", min_frames) != min_frames:
+        return None
+    return str(info["reason"])
+
+
+def _prepare_split(
+    amass_root: Path,
+    relpaths: Sequence[str],
+    split: str,
+    body_model,
+    fingerprint: str,
+    out_dir: Path,
+    *,
+    min_frames: int,
+    progress: bool,
+) -> tuple[SplitSummary, list[tuple[str, Path, int, list[int]]]]:
+    from tqdm.auto import tqdm
+
+    cache_dir = out_dir / "cache" / split
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    _remove_stale_tmp(cache_dir)
+    summary = SplitSummary(split=split, listed=len(relpaths))
+    entries = []  # (relpath, cache file, frames, stamp)
+    seen = set()
+    bar = tqdm(
+        relpaths,
+        desc=f"prepare {split}",
+        unit="seq",
+        disable=not progress,
+        file=sys.stderr,
+        dynamic_ncols=True,
+    )
+    for rel in bar:
+        if rel in seen:
+            continue
+        seen.add(rel)
+        src = resolve_amass_path(amass_root, rel)
+        stamp = _source_stamp(src)
+        if stamp is None:
+            summary.missing.append(rel)
+            continue
+        name = safe_name(rel)
+        cache_file = cache_dir / f"{name}.npz"
+        skip_file = cache_dir / f"{name}.skip.json"
+        frames = _cached_entry(cache_file, stamp, fingerprint)
+        if frames is not None:
+            summary.reused += 1
+            entries.append((rel, cache_file, frames, stamp))
+            continue
+        reason = _cached_skip(skip_file, stamp, min_frames)
+        if reason is None:
+            try:
+                seq = load_amass_sequence(src)
+                if seq.num_frames < min_frames:
+                    raise SkipSequence(
+                        src, f"{seq.num_frames} frames at 60 fps (fewer than {min_frames})"
+                    )
+            except SkipSequence as err:
+                reason = err.reason
+            except AmassFormatError as err:
+                reason = (
+                    f"bad file: {err.reason}"
+                    if err.key is None
+                    else f"bad file: key {err.key!r}: {err.reason}"
+                )
+            if reason is not None:
+                _atomic_write_json(
+                    skip_file,
+                    {
+                        "reason": reason,
+                        "stamp": stamp,
+                        "version": PREP_VERSION,
+                        "min_frames": min_frames,
+                    },
+                )
+        if reason is not None:
+            summary.skipped.append((rel, reason))
+            continue
+        arrays = prepare_sequence(seq, body_model)
+        t = int(arrays["x0"].shape[0])
+        extra = {
+            "fingerprint": np.asarray(fingerprint),
+            "stamp": np.asarray(stamp, dtype=np.int64),
+            "version": np.asarray(PREP_VERSION),
+            "num_frames": np.asarray(t),
+            "source_fps": np.asarray(seq.source_fps),
+            "gender": np.asarray(seq.gender),
+        }
+        _atomic_savez(cache_file, {**arrays, **extra})
+        skip_file.unlink(missing_ok=True)
+        summary.prepared += 1
+        entries.append((rel, cache_file, t, stamp))
+    bar.close()
+    summary.num_frames = sum(e[2] for e in entries)
+    return summary, entries
+
+
+def _consolidate(
+    out_dir: Path, split: str, entries, fingerprint: str, meta_extra: Mapping[str, Any]
+) -> str:
+    """Write out_dir/<split>/ from the cached sequences (skipped when already up to date)."""
+    final = out_dir / split
+    names = [e[0] for e in entries]
+    content = _digest(
+        {
+            "names": names,
+            "stamps": [e[3] for e in entries],
+            "fingerprint": fingerprint,
+            "version": PREP_VERSION,
+            **meta_extra,
+        }
+    )
+    meta_file = final / "meta.json"
+    if meta_file.is_file():
+        try:
+            if json.loads(meta_file.read_text()).get("content_digest") == content:
+                return "up to date"
+        except (OSError, ValueError):
+            pass
+    lengths = np.asarray([e[2] for e in entries], dtype=np.int64)
+    offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
+    total = int(offsets[-1])
+    tmp = out_dir / f".{split}.tmp-{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    mms = {
+        f: np.lib.format.open_memmap(
+            tmp / f"{f}.npy", mode="w+", dtype=np.float32, shape=(total,) + FIELD_SHAPES[f]
+        )
+        for f in FIELDS
+    }
+    for (rel, cache_file, t, _), a in zip(entries, offsets[:-1]):
+        with np.load(cache_file, allow_pickle=False) as z:
+            for f in FIELDS:
+                arr = z[f]
+                if arr.shape != (t,) + FIELD_SHAPES[f]:
+                    raise ValueError(
+                        f"{cache_file}: key {f!r} has shape {arr.shape}, expected "
+                        f"{(t,) + FIELD_SHAPES[f]} (delete the cache file)"
+                    )
+                mms[f][a : a + t] = arr
+    for mm in mms.values():
+        mm.flush()
+    del mms
+    np.save(tmp / "offsets.npy", offsets)
+    (tmp / "names.json").write_text(json.dumps(names, indent=0) + "\n")
+    meta = {
+        "format": "bodiff_jax.prepared",
+        "version": PREP_VERSION,
+        "split": split,
+        "num_sequences": len(names),
+        "num_frames": total,
+        "fps": 60.0,
+        "fields": {f: [list(FIELD_SHAPES[f]), "float32"] for f in FIELDS},
+        "fingerprint": fingerprint,
+        "content_digest": content,
+        **meta_extra,
+    }
+    (tmp / "meta.json").write_text(json.dumps(meta, indent=1, sort_keys=True) + "\n")
+    for p in tmp.iterdir():  # make the data durable before it becomes visible
+        with open(p, "rb") as f:
+            os.fsync(f.fileno())
+    if final.exists():
+        old = out_dir / f".{split}.old-{os.getpid()}"
+        os.replace(final, old)
+        os.replace(tmp, final)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.replace(tmp, final)
+    return "written"
+
+
+def prepare_dataset(
+    amass_root: str | os.PathLike,
+    body_model,
+    out_dir: str | os.PathLike,
+    *,
+    splits: str | os.PathLike | Mapping[str, Sequence[str]] | None = None,
+    min_frames: int = MIN_FRAMES,
+    progress: bool = True,
+) -> PrepareSummary:
+    """Prepare every listed sequence of every split (resumable, atomic) -> summary.
+
+    amass_root: the folder holding ``CMU/``, ``BioMotionLab_NTroje/`` ... (or a synthetic root).
+    body_model: a BodyModel, or a path / "default" for ``load_body_model``.
+    splits: see :func:`resolve_splits` (default: the root's ``splits/`` lists, else protocol 1).
+    Raises ValueError when the root is not a folder or none of the listed files exists.
+    """
+    t0 = time.perf_counter()
+    root = Path(amass_root).expanduser()
+    out = Path(out_dir).expanduser()
+    if not root.is_dir():
+        raise ValueError(f"{root}: AMASS root is not a folder")
+    lists = resolve_splits(root, splits)
+    present = sum(
+        _source_stamp(resolve_amass_path(root, r)) is not None
+        for rels in lists.values()
+        for r in rels
+    )
+    if present == 0:
+        example = next((r for rels in lists.values() for r in rels), "<no files listed>")
+        raise ValueError(
+            f"{root}: none of the listed files exists (e.g. {root / example}); the AMASS root "
+            "must be the folder that holds the subset folders (CMU/, BioMotionLab_NTroje/, "
+            "MPI_HDM05/)"
+        )
+    model, model_desc = _load_body_model(body_model)
+    fingerprint = body_model_fingerprint(model)
+    out.mkdir(parents=True, exist_ok=True)
+    _remove_stale_tmp(out)
+    summary = PrepareSummary(out_dir=str(out), amass_root=str(root), splits={})
+    for split, rels in lists.items():
+        s, entries = _prepare_split(
+            root, rels, split, model, fingerprint, out, min_frames=min_frames, progress=progress
+        )
+        if entries:
+            s.consolidated = _consolidate(
+                out,
+                split,
+                entries,
+                fingerprint,
+                {
+                    "amass_root": str(root),
+                    "body_model": model_desc,
+                    "min_frames": min_frames,
+                    "listed_digest": _listed_digest(root, rels),
+                },
+            )
+        summary.splits[split] = s
+    summary.seconds = time.perf_counter() - t0
+    _atomic_write_json(out / "summary.json", summary.to_json())
+    return summary
+
+
+# ----------------------------------------------------------------------------- reading
+
+
+class PreparedSplit:
+    """A prepared split, arrays memory-mapped read-only.
+
+    x0 (sumT, 22, 6), sparse (sumT, 54), positions (sumT, 22, 3), pose_aa (sumT, 22, 3),
+    head_global (sumT, 4, 4), trans (sumT, 3) float32; offsets (S + 1,) int64; names [S].
+    """
+
+    def __init__(self, folder: str | os.PathLike):
+        self.folder = Path(folder)
+        meta_file = self.folder / "meta.json"
+        if not meta_file.is_file():
+            raise ValueError(
+                f"{self.folder}: no prepared split here (meta.json missing); run `bodiff prepare`"
+            )
+        try:
+            self.meta = json.loads(meta_file.read_text())
+            self.names: list[str] = json.loads((self.folder / "names.json").read_text())
+            self.offsets = np.load(self.folder / "offsets.npy")
+            for f in FIELDS:
+                setattr(self, f, np.load(self.folder / f"{f}.npy", mmap_mode="r"))
+        except (OSError, ValueError) as err:
+            raise ValueError(
+                f"{self.folder}: damaged prepared split ({err}); run `bodiff prepare` again"
+            ) from None
+        if self.meta.get("version") != PREP_VERSION:
+            raise ValueError(
+                f"{self.folder}: prepared with version {self.meta.get('version')}, "
+                f"this code reads version {PREP_VERSION}; run `bodiff prepare`"
+            )
+        total = int(self.offsets[-1])
+        for f in FIELDS:
+            arr = getattr(self, f)
+            if arr.shape != (total,) + FIELD_SHAPES[f]:
+                raise ValueError(
+                    f"{self.folder / (f + '.npy')}: shape {arr.shape}, expected "
+                    f"{(total,) + FIELD_SHAPES[f]}"
+                )
+        if len(self.names) != len(self.offsets) - 1:
+            raise ValueError(
+                f"{self.folder}: {len(self.names)} names for {len(self.offsets) - 1} sequences"
+            )
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.offsets[-1])
+
+    @property
+    def lengths(self) -> np.ndarray:
+        """(S,) frames per sequence."""
+        return np.diff(self.offsets)
+
+    def sequence(self, i: int) -> dict[str, Any]:
+        """Sequence i: dict of (T, ...) array slices (memory-mapped) plus its name."""
+        n = len(self)
+        if not -n <= i < n:
+            raise IndexError(f"sequence {i} out of range for {n} sequences")
+        i %= n
+        a, b = int(self.offsets[i]), int(self.offsets[i + 1])
+        out: dict[str, Any] = {f: getattr(self, f)[a:b] for f in FIELDS}
+        out["name"] = self.names[i]
+        return out
+
+    def __repr__(self) -> str:
+        return (
+            f"PreparedSplit({str(self.folder)!r}, {len(self)} sequences, {self.num_frames} frames)"
+        )
+
+
+def open_split(out_dir: str | os.PathLike, split: str) -> PreparedSplit:
+    """The prepared split ``out_dir/<split>`` (memory-mapped)."""
+    return PreparedSplit(Path(out_dir).expanduser() / split)
+
+
+# ----------------------------------------------------------------------------- synthetic
+
+
+def default_prepared_dir(root: str | os.PathLike) -> Path:
+    """Where the prepared copy of a synthetic root lives: <cache>/prepared/<root name>."""
+    root = Path(root)
+    return root.parent / "prepared" / root.name
+
+
+def _up_to_date(root: Path, out: Path, fingerprint: str, min_frames: int) -> bool:
+    try:
+        lists = resolve_splits(root, None)
+    except ValueError:
+        return False
+    for split, rels in lists.items():
+        meta_file = out / split / "meta.json"
+        try:
+            meta = json.loads(meta_file.read_text())
+        except (OSError, ValueError):
+            return False
+        if (
+            meta.get("fingerprint") != fingerprint
+            or meta.get("version") != PREP_VERSION
+            or meta.get("listed_digest") != _listed_digest(root, rels)
+            or meta.get("min_frames") != min_frames
+        ):
+            return False
+    return True
+
+
+def prepare_synthetic_default(
+    *, progress: bool = True, out_dir: str | os.PathLike | None = None
+) -> Path:
+    """The prepared bundled synthetic set (train and test), built on first use -> out dir."""
+    from bodiff_jax.body_model import load_body_model
+    from bodiff_jax.data import synthetic
+
+    root = Path(synthetic.ensure_default_set(progress=progress))
+    out = Path(out_dir) if out_dir is not None else default_prepared_dir(root)
+    model = load_body_model("default")
+    if _up_to_date(root, out, body_model_fingerprint(model), MIN_FRAMES):
+        return out
+    prepare_dataset(root, model, out, splits=None, progress=progress)
+    return out
