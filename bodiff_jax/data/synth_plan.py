@@ -1,0 +1,596 @@
+"""Activity plan and control channels of the synthetic motion generator (private).
+
+A sequence is a chain of activity segments (idle, walk, run, ...) joined by smooth blends.
+Each segment contributes to per-frame control channels: locomotion velocity and yaw rate
+(blended by a partition of unity over segments), and event profiles (crouch depth, torso lean,
+gaze, jump, hand targets) that are zero at the segment's edges and simply add up. A
+per-sequence `Style` varies tempo, posture, arm swing and gait details. Everything is drawn
+from one `numpy.random.Generator`, so a sequence is a pure function of its seed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+ACTIVITIES: tuple[str, ...] = (
+    "idle",
+    "walk",
+    "run",
+    "side_step",
+    "backward",
+    "crouch",
+    "reach",
+    "wave",
+    "look_around",
+    "pick_up",
+    "jump",
+)
+ACT = {name: i for i, name in enumerate(ACTIVITIES)}
+LOCOMOTION = frozenset({ACT["walk"], ACT["run"], ACT["side_step"], ACT["backward"]})
+GRAVITY = 9.81
+
+# segment durations in seconds (jump: computed from its own timeline)
+_DURATION = {
+    "idle": (1.5, 3.5), "walk": (2.5, 5.5), "run": (2.0, 4.0), "side_step": (1.5, 3.0),
+    "backward": (1.5, 3.0), "crouch": (2.2, 3.8), "reach": (2.0, 4.0), "wave": (1.8, 3.2),
+    "look_around": (2.0, 4.0), "pick_up": (2.4, 3.8),
+}  # fmt: skip
+
+
+def minjerk(x):
+    """Minimum-jerk ease 10x^3 - 15x^4 + 6x^5 on [0, 1], clamped outside."""
+    x = np.clip(x, 0.0, 1.0)
+    return x * x * x * (10.0 + x * (-15.0 + 6.0 * x))
+
+
+def minjerk_rate(x):
+    """d/dx of `minjerk` (zero outside [0, 1])."""
+    inside = (x > 0.0) & (x < 1.0)
+    x = np.clip(x, 0.0, 1.0)
+    return np.where(inside, 30.0 * x * x * (1.0 - x) ** 2, 0.0)
+
+
+def smoothstep(x):
+    x = np.clip(x, 0.0, 1.0)
+    return x * x * (3.0 - 2.0 * x)
+
+
+def envelope(t, t0, t1, rise, fall):
+    """(N,) 0 -> 1 over [t0, t0 + rise], 1, then 1 -> 0 over [t1 - fall, t1] (min-jerk)."""
+    return minjerk((t - t0) / max(rise, 1e-6)) * minjerk((t1 - t) / max(fall, 1e-6))
+
+
+def keyframes(t, times, values):
+    """(N,) or (N, D) piecewise min-jerk interpolation through (times[i], values[i])."""
+    values = np.asarray(values, dtype=np.float64)
+    out = np.broadcast_to(values[0], t.shape + values.shape[1:]).copy()
+    for i in range(1, len(times)):
+        w = minjerk((t - times[i - 1]) / max(times[i] - times[i - 1], 1e-6))
+        w = w.reshape(w.shape + (1,) * (values.ndim - 1))
+        out = out + w * (values[i] - values[i - 1])
+    return out
+
+
+def hermite(s, p0, m0, p1, m1, duration):
+    """Cubic Hermite on s in [0, 1] (clamped) with end slopes m0, m1 per second."""
+    s = np.clip(s, 0.0, 1.0)
+    s2, s3 = s * s, s * s * s
+    return (
+        (2 * s3 - 3 * s2 + 1) * p0
+        + (s3 - 2 * s2 + s) * duration * m0
+        + (-2 * s3 + 3 * s2) * p1
+        + (s3 - s2) * duration * m1
+    )
+
+
+def smooth_noise(rng, t, amp, f_lo, f_hi, n=3):
+    """(N,) sum of n random sinusoids with frequencies in [f_lo, f_hi] Hz, RMS about amp."""
+    f = rng.uniform(f_lo, f_hi, n)
+    ph = rng.uniform(0.0, 2 * np.pi, n)
+    a = rng.uniform(0.5, 1.0, n)
+    a = a * amp * math.sqrt(2.0) / np.sqrt(np.sum(a * a))
+    return np.sum(a[:, None] * np.sin(2 * np.pi * f[:, None] * t[None] + ph[:, None]), axis=0)
+
+
+@dataclasses.dataclass(frozen=True)
+class Style:
+    """Per-sequence variation of body, tempo, posture and arm swing (drawn once)."""
+
+    tempo: float  # cadence multiplier
+    arm_amp: float  # shoulder swing amplitude (rad) at 1.3 m/s
+    arm_phase: float  # arm-vs-leg phase offset (cycles)
+    arm_asym: float  # left / right swing ratio
+    elbow: float  # elbow bend while walking (rad)
+    run_elbow: float  # elbow bend while running (rad)
+    abduct: float  # arm abduction at rest (rad)
+    lean: float  # forward torso lean (rad)
+    head_pitch: float  # gaze pitch, + = down (rad)
+    width: float  # stance width scale
+    toe_out: float  # foot yaw out (rad)
+    knee_drop: float  # standing pelvis lowering (m): soft knees
+    bob: float  # walking vertical bob amplitude (m)
+    run_bob: float  # running vertical oscillation (m)
+    lat_sway: float  # walking lateral pelvis sway (m)
+    pelvis_yaw: float  # walking pelvis rotation amplitude (rad)
+    thorax_yaw: float  # walking thorax counter-rotation amplitude (rad)
+    pelvis_roll: float  # walking pelvic obliquity (rad)
+    clearance: float  # swing foot clearance (m)
+    kick: float  # extra running swing height (m)
+    heel_off: float  # push-off heel lift (rad)
+    squat: float  # 0 = stoop (bend at the hips), 1 = squat (bend at the knees)
+    droop: float  # collar droop (rad)
+    step_thr: float  # idle: distance of a foot from its rest spot that triggers a step (m)
+    idle_sway: float  # idle pelvis sway (m)
+    pole: float  # elbow pole outward bias
+    wrist: tuple[float, float, float]  # base wrist rotation (rad)
+
+
+def sample_style(rng: np.random.Generator) -> Style:
+    u = rng.uniform
+    return Style(
+        tempo=u(0.9, 1.1), arm_amp=u(0.12, 0.4), arm_phase=u(-0.15, 0.15),
+        arm_asym=u(0.75, 1.25), elbow=u(0.1, 0.5), run_elbow=u(1.1, 1.7), abduct=u(0.1, 0.25),
+        lean=u(-0.03, 0.1), head_pitch=u(-0.05, 0.2), width=u(0.75, 1.2), toe_out=u(0.0, 0.25),
+        knee_drop=u(0.004, 0.025), bob=u(0.005, 0.02), run_bob=u(0.02, 0.05),
+        lat_sway=u(0.01, 0.035), pelvis_yaw=u(0.02, 0.09), thorax_yaw=u(0.02, 0.08),
+        pelvis_roll=u(0.02, 0.06), clearance=u(0.05, 0.09), kick=u(0.05, 0.15),
+        heel_off=u(0.2, 0.45), squat=u(0.0, 1.0), droop=u(-0.08, 0.08), step_thr=u(0.08, 0.14),
+        idle_sway=u(0.004, 0.015), pole=u(0.5, 0.9),
+        wrist=(u(-0.2, 0.2), u(-0.2, 0.2), u(-0.15, 0.15)),
+    )  # fmt: skip
+
+
+@dataclasses.dataclass
+class Segment:
+    act: int
+    t0: float  # seconds
+    t1: float
+    params: dict
+
+
+def _pick(rng, weights, exclude=()):
+    w = np.array(weights, dtype=np.float64)
+    for i in exclude:
+        w[i] = 0.0
+    if w.sum() <= 0:
+        w = np.array(weights, dtype=np.float64)
+    return int(rng.choice(len(w), p=w / w.sum()))
+
+
+def sample_plan(rng, duration: float, weights, config) -> list[Segment]:
+    """Chain of segments covering [0, duration] seconds."""
+    segs: list[Segment] = []
+    t = 0.0
+    prev = -1
+    while t < duration:
+        exclude = [] if prev in LOCOMOTION or prev < 0 else [prev]
+        act = _pick(rng, weights, exclude)
+        if act == ACT["jump"] and (prev in LOCOMOTION or prev < 0):
+            # a jump takes off from a quiet stance: stand a moment first
+            segs.append(Segment(ACT["idle"], t, t + rng.uniform(0.8, 1.3), {}))
+            segs[-1].params = _params(rng, ACT["idle"], segs[-1], config, calm=True)
+            t = segs[-1].t1
+        seg = Segment(act, t, t, {})
+        if act == ACT["jump"]:
+            seg.params = _jump_params(rng, t)
+            seg.t1 = t + seg.params["duration"]
+        else:
+            lo, hi = _DURATION[ACTIVITIES[act]]
+            seg.t1 = t + rng.uniform(lo, hi)
+            seg.params = _params(rng, act, seg, config)
+        segs.append(seg)
+        t, prev = seg.t1, act
+    return segs
+
+
+def _turn(rng, seg, angle_range, rate_range):
+    angle = rng.uniform(*angle_range) * rng.choice([-1.0, 1.0])
+    dur = min(abs(angle) / rng.uniform(*rate_range), 0.8 * (seg.t1 - seg.t0))
+    start = seg.t0 + rng.uniform(0.1, max(0.1, seg.t1 - seg.t0 - dur - 0.1))
+    return {"kind": "turn", "angle": angle, "start": start, "dur": max(dur, 0.3)}
+
+
+def _path(rng, seg, act):
+    r = rng.uniform()
+    if act == ACT["walk"]:
+        if r < 0.3:
+            return {"kind": "curve", "rate": rng.uniform(-0.1, 0.1)}
+        if r < 0.6:
+            return {"kind": "curve", "rate": rng.uniform(0.2, 0.7) * rng.choice([-1, 1])}
+        if r < 0.85:
+            return _turn(rng, seg, (0.6, 2.4), (0.7, 1.3))
+        return {
+            "kind": "slalom",
+            "amp": rng.uniform(0.3, 0.7),
+            "freq": rng.uniform(0.3, 0.6),
+            "phase": rng.uniform(0, 2 * np.pi),
+        }
+    if act == ACT["run"]:
+        if r < 0.4:
+            return {"kind": "curve", "rate": rng.uniform(-0.1, 0.1)}
+        if r < 0.75:
+            return {"kind": "curve", "rate": rng.uniform(0.15, 0.45) * rng.choice([-1, 1])}
+        return _turn(rng, seg, (0.4, 1.2), (0.6, 1.0))
+    if act == ACT["backward"]:
+        return {"kind": "curve", "rate": rng.uniform(-0.3, 0.3)}
+    if act in (ACT["idle"], ACT["look_around"]) and r < 0.35:
+        return _turn(rng, seg, (0.4, 1.6), (0.5, 0.9))
+    return {"kind": "curve", "rate": 0.0}
+
+
+def _reach_targets(rng, n, side, low=False):
+    """n targets in the heading frame (x left, y up, z forward) for one arm (side +1 left)."""
+    out = []
+    for _ in range(n):
+        if low:  # on (or just above) the floor in front of the feet
+            out.append(
+                (side * rng.uniform(0.05, 0.3), rng.uniform(0.1, 0.35), rng.uniform(0.3, 0.55))
+            )
+        else:
+            az = rng.uniform(-0.3, 1.3)  # radians from forward toward this arm's side
+            out.append(
+                (
+                    side * (0.2 + rng.uniform(0.2, 0.6) * math.sin(az)),
+                    rng.uniform(0.7, 1.9),
+                    max(0.1, rng.uniform(0.25, 0.7) * math.cos(az)),
+                )
+            )
+    return out
+
+
+def _overlay(rng, seg, kind):
+    """An upper-body action over [seg.t0, seg.t1]; kinds: reach, wave, look, hold, pick."""
+    dur = seg.t1 - seg.t0
+    if kind == "look":
+        n = rng.integers(2, 5)
+        times = np.sort(rng.uniform(seg.t0 + 0.2, seg.t1 - 0.3, n))
+        return {
+            "kind": "look",
+            "times": times,
+            "yaw": rng.uniform(-1.3, 1.3, n),
+            "pitch": rng.uniform(-0.3, 0.35, n),
+            "move": rng.uniform(0.3, 0.6),
+        }
+    arms = {0: (0,), 1: (1,), 2: (0, 1)}[int(rng.choice(3, p=[0.4, 0.4, 0.2]))]
+    rise = min(rng.uniform(0.5, 0.8), 0.3 * dur)
+    start = seg.t0 + rng.uniform(0.05, 0.25) * dur
+    end = seg.t1 - rng.uniform(0.05, 0.2) * dur
+    ov = {
+        "kind": kind,
+        "arms": arms,
+        "start": start,
+        "end": max(end, start + 2 * rise + 0.1),
+        "rise": rise,
+    }
+    if kind == "wave":
+        ov.update(
+            freq=rng.uniform(1.5, 3.0),
+            amp=rng.uniform(0.06, 0.14),
+            height=rng.uniform(0.25, 0.45),
+            fwd=rng.uniform(0.05, 0.25),
+            phase=rng.uniform(0, 2 * np.pi),
+        )
+    elif kind == "hold":
+        ov.update(offset=(rng.uniform(0.1, 0.2), rng.uniform(-0.45, -0.25), rng.uniform(0.25, 0.4)))
+    elif kind in ("reach", "pick"):
+        n = 1 if kind == "pick" else int(rng.integers(1, 4))
+        ov["targets"] = {
+            a: _reach_targets(rng, n, 1.0 if a == 0 else -1.0, low=kind == "pick") for a in arms
+        }
+    return ov
+
+
+def _params(rng, act, seg, config, calm=False):
+    name = ACTIVITIES[act]
+    p: dict = {
+        "v_fwd": 0.0,
+        "v_side": 0.0,
+        "speed_var": rng.uniform(0.0, 0.08),
+        "speed_freq": rng.uniform(0.1, 0.4),
+        "speed_phase": rng.uniform(0, 2 * np.pi),
+        "arm_gain": rng.uniform(0.3, 1.2),
+        "lean": 0.0,
+        "overlays": [],
+    }
+    p["path"] = {"kind": "curve", "rate": 0.0} if calm else _path(rng, seg, act)
+    if name == "walk":
+        p["v_fwd"] = rng.uniform(*config.walk_speed)
+    elif name == "run":
+        p["v_fwd"] = rng.uniform(*config.run_speed)
+        p["lean"] = rng.uniform(0.05, 0.18)
+    elif name == "side_step":
+        p["v_side"] = rng.uniform(0.25, 0.55) * rng.choice([-1.0, 1.0])
+        p["v_fwd"] = rng.uniform(-0.1, 0.15)
+        p["arm_gain"] *= 0.3
+    elif name == "backward":
+        p["v_fwd"] = -rng.uniform(0.4, 0.9)
+        p["lean"] = -rng.uniform(0.0, 0.08)
+        p["arm_gain"] *= 0.5
+    elif name in ("crouch", "pick_up"):
+        down = rng.uniform(0.5, 1.0)
+        up = rng.uniform(0.5, 1.0)
+        start = seg.t0 + rng.uniform(0.1, 0.3)
+        end = max(seg.t1 - rng.uniform(0.1, 0.3), start + down + up + 0.2)
+        squat = float(np.clip(rng.normal(0.0, 0.25) + 0.5, 0.0, 1.0))
+        if name == "crouch":
+            depth, lean = rng.uniform(0.15, 0.45), rng.uniform(0.05, 0.25)
+        else:
+            depth, lean = rng.uniform(0.25, 0.5), rng.uniform(0.5, 0.9)
+        p["crouch"] = {
+            "start": start,
+            "end": end,
+            "down": down,
+            "up": up,
+            "depth": depth,
+            "lean": lean,
+            "squat": squat,
+            "arms_fwd": rng.uniform(0.0, 1.0),
+        }
+        if name == "pick_up":  # hands to the floor while down, the gaze with them
+            arms = _pick_arms(rng)
+            targets = {a: _reach_targets(rng, 1, 1.0 if a == 0 else -1.0, low=True) for a in arms}
+            p["overlays"].append(
+                {
+                    "kind": "pick",
+                    "arms": arms,
+                    "start": start + 0.2,
+                    "end": end - 0.1,
+                    "rise": down,
+                    "targets": targets,
+                }
+            )
+            p["look_down"] = rng.uniform(0.3, 0.7)
+    elif name in ("reach", "wave", "look_around"):
+        kind = {"reach": "reach", "wave": "wave", "look_around": "look"}[name]
+        p["overlays"].append(_overlay(rng, seg, kind))
+    carries = name in ("walk", "side_step", "backward", "idle") and not calm
+    if carries and rng.uniform() < config.overlay_prob:
+        kind = ("wave", "look", "reach", "hold")[int(rng.choice(4, p=[0.25, 0.35, 0.2, 0.2]))]
+        p["overlays"].append(_overlay(rng, seg, kind))
+    if name == "idle" and rng.uniform() < 0.5:
+        p["shift"] = {
+            "amp": rng.uniform(0.02, 0.05) * rng.choice([-1, 1]),
+            "start": seg.t0 + rng.uniform(0.0, 0.5),
+            "rise": rng.uniform(0.6, 1.2),
+        }
+    return p
+
+
+def _pick_arms(rng):
+    return {0: (0,), 1: (1,), 2: (0, 1)}[int(rng.choice(3, p=[0.3, 0.3, 0.4]))]
+
+
+def _jump_params(rng, t0):
+    h = rng.uniform(0.08, 0.3)
+    v0 = math.sqrt(2 * GRAVITY * h)
+    d_prep, d_land = rng.uniform(0.12, 0.25), rng.uniform(0.08, 0.2)
+    lead, prep = rng.uniform(0.25, 0.45), rng.uniform(0.35, 0.55)
+    push = float(np.clip(2 * d_prep / v0, 0.12, 0.3))
+    flight = 2 * v0 / GRAVITY
+    absorb = float(np.clip(2 * d_land / v0, 0.1, 0.3))
+    recover, tail = rng.uniform(0.4, 0.7), rng.uniform(0.25, 0.5)
+    dist = rng.uniform(0.0, 0.5) if rng.uniform() < 0.5 else 0.0
+    tk = t0 + lead + prep + push  # take-off time
+    return {
+        "height": h,
+        "v0": v0,
+        "d_prep": d_prep,
+        "d_land": d_land,
+        "t0": t0,
+        "lead": lead,
+        "prep": prep,
+        "push": push,
+        "flight": flight,
+        "absorb": absorb,
+        "recover": recover,
+        "takeoff": tk,
+        "land": tk + flight,
+        "dist": dist,
+        "tuck": rng.uniform(0.03, 0.12),
+        "arm_up": rng.uniform(0.8, 1.8),
+        "duration": lead + prep + push + flight + absorb + recover + tail,
+    }
+
+
+def disable_jump(params: dict) -> dict:
+    """The same jump timeline without the flight (a crouch and rise), for infeasible take-offs."""
+    p = dict(params)
+    p.update(height=0.0, v0=0.0, dist=0.0, tuck=0.0)
+    return p
+
+
+# ----------------------------------------------------------------------------- channels
+
+
+def _partition(segs, t, rng, config):
+    """(K, N) smooth partition of unity over segments (blends centred on the boundaries)."""
+    k = len(segs)
+    edges = [np.ones_like(t)]
+    for i in range(1, k):
+        a, b = segs[i - 1], segs[i]
+        half = 0.5 * rng.uniform(*config.transition_seconds)
+        dv = abs(b.params.get("v_fwd", 0.0) - a.params.get("v_fwd", 0.0))
+        half = max(half, 0.45 * dv)  # speed changes take ~0.9 s per m/s
+        half = min(half, 0.4 * (a.t1 - a.t0), 0.4 * (b.t1 - b.t0))
+        edges.append(smoothstep((t - (b.t0 - half)) / (2 * half)))
+    edges.append(np.zeros_like(t))
+    return np.stack([edges[i] - edges[i + 1] for i in range(k)])
+
+
+def _yaw_rate(path, t):
+    if path["kind"] == "curve":
+        return np.full_like(t, path["rate"])
+    if path["kind"] == "slalom":
+        return path["amp"] * np.sin(2 * np.pi * path["freq"] * t + path["phase"])
+    return path["angle"] / path["dur"] * minjerk_rate((t - path["start"]) / path["dur"])
+
+
+def build_channels(rng, segs, t, style, config) -> dict:
+    """Per-frame control channels (see the module docstring). t: (N,) seconds."""
+    n = t.shape[0]
+    w = _partition(segs, t, rng, config)
+    z = np.zeros(n)
+    ch = {
+        k: z.copy()
+        for k in (
+            "v_fwd",
+            "v_side",
+            "yaw_rate",
+            "arm_gain",
+            "lean_seg",
+            "drop",
+            "back",
+            "lean_ev",
+            "arms_fwd",
+            "head_yaw",
+            "head_pitch",
+            "shift_x",
+            "rise",
+            "jump_disp",
+            "jump_arm",
+            "tuck",
+            "lean_reach",
+            "bend_reach",
+            "twist_reach",
+        )
+    }
+    ch["flight_tau"] = np.full(n, np.nan)
+    ch["flight_dist"] = z.copy()
+    ch["no_step"] = np.zeros(n, dtype=bool)
+    ch["e_world"], ch["e_thorax"] = np.zeros((n, 2)), np.zeros((n, 2))
+    ch["tgt_world"], ch["tgt_thorax"] = np.zeros((n, 2, 3)), np.zeros((n, 2, 3))
+    ch["wrist"] = np.zeros((n, 2, 3))
+    label = np.zeros(n, dtype=np.int8)
+    for k, seg in enumerate(segs):
+        p = seg.params
+        label[(t >= seg.t0) & (t < seg.t1)] = seg.act
+        wk = w[k]
+        if seg.act == ACT["jump"]:
+            _add_jump(ch, p, t)
+            continue
+        var = 1.0 + p["speed_var"] * np.sin(2 * np.pi * p["speed_freq"] * t + p["speed_phase"])
+        ch["v_fwd"] += wk * p["v_fwd"] * var
+        ch["v_side"] += wk * p["v_side"] * var
+        ch["yaw_rate"] += wk * _yaw_rate(p["path"], t)
+        ch["arm_gain"] += wk * p["arm_gain"]
+        ch["lean_seg"] += wk * p["lean"]
+        if "crouch" in p:
+            _add_crouch(ch, p, t)
+        if "shift" in p:
+            s = p["shift"]
+            ch["shift_x"] += s["amp"] * envelope(t, s["start"], seg.t1, s["rise"], s["rise"])
+        for ov in p["overlays"]:
+            _add_overlay(ch, ov, seg, t)
+    ch["label"] = label
+    return ch
+
+
+def _add_crouch(ch, p, t):
+    c = p["crouch"]
+    env = envelope(t, c["start"], c["end"], c["down"], c["up"])
+    drop = c["depth"] * env
+    stoop = 1.0 - c["squat"]
+    ch["drop"] += drop
+    ch["back"] += drop * (0.3 + 0.5 * stoop)
+    ch["lean_ev"] += env * c["lean"] + drop * (0.3 + 0.6 * stoop)
+    ch["arms_fwd"] += env * c["arms_fwd"] * 1.3 * c["depth"] / 0.45
+    if "look_down" in p:
+        ch["head_pitch"] += env * p["look_down"]
+
+
+def _add_jump(ch, p, t):
+    tau = t - p["t0"]
+    tp = p["lead"] + p["prep"]  # push starts
+    tk, tl = tp + p["push"], tp + p["push"] + p["flight"]
+    ta = tl + p["absorb"]
+    drop = np.select(
+        [tau < tp, tau < tk, tau < tl, tau < ta],
+        [
+            p["d_prep"] * minjerk((tau - p["lead"]) / p["prep"]),
+            hermite((tau - tp) / p["push"], p["d_prep"], 0.0, 0.0, -p["v0"], p["push"]),
+            0.0 * tau,
+            hermite((tau - tl) / p["absorb"], 0.0, p["v0"], p["d_land"], 0.0, p["absorb"]),
+        ],
+        p["d_land"] * (1.0 - minjerk((tau - ta) / p["recover"])),
+    )
+    ch["drop"] += drop
+    ch["back"] += 0.3 * drop
+    in_flight = (tau >= tk) & (tau < tl) & (p["height"] > 0)
+    s = tau - tk
+    ch["rise"] += np.where(in_flight, p["v0"] * s - 0.5 * GRAVITY * s * s, 0.0)
+    ch["flight_tau"] = np.where(in_flight, s / max(p["flight"], 1e-6), ch["flight_tau"])
+    ch["flight_dist"] = np.where(in_flight, p["dist"], ch["flight_dist"])
+    ch["tuck"] += np.where(in_flight, p["tuck"], 0.0)
+    ch["jump_disp"] += p["dist"] * smoothstep((tau - tp) / (ta - tp))
+    keys = [p["lead"], tp, tk + 0.3 * p["flight"], ta, ta + p["recover"]]
+    ch["jump_arm"] += keyframes(tau, keys, [0.0, -0.7, p["arm_up"], 0.3, 0.0])
+    ch["lean_ev"] += keyframes(tau, keys, [0.0, 0.35, 0.05, 0.25, 0.0])
+    ch["no_step"] |= (tau >= 0.5 * p["lead"]) & (tau < ta + p["recover"])
+
+
+def _add_overlay(ch, ov, seg, t):
+    kind = ov["kind"]
+    if kind == "look":
+        times, yaw, pitch, move = ov["times"], ov["yaw"], ov["pitch"], ov["move"]
+        kt, ky, kp = [seg.t0], [0.0], [0.0]
+        for ti, yi, pi in zip(times, yaw, pitch):
+            ti = max(ti, kt[-1] + 0.05)
+            kt += [ti, ti + move]
+            ky += [ky[-1], yi]
+            kp += [kp[-1], pi]
+        end = max(seg.t1 - 0.05, kt[-1] + 0.3)
+        kt += [end - 0.35 if end - 0.35 > kt[-1] else kt[-1] + 0.01, end]
+        ky += [ky[-1], 0.0]
+        kp += [kp[-1], 0.0]
+        ch["head_yaw"] += keyframes(t, kt, ky)
+        ch["head_pitch"] += keyframes(t, kt, kp)
+        return
+    env = envelope(t, ov["start"], ov["end"], ov["rise"], ov["rise"])
+    for a in ov["arms"]:
+        side = 1.0 if a == 0 else -1.0
+        if kind == "wave":
+            osc = np.sin(2 * np.pi * ov["freq"] * t + ov["phase"])
+            vec = np.stack(
+                [
+                    side * (0.18 + ov["amp"] * osc),
+                    np.full_like(t, ov["height"]),
+                    np.full_like(t, ov["fwd"]),
+                ],
+                -1,
+            )
+            ch["e_thorax"][:, a] += env
+            ch["tgt_thorax"][:, a] += env[:, None] * vec
+            ch["wrist"][:, a, 2] += env * 0.25 * osc * side
+        elif kind == "hold":
+            o = ov["offset"]
+            vec = np.array([-side * o[0], o[1], o[2]])
+            ch["e_thorax"][:, a] += env
+            ch["tgt_thorax"][:, a] += env[:, None] * vec
+            ch["wrist"][:, a, 0] += env * 0.3
+        else:  # reach / pick: targets in the heading frame, held in turn
+            span = ov["end"] - ov["start"] - 2 * ov["rise"]
+            move = 0.6  # seconds from one target to the next; each is held >= 0.2 s
+            n = min(len(ov["targets"][a]), max(1, int((span + move) // (move + 0.2))))
+            tg = np.asarray(ov["targets"][a][:n])
+            hold = (span - move * (n - 1)) / n
+            keys, vals = [], []
+            for i in range(n):
+                t_in = ov["start"] + ov["rise"] + i * (hold + move)
+                if i:
+                    keys.append(t_in - move)
+                    vals.append(tg[i - 1])
+                keys.append(t_in)
+                vals.append(tg[i])
+            local = keyframes(t, keys, vals) if n > 1 else np.broadcast_to(tg[0], (t.shape[0], 3))
+            ch["e_world"][:, a] += env
+            ch["tgt_world"][:, a] += env[:, None] * local
+            ch["wrist"][:, a, 0] += env * (0.4 if kind == "pick" else -0.2)
+            if kind == "reach":
+                horiz = np.hypot(local[:, 0], local[:, 2])
+                far = np.clip(1.1 * (horiz - 0.4), 0.0, 0.4) + np.clip(0.8 - local[:, 1], 0.0, 0.4)
+                ch["lean_reach"] += 0.5 * env * far * local[:, 2] / np.maximum(horiz, 1e-3)
+                ch["bend_reach"] -= 0.5 * env * far * local[:, 0] / np.maximum(horiz, 1e-3)
+                ch["twist_reach"] += 0.5 * env * 0.35 * np.arctan2(local[:, 0], local[:, 2])
