@@ -1,0 +1,419 @@
+"""Whole-sequence samplers: one `lax.scan` over diffusion steps, windows fused per frame.
+
+The reverse process runs on the sequence state x (T_pad, J, C). At every step the frames of
+n overlapping windows are gathered ((n, W) indices), the network is applied to the windows in
+chunks (an inner `lax.scan` over chunks of `chunk` windows), each window proposes a Gaussian
+for x_{t-1} (mean, variance), and the proposals are fused per frame by a scatter-add:
+
+    mean_f = sum_w mean_w,f / count_f      std_f = sqrt(sum_w var_w,f) / count_f
+    x_{t-1, f} = mean_f + [noise at this step] * std_f * z_f,   z ~ N(0, I) (T_pad, J, C)
+
+(REFERENCE §9: the official test script's fusion). Memory is O(T + chunk * W), never
+O(windows * T). Windows padded to a bucket carry weight 0 (computed and ignored inside a
+chunk with real windows; a chunk of padding alone is skipped by a `lax.cond`), so sequences
+whose window counts share a bucket share one compiled program.
+
+Step rules (`rule`), each a pure function of one chunk of windows:
+- "official": ancestral posterior-mean step with the learned variance, x0 clipped (by the
+  caller's clip_x0); noise only at reverse-step positions p <= num_reverse - 50 (p = 0 is the
+  first, noisiest step), so never in the 49-step run of "ddim50".
+- "ddpm": the same step with noise at every step but the last (t != 0).
+- "ddim": improved-diffusion's ddim_sample: eps re-derived from the (clipped) x0,
+  x_{t-1} = sqrt(abar_{t-1}) x0 + sqrt(1 - abar_{t-1} - sigma^2) eps + sigma z,
+  sigma = eta sqrt((1 - abar_{t-1}) / (1 - abar_t)) sqrt(1 - abar_t / abar_{t-1}).
+
+`fusion="end"` is the paper's alternative: every window runs its own chain (its own state,
+its own noise) and the windows' final samples are averaged once at the end.
+
+model_fn(x_t (B, W, J, C), t (B,) int32 original timesteps, sparse (B, W, S)) -> (B, W, J, 2C);
+with StepOptions.shared_t, t is one () int32 for the whole batch (models.denoise then computes
+the timestep conditioning once).
+Per-step keys are `fold_in(key, p)` for the reverse-step position p.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from bodiff_jax.diffusion.losses import (
+    _at,
+    p_mean_variance,
+    predict_eps_from_x0,
+    split_model_output,
+)
+from bodiff_jax.diffusion.schedule import Schedule
+
+SAMPLERS = ("official", "ddim", "ddpm")
+FUSIONS = ("step", "end")
+OFFICIAL_NOISE_OFFSET = 50  # the literal of the official script: noise iff idx <= len(indices) - 50
+DEFAULT_WINDOW_CHUNK = 256  # windows per network call on CPU (10k-row GEMMs; ~0.5 GB live)
+DEFAULT_WINDOW_CHUNK_ACCELERATOR = 2048  # GPU / TPU: bigger batches fill the device
+
+
+def default_window_chunk() -> int:
+    """Windows per network call when the caller does not say: by the default backend."""
+    return (
+        DEFAULT_WINDOW_CHUNK if jax.default_backend() == "cpu" else DEFAULT_WINDOW_CHUNK_ACCELERATOR
+    )
+
+
+ModelFn = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
+
+
+# --------------------------------------------------------------------------- step counts
+
+
+def official_num_reverse(steps: int) -> int:
+    """Reverse steps of the official test script for respacing "ddim{steps}":
+    floor(999 * steps / 1000) (49 for 50), over respaced indices num_reverse - 1 .. 0."""
+    return (999 * steps) // 1000
+
+
+def num_reverse_steps(sampler: str, steps: int) -> int:
+    """How many reverse steps `sampler` runs over a schedule of `steps` respaced steps."""
+    if sampler not in SAMPLERS:
+        raise ValueError(f"sampler must be one of {SAMPLERS}, got {sampler!r}")
+    n = official_num_reverse(steps) if sampler == "official" else steps
+    if n < 1:
+        raise ValueError(f"sampler {sampler!r} with steps={steps} runs no reverse step")
+    return n
+
+
+# --------------------------------------------------------------------------- window plans
+
+
+def bucket_windows(n: int) -> int:
+    """The window count n rounded up to a bucket: the next integer with at most 4 significant
+    bits (1..16, 18, 20, .., 32, 36, 40, ..): at most 12.5% padded windows, 8 buckets an octave.
+    (Powers of two would waste up to half the compute, e.g. 19 windows at T = 400 -> 32.)"""
+    if n <= 16:
+        return max(int(n), 1)
+    shift = n.bit_length() - 4
+    return -(-n >> shift) << shift
+
+
+def _largest_divisor_at_most(n: int, cap: int) -> int:
+    best = 1
+    for d in range(1, math.isqrt(n) + 1):
+        if n % d == 0:
+            for q in (d, n // d):
+                if q <= cap and q > best:
+                    best = q
+    return best
+
+
+class WindowPlan(NamedTuple):
+    """Static placement of windows over a sequence (host-side NumPy / Python values)."""
+
+    num_frames: int  # T, frames of the input
+    front_pad: int  # frames prepended (copies of frame 0) when T < W
+    padded_frames: int  # T_pad = (n_pad - 1) * stride + W, the length of the state
+    window: int  # W
+    stride: int
+    num_windows: int  # n, real windows
+    chunk: int  # windows per network call; divides n_pad
+    starts: np.ndarray  # (n_pad,) int32 first frame of each window (padded ones start at 0)
+    weights: np.ndarray  # (n_pad,) float32: 1 for real windows, 0 for bucket padding
+    counts: np.ndarray  # (T_pad,) float32 real windows covering each frame
+
+    @property
+    def padded_windows(self) -> int:
+        return int(self.starts.shape[0])
+
+
+def window_starts(num_frames: int, window: int, stride: int) -> np.ndarray:
+    """(n,) window starts 0, s, 2s, .., with the last window aligned to the sequence end
+    (so every frame is covered); num_frames >= window."""
+    if num_frames < window:
+        raise ValueError(f"window_starts: {num_frames} frames < window {window}")
+    if stride < 1:
+        raise ValueError(f"stride must be >= 1, got {stride}")
+    n = 1 + -(-(num_frames - window) // stride)
+    starts = np.arange(n, dtype=np.int64) * stride
+    starts[-1] = num_frames - window
+    return starts.astype(np.int32)
+
+
+def plan_windows(
+    num_frames: int,
+    window: int,
+    stride: int,
+    *,
+    window_chunk: int | None = None,
+    bucket: bool = True,
+) -> WindowPlan:
+    """Windows covering every frame of a T-frame sequence, padded to a bucket.
+
+    T < W: the sequence is padded at the front with W - T copies of its first frame (the
+    caller drops them). The window count is rounded up by `bucket_windows` and the state
+    length T_pad depends on that bucket alone, so lengths of one bucket share a compile.
+    """
+    if num_frames < 1:
+        raise ValueError(f"a sequence needs >= 1 frame, got {num_frames}")
+    if window < 1 or stride < 1:
+        raise ValueError(f"window and stride must be >= 1, got window={window}, stride={stride}")
+    front_pad = max(window - num_frames, 0)
+    eff = num_frames + front_pad
+    starts = window_starts(eff, window, stride)
+    n = starts.shape[0]
+    n_pad = bucket_windows(n) if bucket else n
+    t_pad = (n_pad - 1) * stride + window if bucket else eff
+    cap = default_window_chunk() if window_chunk is None else int(window_chunk)
+    if cap < 1:
+        raise ValueError(f"window_chunk must be >= 1, got {window_chunk}")
+    chunk = n_pad if n_pad <= cap else _largest_divisor_at_most(n_pad, cap)
+    all_starts = np.zeros(n_pad, np.int32)
+    all_starts[:n] = starts
+    weights = np.zeros(n_pad, np.float32)
+    weights[:n] = 1.0
+    counts = np.zeros(t_pad, np.float32)
+    for s in starts:  # host side, once per call: O(n W)
+        counts[s : s + window] += 1.0
+    return WindowPlan(
+        num_frames=num_frames,
+        front_pad=front_pad,
+        padded_frames=t_pad,
+        window=window,
+        stride=stride,
+        num_windows=n,
+        chunk=chunk,
+        starts=all_starts,
+        weights=weights,
+        counts=counts,
+    )
+
+
+def pad_sequence(x: jax.Array, plan: WindowPlan) -> jax.Array:
+    """(T, ...) -> (T_pad, ...): front copies of frame 0 (T < W), zeros after the end."""
+    if plan.front_pad:
+        x = jnp.concatenate([jnp.repeat(x[:1], plan.front_pad, axis=0), x], axis=0)
+    tail = plan.padded_frames - x.shape[0]
+    if tail:
+        x = jnp.concatenate([x, jnp.zeros((tail,) + x.shape[1:], x.dtype)], axis=0)
+    return x
+
+
+def unpad_sequence(x: jax.Array, plan: WindowPlan) -> jax.Array:
+    """(T_pad, ...) -> (T, ...)."""
+    return x[plan.front_pad : plan.front_pad + plan.num_frames]
+
+
+# --------------------------------------------------------------------------- step rules
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class StepOptions:
+    """Static options of one sampler run (hashable: a jit static argument)."""
+
+    rule: str = "official"  # "official" | "ddim" | "ddpm"
+    num_reverse: int = 49  # reverse steps, respaced indices num_reverse - 1 .. 0
+    eta: float = 0.0  # DDIM only
+    clip_x0: bool = True
+    learn_sigma: bool = True
+    window: int = 41
+    chunk: int = 1  # windows per network call
+    shared_t: bool = False  # pass t as one () scalar for the whole chunk instead of (B,)
+
+    def __post_init__(self):
+        if self.rule not in SAMPLERS:
+            raise ValueError(f"sampler must be one of {SAMPLERS}, got {self.rule!r}")
+        if self.num_reverse < 1:
+            raise ValueError(f"num_reverse must be >= 1, got {self.num_reverse}")
+        if self.eta < 0:
+            raise ValueError(f"eta must be >= 0, got {self.eta}")
+
+    @property
+    def may_add_noise(self) -> bool:
+        """False when no step of this run can add noise (skips the variance bookkeeping)."""
+        if self.rule == "official":
+            return self.num_reverse - OFFICIAL_NOISE_OFFSET >= 0
+        if self.rule == "ddim":
+            return self.eta > 0
+        return True
+
+
+def step_proposal(sched: Schedule, x_w: jax.Array, i: jax.Array, out: jax.Array, opts: StepOptions):
+    """One chunk's proposal for x_{t-1}: (mean (B, W, J, C), variance (B, W, J, C) or a
+    broadcastable scalar) from x_t windows and the network output at respaced index i."""
+    eps, v = split_model_output(out, x_w.shape[-1], opts.learn_sigma)
+    pmv = p_mean_variance(sched, x_w, i, eps, v, clip_x0=opts.clip_x0)
+    if opts.rule in ("official", "ddpm"):
+        return pmv["mean"], pmv["variance"]
+    # DDIM (improved-diffusion ddim_sample), eps re-derived from the processed x0.
+    x0 = pmv["pred_x0"]
+    eps = predict_eps_from_x0(sched, x_w, i, x0)
+    abar = _at(sched.alphas_cumprod, i, x_w.ndim)
+    abar_prev = _at(sched.alphas_cumprod_prev, i, x_w.ndim)
+    sigma = opts.eta * jnp.sqrt((1.0 - abar_prev) / (1.0 - abar)) * jnp.sqrt(1.0 - abar / abar_prev)
+    mean = x0 * jnp.sqrt(abar_prev) + jnp.sqrt(jnp.maximum(1.0 - abar_prev - sigma**2, 0.0)) * eps
+    return mean, sigma**2
+
+
+def noise_gate(opts: StepOptions, position: jax.Array, i: jax.Array) -> jax.Array:
+    """1.0 where this reverse step adds noise, else 0.0 (a traced scalar)."""
+    if opts.rule == "official":
+        on = position <= opts.num_reverse - OFFICIAL_NOISE_OFFSET
+    else:
+        on = i != 0
+    return on.astype(jnp.float32)
+
+
+def step_noise(key: jax.Array, position, shape, dtype=jnp.float32) -> jax.Array:
+    """The standard normal noise of reverse-step position p: normal(fold_in(key, p), shape)."""
+    return jax.random.normal(jax.random.fold_in(key, position), shape, dtype)
+
+
+def reverse_schedule(opts: StepOptions):
+    """(positions (N,), respaced indices (N,)): p = 0 .. N-1 visits i = N-1 .. 0."""
+    positions = jnp.arange(opts.num_reverse, dtype=jnp.int32)
+    return positions, opts.num_reverse - 1 - positions
+
+
+def _model_t(t_orig: jax.Array, opts: StepOptions) -> jax.Array:
+    return t_orig.astype(jnp.int32) if opts.shared_t else jnp.full((opts.chunk,), t_orig, jnp.int32)
+
+
+# --------------------------------------------------------------------------- fused sampler
+
+
+def _check_chunks(n_pad: int, chunk: int) -> int:
+    if chunk < 1 or n_pad % chunk:
+        raise ValueError(f"chunk {chunk} must divide the padded window count {n_pad}")
+    return n_pad // chunk
+
+
+def sample_fused(
+    model_fn: ModelFn,
+    sched: Schedule,
+    x_init: jax.Array,
+    sparse: jax.Array,
+    starts: jax.Array,
+    weights: jax.Array,
+    counts: jax.Array,
+    key: jax.Array,
+    opts: StepOptions,
+) -> jax.Array:
+    """Per-step fused sampling (fusion="step"). Call under jit (opts static).
+
+    x_init (T_pad, J, C) the state at respaced index num_reverse - 1 (pure noise);
+    sparse (T_pad, S); starts (n_pad,) int window starts; weights (n_pad,) 1 real / 0 padding;
+    counts (T_pad,) real windows covering each frame; key for the step noise.
+    Returns x_0 (T_pad, J, C); frames covered by no real window come back as 0.
+    """
+    n_pad = starts.shape[0]
+    n_chunks = _check_chunks(n_pad, opts.chunk)
+    frame_idx = starts[:, None] + jnp.arange(opts.window, dtype=starts.dtype)  # (n_pad, W)
+    idx_chunks = frame_idx.reshape(n_chunks, opts.chunk, opts.window)
+    w_chunks = weights.astype(x_init.dtype).reshape(n_chunks, opts.chunk)
+    inv_count = (1.0 / jnp.maximum(counts, 1.0)).astype(x_init.dtype)[:, None, None]  # (T_pad,1,1)
+    want_var = opts.may_add_noise
+
+    def step(x, pos_i):
+        position, i = pos_i
+        t_orig = jnp.take(sched.timestep_map, i)
+
+        def run_chunk(acc, chunk):
+            idx, w = chunk  # (chunk, W), (chunk,)
+            x_w = x[idx]  # (chunk, W, J, C)
+            out = model_fn(x_w, _model_t(t_orig, opts), sparse[idx])
+            mean, var = step_proposal(sched, x_w, i, out, opts)
+            w4 = w[:, None, None, None]
+            acc_mean = acc[0].at[idx].add(mean * w4)
+            if not want_var:
+                return (acc_mean,), None
+            var = jnp.broadcast_to(var, mean.shape)
+            return (acc_mean, acc[1].at[idx].add(var * w4)), None
+
+        def run_or_skip(acc, chunk):  # chunks of bucket padding alone cost nothing
+            return jax.lax.cond(
+                jnp.any(chunk[1] > 0), run_chunk, lambda a, _: (a, None), acc, chunk
+            )
+
+        zeros = jnp.zeros_like(x)
+        acc0 = (zeros, zeros) if want_var else (zeros,)
+        if n_chunks == 1:
+            acc, _ = run_chunk(acc0, (idx_chunks[0], w_chunks[0]))
+        else:
+            acc, _ = jax.lax.scan(run_or_skip, acc0, (idx_chunks, w_chunks))
+        x_next = acc[0] * inv_count
+        if want_var:
+            std = jnp.sqrt(acc[1]) * inv_count
+            z = step_noise(key, position, x.shape, x.dtype)
+            x_next = x_next + noise_gate(opts, position, i) * std * z
+        return x_next, None
+
+    x, _ = jax.lax.scan(step, x_init, reverse_schedule(opts))
+    return x
+
+
+def sample_independent(
+    model_fn: ModelFn,
+    sched: Schedule,
+    x_init: jax.Array,
+    sparse: jax.Array,
+    starts: jax.Array,
+    weights: jax.Array,
+    counts: jax.Array,
+    key: jax.Array,
+    opts: StepOptions,
+) -> jax.Array:
+    """The paper's alternative (fusion="end"): windows sampled independently, each from the
+    initial noise of its own frames, with its own step noise (fold_in(fold_in(key, p), w));
+    their final samples averaged per frame once. Same arguments and result as sample_fused.
+    Memory O(n W) = O(T W / stride)."""
+    n_pad = starts.shape[0]
+    n_chunks = _check_chunks(n_pad, opts.chunk)
+    frame_idx = starts[:, None] + jnp.arange(opts.window, dtype=starts.dtype)  # (n_pad, W)
+    xs = x_init[frame_idx].reshape((n_chunks, opts.chunk, opts.window) + x_init.shape[1:])
+    sp = sparse[frame_idx].reshape((n_chunks, opts.chunk, opts.window) + sparse.shape[1:])
+    win_ids = jnp.arange(n_pad, dtype=jnp.int32).reshape(n_chunks, opts.chunk)
+
+    def step(state, pos_i):
+        position, i = pos_i
+        t_orig = jnp.take(sched.timestep_map, i)
+        step_key = jax.random.fold_in(key, position)
+
+        def run_chunk(_, chunk):
+            x_w, s_w, ids = chunk
+            out = model_fn(x_w, _model_t(t_orig, opts), s_w)
+            mean, var = step_proposal(sched, x_w, i, out, opts)
+            if opts.may_add_noise:
+                keys = jax.vmap(jax.random.fold_in, (None, 0))(step_key, ids)
+                z = jax.vmap(lambda k: jax.random.normal(k, x_w.shape[1:], x_w.dtype))(keys)
+                mean = mean + noise_gate(opts, position, i) * jnp.sqrt(var) * z
+            return None, mean
+
+        if n_chunks == 1:
+            _, new = run_chunk(None, (state[0], sp[0], win_ids[0]))
+            return new[None], None
+        _, new = jax.lax.scan(run_chunk, None, (state, sp, win_ids))
+        return new, None
+
+    xs, _ = jax.lax.scan(step, xs, reverse_schedule(opts))
+    w = weights.astype(x_init.dtype)[:, None, None, None]
+    total = (
+        jnp.zeros_like(x_init)
+        .at[frame_idx]
+        .add(xs.reshape((n_pad, opts.window) + x_init.shape[1:]) * w)
+    )
+    return total * (1.0 / jnp.maximum(counts, 1.0)).astype(x_init.dtype)[:, None, None]
+
+
+def run_sampler(
+    model_fn, sched, x_init, sparse, starts, weights, counts, key, opts, *, fusion="step"
+):
+    """Dispatch on fusion ("step" | "end"); see sample_fused."""
+    if fusion == "step":
+        return sample_fused(model_fn, sched, x_init, sparse, starts, weights, counts, key, opts)
+    if fusion == "end":
+        return sample_independent(
+            model_fn, sched, x_init, sparse, starts, weights, counts, key, opts
+        )
+    raise ValueError(f"fusion must be one of {FUSIONS}, got {fusion!r}")

@@ -1,0 +1,341 @@
+"""Inference: whole sequences (`sample_sequence`) and online streaming (`Streamer`).
+
+`sample_sequence` places overlapping W-frame windows (stride 20 by default) over a sparse
+signal (T, 54) so that every frame is covered (the last window aligned to the end, a sequence
+shorter than W padded at the front with copies of its first frame), and runs one jitted
+program: a `lax.scan` over the reverse diffusion steps with per-step fusion of the windows
+(diffusion/sampler.py). With sampler="official" and steps=N it reproduces the official test
+script's "ddimN" run (REFERENCE §9; 49 reverse steps for N = 50); where the official script
+drops up to 19 tail frames, this covers them with one extra end-aligned window, so for
+T = 41 + 20 k both agree exactly.
+
+The jitted core is cached by jax.jit per (window-count bucket, static options): lengths
+whose window counts share a bucket (sampler.bucket_windows) reuse one compile.
+
+Lower level: `sample_with_apply(apply_fn, params, sparse, key, ...)` takes any hashable
+pure `apply_fn(params, x_t (B, W, J, C), t (B,), sparse (B, W, S)) -> (B, W, J, 2C)`
+(tests use fake denoisers there).
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import functools
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from bodiff_jax.diffusion import sampler as sampler_lib
+from bodiff_jax.diffusion.losses import q_sample
+from bodiff_jax.diffusion.schedule import DiffusionConfig, Schedule, sampling_schedule
+
+# Number of times each jitted core was traced (compiled), keyed by its name; for tests.
+TRACE_COUNTS: collections.Counter = collections.Counter()
+
+
+@dataclasses.dataclass(frozen=True)
+class DenoiseApply:
+    """Hashable `apply_fn` for `models.denoise` with a fixed (hashable) model config."""
+
+    config: Any
+
+    def __call__(self, params, x_t, t, sparse):
+        from bodiff_jax import models
+
+        return models.denoise(params, self.config, x_t, t, sparse)
+
+
+@functools.lru_cache(maxsize=64)
+def _schedule(config: DiffusionConfig, steps: int) -> Schedule:
+    return sampling_schedule(config, steps)
+
+
+@functools.partial(jax.jit, static_argnames=("apply_fn", "opts", "fusion", "frame_shape"))
+def _sample_core(
+    apply_fn,
+    params,
+    sched,
+    init,
+    sparse,
+    starts,
+    weights,
+    counts,
+    key,
+    *,
+    opts,
+    fusion,
+    frame_shape,
+):
+    """The whole reverse process of one sequence. init (T_pad, J, C) or None (then drawn
+    here from key, as are the step noises); sparse (T_pad, S); frame_shape (J, C); see
+    sampler.sample_fused."""
+    TRACE_COUNTS["sample"] += 1  # runs at trace time only
+    key_init, key_steps = jax.random.split(key)
+    if init is None:
+        init = jax.random.normal(key_init, (sparse.shape[0],) + frame_shape, jnp.float32)
+
+    def model_fn(x_t, t, s):
+        return apply_fn(params, x_t, t, s)
+
+    return sampler_lib.run_sampler(
+        model_fn, sched, init, sparse, starts, weights, counts, key_steps, opts, fusion=fusion
+    )
+
+
+def _pad_host(x: np.ndarray, plan: sampler_lib.WindowPlan) -> np.ndarray:
+    """sampler.pad_sequence on the host (NumPy: no per-shape device compiles)."""
+    out = np.zeros((plan.padded_frames,) + x.shape[1:], np.float32)
+    out[: plan.front_pad] = x[:1]
+    out[plan.front_pad : plan.front_pad + x.shape[0]] = x
+    return out
+
+
+def _check_sparse(sparse, cond_dim: int) -> np.ndarray:
+    arr = np.asarray(sparse)
+    if arr.ndim != 2 or arr.shape[1] != cond_dim or arr.shape[0] < 1:
+        raise ValueError(f"sparse must have shape (T >= 1, {cond_dim}), got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        bad = np.argwhere(~np.isfinite(arr))[0]
+        raise ValueError(f"sparse has a non-finite value at frame {bad[0]}, feature {bad[1]}")
+    return arr.astype(np.float32, copy=False)
+
+
+def sample_with_apply(
+    apply_fn: Callable,
+    params,
+    sparse,
+    key: jax.Array,
+    *,
+    window: int = 41,
+    joints: int = 22,
+    feats: int = 6,
+    cond_dim: int | None = None,
+    steps: int = 50,
+    stride: int = 20,
+    sampler: str = "official",
+    eta: float = 0.0,
+    init_noise=None,
+    clip_x0: bool = True,
+    fusion: str = "step",
+    window_chunk: int | None = None,
+    diffusion_config: DiffusionConfig | None = None,
+) -> jax.Array:
+    """`sample_sequence` for any hashable apply_fn(params, x_t, t, sparse); (T, J, feats)."""
+    dc = DiffusionConfig() if diffusion_config is None else diffusion_config
+    if fusion not in sampler_lib.FUSIONS:
+        raise ValueError(f"fusion must be one of {sampler_lib.FUSIONS}, got {fusion!r}")
+    sparse = _check_sparse(sparse, np.shape(sparse)[-1] if cond_dim is None else cond_dim)
+    num_frames = sparse.shape[0]
+    plan = sampler_lib.plan_windows(num_frames, window, stride, window_chunk=window_chunk)
+    opts = sampler_lib.StepOptions(
+        rule=sampler,
+        num_reverse=sampler_lib.num_reverse_steps(sampler, steps),
+        eta=float(eta),
+        clip_x0=bool(clip_x0),
+        learn_sigma=dc.learn_sigma,
+        window=window,
+        chunk=plan.chunk,
+        shared_t=isinstance(apply_fn, DenoiseApply),
+    )
+    shape = (num_frames, joints, feats)
+    init = None
+    if init_noise is not None:
+        if np.shape(init_noise) != shape:
+            raise ValueError(f"init_noise must have shape {shape}, got {np.shape(init_noise)}")
+        init = _pad_host(np.asarray(init_noise, np.float32), plan)  # front copies of frame 0
+    out = _sample_core(
+        apply_fn,
+        params,
+        _schedule(dc, steps),
+        init,
+        _pad_host(sparse, plan),
+        plan.starts,
+        plan.weights,
+        plan.counts,
+        key,
+        opts=opts,
+        fusion=fusion,
+        frame_shape=(joints, feats),
+    )
+    return sampler_lib.unpad_sequence(out, plan)
+
+
+def sample_sequence(
+    params,
+    model_config,
+    sparse,
+    key: jax.Array,
+    *,
+    steps: int = 50,
+    stride: int = 20,
+    sampler: str = "official",
+    eta: float = 0.0,
+    init_noise=None,
+    clip_x0: bool = True,
+    fusion: str = "step",
+    window_chunk: int | None = None,
+    diffusion_config: DiffusionConfig | None = None,
+) -> jax.Array:
+    """Sample local 6D rotations (T, 22, 6) for a sparse signal (T, 54).
+
+    steps: respaced steps ("ddim{steps}"; the official sampler runs floor(999 steps / 1000)
+        of them). stride: frames between window starts (W = model_config.window).
+    sampler: "official" | "ddim" | "ddpm"; eta: DDIM's noise scale.
+    init_noise: (T, 22, 6) starting noise (default: drawn from key); clip_x0: clip the
+        predicted x0 to [-1, 1] at every step. fusion: "step" (official, fuse every step) or
+        "end" (windows independent, averaged at the end). window_chunk: windows per network
+        call (default 256 on CPU, 2048 on an accelerator; lower it to save memory).
+    """
+    return sample_with_apply(
+        DenoiseApply(model_config),
+        params,
+        sparse,
+        key,
+        window=model_config.window,
+        joints=model_config.num_joints,
+        feats=model_config.feats,
+        cond_dim=model_config.cond_dim,
+        steps=steps,
+        stride=stride,
+        sampler=sampler,
+        eta=eta,
+        init_noise=init_noise,
+        clip_x0=clip_x0,
+        fusion=fusion,
+        window_chunk=window_chunk,
+        diffusion_config=diffusion_config,
+    )
+
+
+# --------------------------------------------------------------------------- streaming
+
+
+@functools.partial(jax.jit, static_argnames=("apply_fn", "opts", "warm_index"))
+def _stream_core(apply_fn, params, sched, buffer, frame, prev, key, count, *, opts, warm_index):
+    """One push: shift the sparse buffer (W, S) by the new frame (S,), sample the window
+    (cold: from noise; warm: prev (W, J, C) shifted by one frame, noised to respaced index
+    warm_index) and return (last pose (J, C), new buffer, window result (W, J, C))."""
+    TRACE_COUNTS["stream"] += 1
+    buffer = jnp.concatenate([buffer[1:], frame[None]], axis=0)
+    key_init, key_steps = jax.random.split(jax.random.fold_in(key, count))
+    shape = prev.shape
+    z = jax.random.normal(key_init, shape, prev.dtype)
+    if warm_index is None:
+        x_init = z
+    else:
+        shifted = jnp.concatenate([prev[1:], prev[-1:]], axis=0)  # (W, J, C)
+        x_init = q_sample(sched, shifted[None], jnp.full((1,), warm_index), z[None])[0]
+    window = shape[0]
+
+    def model_fn(x_t, t, s):
+        return apply_fn(params, x_t, t, s)
+
+    out = sampler_lib.sample_fused(
+        model_fn,
+        sched,
+        x_init,
+        buffer,
+        jnp.zeros((1,), jnp.int32),
+        jnp.ones((1,), jnp.float32),
+        jnp.ones((window,), jnp.float32),
+        key_steps,
+        opts,
+    )
+    return out[-1], buffer, out
+
+
+class Streamer:
+    """Online, causal sampling at stride 1: push one sparse frame (54,), get one pose (22, 6).
+
+    Keeps the last W sparse frames (the first push fills the window with copies of its
+    frame), samples that window and returns its last frame; every push is one jitted call.
+    warm_start (fast mode): after the first push, start from the previous window's result
+    shifted by one frame (its last frame repeated), noised by q_sample to respaced index
+    k = m - 1 with m = max(1, round(warm_start_frac * N)) of the N reverse steps, and run only
+    those last m steps (k .. 0): m network calls a push instead of N. E.g. steps=10,
+    warm_start_frac=0.1 gives one call a push.
+    """
+
+    def __init__(
+        self,
+        params,
+        model_config,
+        *,
+        steps: int = 50,
+        sampler: str = "official",
+        eta: float = 0.0,
+        clip_x0: bool = True,
+        warm_start: bool = False,
+        warm_start_frac: float = 0.3,
+        key: jax.Array,
+        diffusion_config: DiffusionConfig | None = None,
+        apply_fn: Callable | None = None,
+    ):
+        dc = DiffusionConfig() if diffusion_config is None else diffusion_config
+        self._apply = DenoiseApply(model_config) if apply_fn is None else apply_fn
+        self._params = params
+        self._window = int(model_config.window)
+        self._shape = (self._window, int(model_config.num_joints), int(model_config.feats))
+        self._cond_dim = int(model_config.cond_dim)
+        self._sched = _schedule(dc, steps)
+        num_reverse = sampler_lib.num_reverse_steps(sampler, steps)
+        self._opts = sampler_lib.StepOptions(
+            rule=sampler,
+            num_reverse=num_reverse,
+            eta=float(eta),
+            clip_x0=bool(clip_x0),
+            learn_sigma=dc.learn_sigma,
+            window=self._window,
+            chunk=1,
+            shared_t=isinstance(self._apply, DenoiseApply),
+        )
+        self._warm_opts = None
+        self._warm_index = None
+        if warm_start:
+            if not 0.0 < warm_start_frac <= 1.0:
+                raise ValueError(f"warm_start_frac must be in (0, 1], got {warm_start_frac}")
+            k = min(max(round(warm_start_frac * num_reverse), 1), num_reverse) - 1
+            self._warm_index = k
+            # The warm chain runs respaced indices k .. 0 with the same step rule (the official
+            # noise rule then applies to this shorter chain: no noise under 50 steps).
+            self._warm_opts = dataclasses.replace(self._opts, num_reverse=k + 1)
+        self._key = key
+        self._buffer = None
+        self._prev = None
+        self.num_pushed = 0
+
+    def reset(self):
+        """Forget the history (the next push primes a new window)."""
+        self._buffer, self._prev, self.num_pushed = None, None, 0
+
+    def push(self, sparse_frame) -> jax.Array:
+        """One tracker frame (54,) -> the current pose (22, 6) (local 6D)."""
+        frame = np.asarray(sparse_frame, np.float32)
+        if frame.shape != (self._cond_dim,):
+            raise ValueError(f"sparse_frame must have shape ({self._cond_dim},), got {frame.shape}")
+        if not np.all(np.isfinite(frame)):
+            raise ValueError(
+                f"sparse_frame has a non-finite value at feature {np.argmax(~np.isfinite(frame))}"
+            )
+        if self._buffer is None:  # prime: the window holds copies of the first frame
+            self._buffer = np.broadcast_to(frame, (self._window, self._cond_dim))
+            self._prev = np.zeros(self._shape, np.float32)
+        warm = self._warm_opts is not None and self.num_pushed > 0
+        pose, self._buffer, self._prev = _stream_core(
+            self._apply,
+            self._params,
+            self._sched,
+            self._buffer,
+            frame,
+            self._prev,
+            self._key,
+            np.int32(self.num_pushed),
+            opts=self._warm_opts if warm else self._opts,
+            warm_index=self._warm_index if warm else None,
+        )
+        self.num_pushed += 1
+        return pose
