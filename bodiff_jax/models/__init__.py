@@ -89,3 +89,10 @@ __all__ = [
     "init_params",
     "register_backbone",
 ]
+
+# The baselines register themselves (backbone, trainer loss, config type) when imported, so a
+# checkpoint's config round-trips in a fresh process.
+from bodiff_jax.models.avatarposer import AvatarPoserConfig  # noqa: E402
+from bodiff_jax.models.unet import UNetConfig  # noqa: E402
+
+__all__ += ["AvatarPoserConfig", "UNetConfig"]

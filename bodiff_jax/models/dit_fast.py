@@ -1,0 +1,246 @@
+"""An inference-optimized forward of the DiT denoiser: the same function as `models.denoise`,
+re-associated so that a sampler does the least work per step.
+
+    prepared = prepare_inference(params, config)              # once per set of weights
+    cond = condition_term(prepared, config, sparse)           # once per sequence: (T, D)
+    mods = time_modulations(prepared, config, t)              # once per step (or a table)
+    out = denoise_prepared(prepared, config, x_w, mods, cond_w)  # per step, all windows
+
+What is folded (each an exact identity of real arithmetic; float32 rounding differs by ~1e-6):
+- Condition. The bias-free Linear(3 -> J) over the sparse signal's group axis and the 18
+  condition rows of every joint in the 528 -> D input projection are both linear in the
+  54-vector, so together they are one (54, D) matrix `sparse_kernel` (plus the input bias).
+  The condition does not depend on x_t or t: `condition_term` computes it once per frame of
+  a sequence, and a step only runs the x_t part, (J * F = 132) -> D.
+- Time. The timestep embedding and all blocks' adaLN modulations depend only on t, which
+  every window of a sampler step shares: `time_modulations` computes them once per step
+  ((N, depth, 6, D)), and a sampler can tabulate them for its <= 50 respaced steps once.
+- Output. Linear(D -> 528), reshape (J, 24), Linear(24 -> 12) is linear-linear: one
+  (D, J * 12) matrix `out_kernel` and a (J * 12,) bias.
+- Attention scale. 1 / sqrt(Dh) is folded into the q columns of every qkv kernel and bias.
+- All windows of a call go through 2-D GEMMs ((B * W, D) x (D, k)); attention is two
+  `lax.dot_general`s over a flattened (B * H) batch axis (3x faster on CPU than
+  `jax.nn.dot_product_attention` for 41-token windows).
+
+The blocks run as a Python loop (default) or as a `lax.scan` over stacked weights (smaller
+programs, faster compiles).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from bodiff_jax.models.dit import BLOCK_CHUNKS, COND_GROUPS, DiTConfig, check_inputs
+from bodiff_jax.models.layers import layer_norm, sincos_pos_embed, timestep_embedding
+
+
+class PreparedBlock(NamedTuple):
+    """One DiT block's weights: kernels (in, out), biases (out,)."""
+
+    qkv_kernel: jax.Array  # (D, 3D), q columns scaled by 1 / sqrt(Dh)
+    qkv_bias: jax.Array  # (3D,)
+    proj_kernel: jax.Array  # (D, D)
+    proj_bias: jax.Array  # (D,)
+    fc1_kernel: jax.Array  # (D, Hm)
+    fc1_bias: jax.Array  # (Hm,)
+    fc2_kernel: jax.Array  # (Hm, D)
+    fc2_bias: jax.Array  # (D,)
+
+
+class PreparedDiT(NamedTuple):
+    """DiT weights re-associated for inference (a pytree of float32 arrays)."""
+
+    x_kernel: jax.Array  # (J * F, D) the x_t rows of the input projection, joint-major
+    sparse_kernel: jax.Array  # (S, D) cond_proj folded into the condition rows
+    in_bias: jax.Array  # (D,)
+    time_fc1_kernel: jax.Array  # (freq, D)
+    time_fc1_bias: jax.Array  # (D,)
+    time_fc2_kernel: jax.Array  # (D, D)
+    time_fc2_bias: jax.Array  # (D,)
+    adaln_kernel: jax.Array  # (D, L * 6 * D)
+    adaln_bias: jax.Array  # (L * 6 * D,)
+    final_kernel: jax.Array | None  # (D, 2 * D) final adaLN, or None (official)
+    final_bias: jax.Array | None  # (2 * D,)
+    blocks: tuple[PreparedBlock, ...]  # depth blocks
+    out_kernel: jax.Array  # (D, J * out_channels) output_proj folded with feats_out
+    out_bias: jax.Array  # (J * out_channels,)
+
+
+class Modulations(NamedTuple):
+    """Per-timestep adaLN terms: blocks (N, L, 6, D); final (N, 2, D) or None."""
+
+    blocks: jax.Array
+    final: jax.Array | None
+
+
+def prepare_inference(params, config: DiTConfig) -> PreparedDiT:
+    """Fold and stack `params` (the `models.init_params` layout) for `denoise_prepared`.
+
+    Pure and jit-able; costs about one window's forward, so do it once per set of weights.
+    """
+    j, f, d = config.num_joints, config.feats, config.width
+    hp = jax.lax.Precision.HIGHEST  # the folds run once: keep them at full float32 accuracy
+    w_in = jnp.asarray(params["input_proj"]["kernel"]).reshape(j, config.in_channels, d)
+    x_kernel = w_in[:, :f].reshape(j * f, d)  # (J*F, D)
+    k = jnp.asarray(params["cond_proj"]["kernel"])  # (3, J)
+    # cond[j, c] = sum_g K[g, j] s[g, c];  sum_{j,c} cond[j, c] W[j, F + c, :]
+    sparse_kernel = jnp.einsum("gj,jcd->gcd", k, w_in[:, f:], precision=hp)  # (3, 18, D)
+    sparse_kernel = sparse_kernel.reshape(COND_GROUPS * config.cond_feats, d)  # (S, D)
+
+    heads = config.heads
+    scale = 1.0 / math.sqrt(d // heads)
+    qkv_scale = jnp.concatenate([jnp.full((d,), scale), jnp.ones((2 * d,))]).astype(jnp.float32)
+    prepared_blocks = tuple(
+        PreparedBlock(
+            qkv_kernel=jnp.asarray(b["attn"]["qkv"]["kernel"]) * qkv_scale,
+            qkv_bias=jnp.asarray(b["attn"]["qkv"]["bias"]) * qkv_scale,
+            proj_kernel=jnp.asarray(b["attn"]["proj"]["kernel"]),
+            proj_bias=jnp.asarray(b["attn"]["proj"]["bias"]),
+            fc1_kernel=jnp.asarray(b["mlp"]["fc1"]["kernel"]),
+            fc1_bias=jnp.asarray(b["mlp"]["fc1"]["bias"]),
+            fc2_kernel=jnp.asarray(b["mlp"]["fc2"]["kernel"]),
+            fc2_bias=jnp.asarray(b["mlp"]["fc2"]["bias"]),
+        )
+        for b in (params["blocks"][str(i)] for i in range(config.depth))
+    )
+    w_out = jnp.asarray(params["output_proj"]["kernel"]).reshape(d, j, config.in_channels)
+    b_out = jnp.asarray(params["output_proj"]["bias"]).reshape(j, config.in_channels)
+    w_feat = jnp.asarray(params["feats_out"]["kernel"])  # (24, out_c)
+    b_feat = jnp.asarray(params["feats_out"]["bias"])  # (out_c,)
+    out_kernel = jnp.einsum("djc,ce->dje", w_out, w_feat, precision=hp)  # (D, J, out_c)
+    out_bias = jnp.einsum("jc,ce->je", b_out, w_feat, precision=hp) + b_feat  # (J, out_c)
+
+    adaln = params["adaln"]
+    final = params.get("final_adaln")
+    return PreparedDiT(
+        x_kernel=x_kernel,
+        sparse_kernel=sparse_kernel,
+        in_bias=jnp.asarray(params["input_proj"]["bias"]),
+        time_fc1_kernel=jnp.asarray(params["time_embed"]["fc1"]["kernel"]),
+        time_fc1_bias=jnp.asarray(params["time_embed"]["fc1"]["bias"]),
+        time_fc2_kernel=jnp.asarray(params["time_embed"]["fc2"]["kernel"]),
+        time_fc2_bias=jnp.asarray(params["time_embed"]["fc2"]["bias"]),
+        adaln_kernel=jnp.asarray(adaln["kernel"]).reshape(d, -1),
+        adaln_bias=jnp.asarray(adaln["bias"]).reshape(-1),
+        final_kernel=None if final is None else jnp.asarray(final["kernel"]).reshape(d, -1),
+        final_bias=None if final is None else jnp.asarray(final["bias"]).reshape(-1),
+        blocks=prepared_blocks,
+        out_kernel=out_kernel.reshape(d, -1),
+        out_bias=out_bias.reshape(-1),
+    )
+
+
+def condition_term(prepared: PreparedDiT, config: DiTConfig, sparse: jax.Array) -> jax.Array:
+    """The input projection's condition part plus its bias, per frame: (..., S) -> (..., D).
+
+    Depends on neither x_t nor t: a sampler computes it once per sequence (T, D) and gathers
+    the frames of its windows.
+    """
+    del config
+    return sparse @ prepared.sparse_kernel + prepared.in_bias
+
+
+def time_modulations(prepared: PreparedDiT, config: DiTConfig, t: jax.Array) -> Modulations:
+    """Raw integer timesteps (N,) -> every block's adaLN modulations for them.
+
+    blocks (N, depth, 6, D) in DiT's chunk order (shift_msa, scale_msa, gate_msa, shift_mlp,
+    scale_mlp, gate_mlp); final (N, 2, D) (shift, scale) for final_layer="adaln", else None.
+    """
+    t = jnp.reshape(t, (-1,))
+    freq = timestep_embedding(t, config.time_freq_dim)  # (N, 256)
+    c = jax.nn.silu(freq @ prepared.time_fc1_kernel + prepared.time_fc1_bias)
+    c = jax.nn.silu(c @ prepared.time_fc2_kernel + prepared.time_fc2_bias)  # silu(embedding)
+    n, d = t.shape[0], config.width
+    blocks = (c @ prepared.adaln_kernel + prepared.adaln_bias).reshape(
+        n, config.depth, BLOCK_CHUNKS, d
+    )
+    final = None
+    if prepared.final_kernel is not None:
+        final = (c @ prepared.final_kernel + prepared.final_bias).reshape(n, 2, d)
+    return Modulations(blocks=blocks, final=final)
+
+
+def _attention(qkv: jax.Array, b: int, w: int, heads: int) -> jax.Array:
+    """qkv (B * W, 3D) with q pre-scaled -> softmax(q k^T) v merged over heads (B * W, D)."""
+    d = qkv.shape[-1] // 3
+    dh = d // heads
+    qkv = qkv.reshape(b, w, 3, heads, dh).transpose(2, 0, 3, 1, 4)  # (3, B, H, W, Dh)
+    qkv = qkv.reshape(3, b * heads, w, dh)
+    logits = jax.lax.dot_general(qkv[0], qkv[1], (((2,), (2,)), ((0,), (0,))))  # (Z, W, W)
+    weights = jax.nn.softmax(logits, axis=-1)
+    out = jax.lax.dot_general(weights, qkv[2], (((2,), (1,)), ((0,), (0,))))  # (Z, W, Dh)
+    return out.reshape(b, heads, w, dh).transpose(0, 2, 1, 3).reshape(b * w, d)
+
+
+def _block(h, mod, blk: PreparedBlock, b: int, w: int, heads: int):
+    """One DiT block on flattened tokens h (B * W, D); mod (Nm, 6, D) with Nm in (1, B)."""
+    n, d = h.shape
+    m = mod[:, :, None, :]  # (Nm, 6, 1, D) broadcast over a window's tokens
+    h3 = h.reshape(b, w, d)
+
+    def mod_ln(x, shift, scale):  # modulate(LN(x)) on (B, W, D) -> (B * W, D)
+        return (layer_norm(x) * (1.0 + m[:, scale]) + m[:, shift]).reshape(n, d)
+
+    a = mod_ln(h3, 0, 1) @ blk.qkv_kernel + blk.qkv_bias  # (B*W, 3D)
+    a = _attention(a, b, w, heads) @ blk.proj_kernel + blk.proj_bias  # (B*W, D)
+    h3 = h3 + m[:, 2] * a.reshape(b, w, d)
+    u = mod_ln(h3, 3, 4) @ blk.fc1_kernel + blk.fc1_bias  # (B*W, Hm)
+    u = jax.nn.gelu(u, approximate=True) @ blk.fc2_kernel + blk.fc2_bias  # (B*W, D)
+    return (h3 + m[:, 5] * u.reshape(b, w, d)).reshape(n, d)
+
+
+def denoise_prepared(
+    prepared: PreparedDiT,
+    config: DiTConfig,
+    x_t: jax.Array,
+    mods: Modulations,
+    cond: jax.Array,
+    *,
+    scan_blocks: bool = False,
+) -> jax.Array:
+    """The denoiser on prepared weights: x_t (B, W, J, F), mods from `time_modulations` for
+    one shared t (leading axis 1) or one t per window (B), cond (B, W, D) from
+    `condition_term` -> (B, W, J, out_channels). Equals `models.denoise` up to float32
+    rounding. scan_blocks: run the blocks as a lax.scan (smaller program, slower on CPU)."""
+    b, w = x_t.shape[:2]
+    d, n = config.width, b * w
+    h = x_t.reshape(n, -1) @ prepared.x_kernel + cond.reshape(n, d)  # (B*W, D)
+    if config.pos_embed == "sincos":
+        h = (h.reshape(b, w, d) + jnp.asarray(sincos_pos_embed(w, d))).reshape(n, d)
+    mod_blocks = jnp.swapaxes(mods.blocks, 0, 1)  # (L, Nm, 6, D)
+    if scan_blocks:  # stacked (L, ...) weights: inside a sampler's step loop XLA hoists this
+        stacked = jax.tree.map(lambda *a: jnp.stack(a), *prepared.blocks)
+        h, _ = jax.lax.scan(
+            lambda hh, xs: (_block(hh, xs[0], xs[1], b, w, config.heads), None),
+            h,
+            (mod_blocks, stacked),
+        )
+    else:
+        for i, blk in enumerate(prepared.blocks):
+            h = _block(h, mod_blocks[i], blk, b, w, config.heads)
+    if mods.final is not None:
+        fm = mods.final[:, :, None, :]  # (Nm, 2, 1, D)
+        h = (layer_norm(h.reshape(b, w, d)) * (1.0 + fm[:, 1]) + fm[:, 0]).reshape(n, d)
+    out = h @ prepared.out_kernel + prepared.out_bias  # (B*W, J*out_c)
+    return out.reshape(b, w, config.num_joints, config.out_channels)
+
+
+def denoise_fast(params, config: DiTConfig, x_t, t, sparse, *, scan_blocks: bool = False):
+    """Drop-in `models.denoise` on the optimized path (prepares the weights inside: under jit
+    with constant params XLA folds that once; samplers should call the pieces themselves).
+    x_t (B, W, J, F), t (B,) or () shared, sparse (B, W, S) -> (B, W, J, out_channels)."""
+    check_inputs(config, x_t, t, sparse)
+    if config.pos_embed == "sincos" and x_t.shape[1] != config.window:
+        raise ValueError(
+            f"pos_embed='sincos' was built for W = {config.window} frames, got x_t {x_t.shape}"
+        )
+    prepared = prepare_inference(params, config)
+    mods = time_modulations(prepared, config, jnp.asarray(t))
+    cond = condition_term(prepared, config, jnp.asarray(sparse))
+    return denoise_prepared(
+        prepared, config, jnp.asarray(x_t), mods, cond, scan_blocks=scan_blocks
+    )
