@@ -1,0 +1,508 @@
+"""The training loop: `train_and_evaluate(config, workdir) -> TrainState`.
+
+    from experiments.configs import get_config
+    state = train_and_evaluate(get_config("tiny"), "runs/tiny")
+
+Pieces, each usable on its own:
+- `TrainState` (params, opt_state, ema_params, step) and `init_train_state`.
+- `make_optimizer(train_config, num_devices)`: AdamW (official: lr 1e-5 x devices, no weight
+  decay) with optional linear warmup, cosine decay and global-norm clipping.
+- `make_train_step(loss_fn, optimizer, ...)`: one pure update over any
+  `loss_fn(params, key, batch) -> (scalar loss, metrics)`; the loss comes from a registry keyed
+  by the model config's type (`register_model`), so the AvatarPoser baselines train here too.
+  The default for every model is `bodiff_jax.diffusion.losses.diffusion_loss`.
+- Data parallel: a Mesh over all devices with one axis 'data'; the batch is sharded over it,
+  params / optimizer state replicated; `jax.distributed.initialize()` runs first when
+  BODIFF_MULTIHOST=1 or JAX_COORDINATOR_ADDRESS is set.
+
+The loop resumes from the newest complete checkpoint in `workdir/checkpoints` (see
+bodiff_jax.checkpoint), draws windows with a seeded `WindowSampler` whose state is
+checkpointed, uses the key `fold_in(key_train, step)` at step `step`, and so gives bitwise the
+same parameters whether or not it was interrupted (on CPU). It writes `workdir/config.json`,
+`workdir/metrics.jsonl` and TensorBoard events under `workdir/tb/`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import os
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
+
+from bodiff_jax import config as config_lib
+from bodiff_jax.config import ExperimentConfig, TrainConfig
+
+__all__ = [
+    "LossFn",
+    "TrainState",
+    "init_train_state",
+    "make_init_fn",
+    "make_loss_fn",
+    "make_lr_schedule",
+    "make_mesh",
+    "make_optimizer",
+    "make_train_step",
+    "maybe_initialize_distributed",
+    "register_model",
+    "shard_batch",
+    "train_and_evaluate",
+]
+
+PyTree = Any
+# loss_fn(params, key, batch) -> (scalar loss, dict of scalar metrics); batch = dict(x0, sparse)
+LossFn = Callable[[PyTree, jax.Array, dict], tuple[jax.Array, dict]]
+
+
+class TrainState(NamedTuple):
+    params: PyTree  # model parameters, float32 leaves
+    opt_state: PyTree  # optax state of make_optimizer
+    ema_params: PyTree  # exponential moving average of params (decay train.ema_decay)
+    step: jax.Array  # () int32, optimizer updates applied so far
+
+
+# ---------------------------------------------------------------------------------------------
+# Model registry: config type -> (init, loss). Unregistered types use the diffusion defaults.
+
+
+@dataclasses.dataclass(frozen=True)
+class _ModelEntry:
+    loss_factory: Callable[[ExperimentConfig], LossFn]
+    init_fn: Callable[[jax.Array, Any], PyTree] | None = None  # (key, model_config) -> params
+
+
+_MODELS: dict[type, _ModelEntry] = {}
+
+
+def register_model(config_type: type, *, loss_factory: Callable[[ExperimentConfig], LossFn],
+                   init_fn: Callable[[jax.Array, Any], PyTree] | None = None) -> None:
+    """Trains models whose config is a `config_type` with `loss_factory(experiment_config)`
+    (-> loss_fn(params, key, batch)) and `init_fn(key, model_config)` (default
+    bodiff_jax.models.init_params)."""
+    _MODELS[config_type] = _ModelEntry(loss_factory, init_fn)
+
+
+def _entry(model_config) -> _ModelEntry | None:
+    for cls in type(model_config).__mro__:
+        if cls in _MODELS:
+            return _MODELS[cls]
+    return None
+
+
+def _diffusion_loss_factory(config: ExperimentConfig) -> LossFn:
+    from bodiff_jax.diffusion.losses import diffusion_loss
+
+    def loss_fn(params, key, batch):
+        return diffusion_loss(params, config.model, config.diffusion, key, batch)
+
+    return loss_fn
+
+
+def uses_diffusion_loss(config: ExperimentConfig) -> bool:
+    entry = _entry(config.model)
+    return entry is None or entry.loss_factory is _diffusion_loss_factory
+
+
+def make_loss_fn(config: ExperimentConfig) -> LossFn:
+    entry = _entry(config.model)
+    return (entry.loss_factory if entry else _diffusion_loss_factory)(config)
+
+
+def make_init_fn(config: ExperimentConfig) -> Callable[[jax.Array], PyTree]:
+    entry = _entry(config.model)
+    if entry is not None and entry.init_fn is not None:
+        init_fn = entry.init_fn
+        return lambda key: init_fn(key, config.model)
+    from bodiff_jax import models
+
+    return lambda key: models.init_params(key, config.model)
+
+
+# ---------------------------------------------------------------------------------------------
+# Optimiser
+
+
+def make_lr_schedule(tc: TrainConfig, num_devices: int = 1) -> optax.Schedule:
+    """Learning rate at each update: linear warmup from 0, then constant or cosine to 0."""
+    peak = tc.lr * (num_devices if tc.lr_scale_by_devices else 1)
+    if tc.lr_schedule == "cosine":
+        return optax.warmup_cosine_decay_schedule(
+            init_value=0.0, peak_value=peak, warmup_steps=tc.warmup_steps,
+            decay_steps=max(tc.num_steps, tc.warmup_steps + 1), end_value=0.0)
+    if tc.warmup_steps > 0:
+        return optax.join_schedules(
+            [optax.linear_schedule(0.0, peak, tc.warmup_steps), optax.constant_schedule(peak)],
+            [tc.warmup_steps])
+    return optax.constant_schedule(peak)
+
+
+def make_optimizer(tc: TrainConfig, num_devices: int = 1) -> optax.GradientTransformation:
+    """AdamW (PyTorch defaults b1 .9, b2 .999, eps 1e-8) on make_lr_schedule, with
+    clip_by_global_norm(grad_clip) first when grad_clip is set."""
+    tx = optax.adamw(make_lr_schedule(tc, num_devices), b1=tc.adam_b1, b2=tc.adam_b2,
+                     eps=tc.adam_eps, weight_decay=tc.weight_decay)
+    if tc.grad_clip is not None:
+        tx = optax.chain(optax.clip_by_global_norm(tc.grad_clip), tx)
+    return tx
+
+
+def init_train_state(key: jax.Array, init_fn: Callable[[jax.Array], PyTree],
+                     optimizer: optax.GradientTransformation) -> TrainState:
+    params = init_fn(key)
+    return TrainState(params=params, opt_state=optimizer.init(params),
+                      ema_params=jax.tree.map(jnp.copy, params),
+                      step=jnp.zeros((), jnp.int32))
+
+
+def make_train_step(loss_fn: LossFn, optimizer: optax.GradientTransformation, *,
+                    ema_decay: float, ema_warmup: bool = False,
+                    lr_schedule: optax.Schedule | None = None):
+    """train_step(state, key_train, batch) -> (state, metrics): one AdamW update and EMA
+    (decay ema_decay, or min(ema_decay, (1 + step) / (10 + step)) with ema_warmup).
+
+    The step's key is fold_in(key_train, state.step). metrics is flat: loss, the loss_fn's
+    metrics (mse, vb for diffusion), grad_norm (before clipping), lr (of this update)."""
+
+    def train_step(state: TrainState, key_train: jax.Array, batch: dict):
+        key = jax.random.fold_in(key_train, state.step)
+        (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params, key, batch)
+        updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        decay = ema_decay
+        if ema_warmup:
+            step = state.step.astype(jnp.float32)
+            decay = jnp.minimum(ema_decay, (1.0 + step) / (10.0 + step))
+        ema = optax.incremental_update(params, state.ema_params, step_size=1.0 - decay)
+        metrics = {"loss": loss, **{k: jnp.mean(v) for k, v in aux.items() if k != "loss"},
+                   "grad_norm": optax.tree.norm(grads)}
+        if lr_schedule is not None:
+            metrics["lr"] = jnp.asarray(lr_schedule(state.step), jnp.float32)
+        new_state = TrainState(params=params, opt_state=opt_state, ema_params=ema,
+                               step=state.step + 1)
+        return new_state, metrics
+
+    return train_step
+
+
+def make_eval_step(loss_fn: LossFn):
+    def eval_step(params, key, batch):
+        loss, aux = loss_fn(params, key, batch)
+        return {"loss": loss, **{k: jnp.mean(v) for k, v in aux.items() if k != "loss"}}
+
+    return eval_step
+
+
+# ---------------------------------------------------------------------------------------------
+# Devices
+
+
+def maybe_initialize_distributed() -> None:
+    """jax.distributed.initialize() when the environment asks for several processes."""
+    wanted = os.environ.get("BODIFF_MULTIHOST") == "1" or bool(
+        os.environ.get("JAX_COORDINATOR_ADDRESS"))
+    if wanted and not jax.distributed.is_initialized():
+        jax.distributed.initialize()
+
+
+def make_mesh(devices=None) -> Mesh:
+    """A 1-D mesh with axis 'data' over `devices` (default: all devices of all processes)."""
+    devices = jax.devices() if devices is None else list(devices)
+    return Mesh(np.asarray(devices), ("data",))
+
+
+def shard_batch(batch: dict, mesh: Mesh) -> dict:
+    """Process-local numpy batch (leading axis B_local) -> global arrays sharded on 'data'."""
+    sharding = NamedSharding(mesh, P("data"))
+    return {k: jax.make_array_from_process_local_data(sharding, np.asarray(v))
+            for k, v in batch.items()}
+
+
+# ---------------------------------------------------------------------------------------------
+# Logging helpers
+
+
+class _Logger:
+    """metrics.jsonl + TensorBoard (process 0 only)."""
+
+    def __init__(self, workdir: Path, enabled: bool):
+        self.enabled = enabled
+        self._jsonl = None
+        self._tb = None
+        if not enabled:
+            return
+        self._jsonl = open(workdir / "metrics.jsonl", "a")  # noqa: SIM115 - closed in close()
+        try:
+            from tensorboardX import SummaryWriter
+
+            self._tb = SummaryWriter(logdir=str(workdir / "tb"))
+        except ImportError:  # TensorBoard is optional
+            self._tb = None
+
+    def write(self, step: int, metrics: dict[str, float]) -> None:
+        if not self.enabled:
+            return
+        self._jsonl.write(json.dumps({"step": step, **metrics}) + "\n")
+        self._jsonl.flush()
+        if self._tb is not None:
+            for k, v in metrics.items():
+                self._tb.add_scalar(k, v, step)
+            self._tb.flush()
+
+    def close(self) -> None:
+        if self._jsonl is not None:
+            self._jsonl.close()
+        if self._tb is not None:
+            self._tb.close()
+
+
+def _write_json_atomic(path: Path, obj) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=2) + "\n")
+    os.replace(tmp, path)
+
+
+def _mean_metrics(history: list[dict]) -> dict[str, float]:
+    fetched = jax.device_get(history)
+    return {k: float(np.mean([m[k] for m in fetched])) for k in fetched[0]}
+
+
+def _sample_mpjpe(config: ExperimentConfig, params, split, key, frames: int, steps: int):
+    """MPJPE [cm] of one sampled validation clip (head-aligned, default skeleton), or None
+    when bodiff_jax.inference is not available. A cheap progress signal, not the benchmark:
+    `bodiff evaluate` gives the real metrics."""
+    try:
+        from bodiff_jax import kinematics, rotations, skeleton
+        from bodiff_jax.inference import sample_sequence
+    except ImportError:
+        return None
+    seq = split.sequence(0)
+    n = min(frames, len(seq["sparse"]))
+    sparse = jnp.asarray(seq["sparse"][:n])
+    gt = np.asarray(seq["positions"][:n])
+    local6d = sample_sequence(params, config.model, sparse, key, steps=steps, sampler="ddim",
+                              stride=max(1, config.data.window // 2),
+                              diffusion_config=config.diffusion)
+    _, pos = kinematics.forward_kinematics(rotations.sixd_to_matrix(local6d),
+                                           jnp.asarray(skeleton.default_rest_offsets()))
+    pos = np.asarray(pos)
+    pos = pos - pos[:, 15:16] + gt[:, 15:16]  # head at the tracked head (REFERENCE §9)
+    return float(np.mean(np.linalg.norm(pos - gt, axis=-1)) * 100.0)
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+def _open_splits(config: ExperimentConfig):
+    from bodiff_jax.data.prepare import open_split, prepare_synthetic_default
+
+    root = config.data.root if config.data.root is not None else prepare_synthetic_default()
+    train_split = open_split(root, config.data.train_split)
+    try:
+        val_split = open_split(root, config.data.val_split)
+    except (FileNotFoundError, ValueError) as err:
+        print(f"[train] no validation split {config.data.val_split!r} in {root}: {err}",
+              file=sys.stderr)
+        val_split = None
+    return train_split, val_split
+
+
+def _build_step_fns(loss_fn: LossFn, tc: TrainConfig, mesh: Mesh):
+    """(optimizer, jitted train_step, jitted eval_step) for data parallelism over `mesh`."""
+    replicated = NamedSharding(mesh, P())
+    optimizer = make_optimizer(tc, mesh.size)
+    train_step = make_train_step(loss_fn, optimizer, ema_decay=tc.ema_decay,
+                                 ema_warmup=tc.ema_warmup,
+                                 lr_schedule=make_lr_schedule(tc, mesh.size))
+    step_fn = jax.jit(train_step, donate_argnums=(0,), out_shardings=(replicated, replicated))
+    eval_fn = jax.jit(make_eval_step(loss_fn), out_shardings=replicated)
+    return optimizer, step_fn, eval_fn
+
+
+def _step_key(config: ExperimentConfig) -> ExperimentConfig:
+    """`config` with every field that cannot change the compiled step reset, so repeated runs
+    (resume, demo, notebooks) reuse the compiled step instead of compiling it again."""
+    tc = config.train
+    keep = ("lr", "lr_scale_by_devices", "weight_decay", "adam_b1", "adam_b2", "adam_eps",
+            "ema_decay", "ema_warmup", "warmup_steps", "lr_schedule", "grad_clip")
+    if tc.lr_schedule == "cosine":
+        keep += ("num_steps",)
+    train = TrainConfig(**{k: getattr(tc, k) for k in keep})
+    return dataclasses.replace(config, name="", train=train,
+                               data=dataclasses.replace(config.data, root=None))
+
+
+@functools.lru_cache(maxsize=4)
+def _cached_step_fns(key: ExperimentConfig, mesh: Mesh):
+    return _build_step_fns(make_loss_fn(key), key.train, mesh)
+
+
+def train_and_evaluate(config: ExperimentConfig, workdir: str | os.PathLike, *,
+                       loss_fn: LossFn | None = None,
+                       init_fn: Callable[[jax.Array], PyTree] | None = None,
+                       splits=None) -> TrainState:
+    """Trains `config` in `workdir` (created; resumed if it holds checkpoints).
+
+    loss_fn / init_fn / splits ((train, val) PreparedSplit-like) override the registry and the
+    data config, for tests and custom experiments. Returns the final TrainState."""
+    from bodiff_jax import checkpoint as ckpt_lib  # Orbax: imported only to train
+    from bodiff_jax.data.windows import WindowSampler
+
+    maybe_initialize_distributed()
+    t_start = time.monotonic()
+    tc = config.train
+    workdir = Path(workdir)
+    lead = jax.process_index() == 0
+    workdir.mkdir(parents=True, exist_ok=True)
+    resolved = config_lib.to_dict(config)
+    if lead:
+        print(json.dumps(resolved, indent=2), flush=True)
+        _write_json_atomic(workdir / "config.json", resolved)
+
+    mesh = make_mesh()
+    num_devices = mesh.size
+    replicated = NamedSharding(mesh, P())
+    if loss_fn is None:
+        optimizer, step_fn, eval_fn = _cached_step_fns(_step_key(config), mesh)
+    else:
+        optimizer, step_fn, eval_fn = _build_step_fns(loss_fn, tc, mesh)
+    init_fn = init_fn or make_init_fn(config)
+
+    key_init, key_train, key_eval = jax.random.split(jax.random.key(tc.seed), 3)
+    train_split, val_split = splits if splits is not None else _open_splits(config)
+    local_batch = tc.batch_size * jax.local_device_count()
+    sampler = WindowSampler(train_split, window=config.data.window, batch_size=local_batch,
+                            seed=tc.seed + 7919 * jax.process_index())
+
+    init = functools.partial(init_train_state, init_fn=init_fn, optimizer=optimizer)
+    abstract = jax.eval_shape(init, key_init)
+    state_sharding = jax.tree.map(lambda _: replicated, abstract)
+    abstract = jax.tree.map(
+        lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=replicated), abstract)
+
+    store = ckpt_lib.CheckpointStore(workdir / "checkpoints", keep=tc.keep_checkpoints)
+    restored = store.restore_latest(abstract, config)
+    if restored is not None:
+        state = restored.state
+        if restored.data_state:
+            sampler.restore(restored.data_state)
+        if lead:
+            print(f"[train] resumed from step {restored.step} ({restored.path})", flush=True)
+    else:
+        # eager init (op by op) is far quicker than compiling the initialiser, then replicate
+        state = jax.device_put(init(key_init), state_sharding)
+    step = int(jax.device_get(state.step))
+    if lead:
+        n_params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(abstract.params))
+        print(f"[train] {type(config.model).__name__} {n_params:,} parameters; "
+              f"{num_devices} device(s) ({jax.devices()[0].platform}); global batch "
+              f"{tc.batch_size * num_devices}; steps {step} -> {tc.num_steps}", flush=True)
+
+    val_batches: list[dict] = []  # a fixed validation set, drawn at the first evaluation
+    sample_failed: list[Exception] = []
+
+    def evaluate(state: TrainState, step: int) -> dict[str, float]:
+        out: dict[str, float] = {}
+        if val_split is not None and tc.val_batches > 0:
+            if not val_batches:
+                val = WindowSampler(val_split, window=config.data.window,
+                                    batch_size=local_batch, seed=tc.seed + 1)
+                for _ in range(tc.val_batches):
+                    x0, sparse = val.next()
+                    val_batches.append(shard_batch({"x0": x0, "sparse": sparse}, mesh))
+            for name, params in (("val", state.params), ("val_ema", state.ema_params)):
+                hist = [eval_fn(params, jax.random.fold_in(key_eval, i), batch)
+                        for i, batch in enumerate(val_batches)]
+                out.update({f"{name}/{k}": v for k, v in _mean_metrics(hist).items()})
+        if (val_split is not None and tc.eval_sample_frames > 0 and lead
+                and uses_diffusion_loss(config) and not sample_failed):
+            # this process's copy of the replicated EMA params: a local computation
+            local = jax.tree.map(lambda x: x.addressable_data(0), state.ema_params)
+            try:
+                mpjpe = _sample_mpjpe(config, local, val_split,
+                                      jax.random.fold_in(key_eval, 10**6 + step),
+                                      tc.eval_sample_frames, tc.eval_sample_steps)
+            except Exception as err:  # noqa: BLE001 - optional: must not stop training
+                sample_failed.append(err)
+                print(f"[train] validation sampling disabled: {err!r}", file=sys.stderr)
+                mpjpe = None
+            if mpjpe is not None:
+                out["val_ema/sample_mpjpe_cm"] = mpjpe
+        return out
+
+    logger = _Logger(workdir, enabled=lead)
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=tc.num_steps, initial=step, disable=not (tc.progress_bar and lead),
+               dynamic_ncols=True, mininterval=1.0, file=sys.stderr, desc=config.name)
+    history: list[dict] = []
+    start_step = step
+    t_loop = last_time = time.monotonic()
+    last_step = step
+    paused = 0.0  # seconds spent in evaluation / checkpointing since the last log
+    saved_step = step if restored is not None else -1
+    try:
+        while step < tc.num_steps:
+            x0, sparse = sampler.next()
+            state, metrics = step_fn(state, key_train, shard_batch({"x0": x0, "sparse": sparse},
+                                                                    mesh))
+            step += 1
+            history.append(metrics)
+            bar.update(1)
+            if step == start_step + 1:  # keep compilation out of steps/s
+                jax.block_until_ready(metrics)
+                last_time, last_step = time.monotonic(), step
+                if lead:
+                    bar.write(f"[train] first step (with compilation) done "
+                              f"{last_time - t_loop:.1f} s after the loop started")
+            final = step == tc.num_steps
+            out_of_time = (tc.time_budget_s is not None
+                           and time.monotonic() - t_start > tc.time_budget_s)
+            if step % tc.log_every == 0 or final or out_of_time:
+                record = _mean_metrics(history)  # waits for the step: timing is honest
+                now = time.monotonic()
+                if step > last_step:
+                    record["steps_per_s"] = (step - last_step) / max(now - last_time - paused,
+                                                                     1e-9)
+                    record["samples_per_s"] = record["steps_per_s"] * tc.batch_size * num_devices
+                last_time, last_step, history, paused = now, step, [], 0.0
+                logger.write(step, record)
+                bar.set_postfix(loss=f"{record['loss']:.4f}",
+                                steps_s=f"{record.get('steps_per_s', 0.0):.2f}")
+            if tc.eval_every and (step % tc.eval_every == 0 or final or out_of_time):
+                t0 = time.monotonic()
+                record = evaluate(state, step)
+                if record:
+                    record["eval_s"] = time.monotonic() - t0
+                    logger.write(step, record)
+                    if lead:
+                        bar.write(f"[eval] step {step}: " + ", ".join(
+                            f"{k} {v:.4f}" for k, v in record.items()))
+                paused += time.monotonic() - t0  # steps/s counts training only
+            if (tc.ckpt_every and step % tc.ckpt_every == 0) or final or out_of_time:
+                t0 = time.monotonic()
+                store.save(step, state, config, sampler.state())
+                saved_step = step
+                paused += time.monotonic() - t0
+            if out_of_time:
+                if lead:
+                    bar.write(f"[train] time budget of {tc.time_budget_s:.0f} s reached at "
+                              f"step {step}")
+                break
+        if saved_step != step:  # e.g. num_steps already reached on a resumed run
+            store.save(step, state, config, sampler.state())
+    finally:
+        bar.close()
+        logger.close()
+        store.close()
+    return state
