@@ -105,12 +105,14 @@ def p_mean_variance(
     v: jax.Array | None,
     *,
     clip_x0: bool = False,
+    predict: str = "eps",
 ):
     """p(x_{t-1} | x_t) from the network's (eps_hat, v): dict(mean, variance, log_variance,
-    pred_x0), each (B, ...). x0 is predicted from eps and optionally clipped to [-1, 1]
+    pred_x0), each (B, ...). x0 is predicted from eps (predict="eps") or is the network's
+    output itself (predict="x0", then `eps` holds x0_hat), optionally clipped to [-1, 1]
     before the posterior mean is formed."""
     log_var = model_log_variance(sched, t, v, x_t.shape)
-    x0 = predict_x0_from_eps(sched, x_t, t, eps)
+    x0 = eps if predict == "x0" else predict_x0_from_eps(sched, x_t, t, eps)
     if clip_x0:
         x0 = jnp.clip(x0, -1.0, 1.0)
     mean, _, _ = q_posterior_mean_variance(sched, x0, x_t, t)
@@ -150,10 +152,10 @@ def discretized_gaussian_log_likelihood(
     )
 
 
-def vb_terms_bpd(sched: Schedule, x0, x_t, t, eps, v):
+def vb_terms_bpd(sched: Schedule, x0, x_t, t, eps, v, predict: str = "eps"):
     """(B,) the variational bound term in bits per dimension: KL at t > 0, NLL at t = 0."""
     true_mean, _, true_log_var = q_posterior_mean_variance(sched, x0, x_t, t)
-    out = p_mean_variance(sched, x_t, t, eps, v, clip_x0=False)
+    out = p_mean_variance(sched, x_t, t, eps, v, clip_x0=False, predict=predict)
     kl = mean_flat(normal_kl(true_mean, true_log_var, out["mean"], out["log_variance"])) / LOG2
     nll = (
         -mean_flat(discretized_gaussian_log_likelihood(x0, out["mean"], 0.5 * out["log_variance"]))
@@ -174,6 +176,7 @@ def training_losses(
     vb_weight: float = 1.0,
     learn_sigma: bool = True,
     num_timesteps: int | None = None,
+    predict: str = "eps",
 ) -> dict:
     """Per-example losses dict(loss, mse, vb), each (B,).
 
@@ -184,11 +187,13 @@ def training_losses(
     """
     x_t = q_sample(sched, x0, t, noise)
     out = model_fn(x_t, jnp.take(sched.timestep_map, t), sparse)
-    eps, v = split_model_output(out, x0.shape[-1], learn_sigma)
-    mse = mean_flat((noise - eps) ** 2)
+    eps, v = split_model_output(out, x0.shape[-1], learn_sigma)  # eps: x0_hat if predict="x0"
+    target = x0 if predict == "x0" else noise
+    mse = mean_flat((target - eps) ** 2)
     if learn_sigma:
         steps = sched.num_steps if num_timesteps is None else num_timesteps
-        vb = vb_terms_bpd(sched, x0, x_t, t, jax.lax.stop_gradient(eps), v) * (steps / 1000.0)
+        vb = vb_terms_bpd(sched, x0, x_t, t, jax.lax.stop_gradient(eps), v, predict)
+        vb = vb * (steps / 1000.0)
     else:
         vb = jnp.zeros_like(mse)
     return {"loss": mse_weight * mse + vb_weight * vb, "mse": mse, "vb": vb}
@@ -221,6 +226,7 @@ def diffusion_loss(params, model_config, diff_config: DiffusionConfig, key: jax.
         mse_weight=diff_config.mse_weight,
         vb_weight=diff_config.vb_weight,
         learn_sigma=diff_config.learn_sigma,
+        predict=diff_config.predict,
     )
     metrics = {name: jnp.mean(val) for name, val in terms.items()}
     return metrics["loss"], metrics

@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 SCHEDULES = ("linear", "cosine")
+PREDICTIONS = ("eps", "x0")
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -32,6 +33,11 @@ class DiffusionConfig:
     schedule: "linear" (official: 1e-4 .. 0.02, times 1000 / T) or "cosine" (improved DDPM).
     mse_weight, vb_weight: loss = mse_weight * mse + vb_weight * vb (see losses.py).
     learn_sigma: the network's channels 6-11 interpolate the log variance (official: True).
+    predict: what channels 0-5 of the network predict: "eps" (official, the noise) or "x0"
+        (the clean motion, as MDM / AGRoL do). x0 prediction gives usable samples after far
+        fewer training steps, which is what a few-minute CPU run needs: with eps, the x0
+        estimate at large t is (x_t - sqrt(1 - abar) eps_hat) / sqrt(abar) and amplifies the
+        eps error by 1 / sqrt(abar_999) ~ 156. Official weights need "eps".
     """
 
     num_timesteps: int = 1000
@@ -39,8 +45,13 @@ class DiffusionConfig:
     mse_weight: float = 1.0
     vb_weight: float = 1.0
     learn_sigma: bool = True
+    predict: str = "eps"
 
     def __post_init__(self):
+        if self.predict not in PREDICTIONS:
+            raise ValueError(
+                f"DiffusionConfig.predict must be one of {PREDICTIONS}, got {self.predict!r}"
+            )
         if self.schedule not in SCHEDULES:
             raise ValueError(
                 f"DiffusionConfig.schedule must be one of {SCHEDULES}, got {self.schedule!r}"
