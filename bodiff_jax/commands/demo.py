@@ -1,0 +1,289 @@
+"""`bodiff demo`: the whole project in a few minutes on a CPU, from nothing.
+
+    bodiff demo                       # ~6-8 min on an idle 2-core CPU (budget 150 s a model)
+    bodiff demo --budget-s 60         # quicker, worse models
+    bodiff demo --out runs/demo2 --data DATA   # a prepared AMASS directory instead
+
+Steps (progress and elapsed time shown throughout):
+1. builds and prepares the bundled synthetic motion set (first run only: cached in
+   $BODIFF_CACHE or ~/.cache/bodiff_jax);
+2. trains a small BoDiffusion (DiT 2 x 160, 855k parameters) for --budget-s seconds; at this
+   size the network predicts x0 instead of the official eps (DiffusionConfig(predict="x0"):
+   usable samples after minutes instead of hours; see experiments/common.py);
+3. trains a small AvatarPoser (single frames, D 64, 2 layers, 120k parameters) as long;
+4. evaluates both on the synthetic test split: all 40 test sequences, each cropped to its first
+   --eval-frames frames (default 240 = 4 s; every synthetic sequence has at least that many,
+   and one length means one compiled sampler), BoDiffusion with the official 50-step sampler;
+   FID with the project's extractor (trained once, cached);
+5. prints the Table-1-style comparison (with the published numbers for reference), writes an
+   animated GIF of one test sequence (ground truth, BoDiffusion, AvatarPoser side by side,
+   tracked head and wrists marked), a still of it, and a per-joint error plot, and says where
+   the files are.
+
+Outputs in --out (default runs/demo): table.md, results.json, metrics.json / metrics.md (per
+sequence), demo.gif, demo_frame.png, per_joint_error.png, and a training workdir a model
+(bodiffusion/, avatarposer/: checkpoints, metrics.jsonl, TensorBoard events). A rerun trains
+again (fresh) unless --reuse. --tiny-test runs every step at a toy size in well under a minute
+of compute (for the test suite; its numbers mean nothing).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+DEFAULT_BUDGET_S = 150.0
+DEFAULT_EVAL_FRAMES = 240
+DEFAULT_FID_STEPS = 150
+_DEMO_NAMES = {"bodiffusion": "demo_bodiffusion", "avatarposer": "demo_avatarposer"}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="bodiff demo", description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="\n\n".join(__doc__.split("\n\n")[1:]))
+    p.add_argument("--budget-s", type=float, default=DEFAULT_BUDGET_S, metavar="S",
+                   help="training wall time a model, seconds (default %(default)s)")
+    p.add_argument("--out", default="runs/demo", metavar="DIR",
+                   help="output directory (default %(default)s)")
+    p.add_argument("--data", default=None, metavar="DIR",
+                   help="a prepared data directory (default: the bundled synthetic set)")
+    p.add_argument("--eval-frames", type=int, default=DEFAULT_EVAL_FRAMES, metavar="N",
+                   help="crop each test sequence to N frames (0: whole sequences; default "
+                        "%(default)s)")
+    p.add_argument("--eval-sequences", type=int, default=None, metavar="N",
+                   help="evaluate the first N test sequences (default: all)")
+    p.add_argument("--steps", type=int, default=50, help="BoDiffusion sampling steps")
+    p.add_argument("--fid-steps", type=int, default=DEFAULT_FID_STEPS, metavar="N",
+                   help="FID extractor training steps (cached; default %(default)s)")
+    p.add_argument("--no-fid", action="store_true", help="skip the FID")
+    p.add_argument("--no-gif", action="store_true", help="skip the GIF and the plots")
+    p.add_argument("--gif-frames", type=int, default=120, metavar="N",
+                   help="GIF length in frames at 30 fps (default %(default)s)")
+    p.add_argument("--reuse", action="store_true",
+                   help="reuse models trained by an earlier demo in --out")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--tiny-test", action="store_true",
+                   help="toy sizes everywhere (the test suite's end-to-end check)")
+    return p
+
+
+class _Clock:
+    def __init__(self):
+        self.t0 = time.monotonic()
+
+    def elapsed(self) -> float:
+        return time.monotonic() - self.t0
+
+    def log(self, msg: str) -> None:
+        print(f"[demo {self.elapsed():6.1f} s] {msg}", flush=True)
+
+
+def _tiny_synthetic_data(clock: _Clock) -> Path:
+    """A toy synthetic set (3 train / 2 test sequences of ~2 s) in the cache, prepared."""
+    from bodiff_jax import evaluate as E
+    from bodiff_jax.data import synthetic
+    from bodiff_jax.data.prepare import prepare_dataset
+
+    root = E.cache_dir() / "synthetic_demo_tiny"
+    config = synthetic.SyntheticConfig(min_seconds=1.6, max_seconds=2.0)
+    synthetic.ensure_default_set(num_train=3, num_test=2, config=config, root=root,
+                                 progress=True)
+    out = E.cache_dir() / "prepared" / "synthetic_demo_tiny"
+    prepare_dataset(root, "default", out, progress=False)
+    return out
+
+
+def _check_workdir(workdir: Path, expected_name: str) -> None:
+    """Refuse to retrain over a training run the demo did not make."""
+    cfg = workdir / "config.json"
+    if cfg.is_file():
+        try:
+            name = json.loads(cfg.read_text()).get("name")
+        except ValueError:
+            name = None
+        if name != expected_name:
+            raise ValueError(f"{workdir} holds a training run named {name!r}, not the demo's; "
+                             "choose another --out")
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.budget_s <= 0:
+        print("bodiff demo: --budget-s must be > 0", file=sys.stderr)
+        return 2
+    clock = _Clock()
+    clock.log("starting: JAX and the project load (a few seconds)")
+    import jax
+
+    from bodiff_jax import evaluate as E
+    from bodiff_jax import metrics as metrics_lib
+    from bodiff_jax import models
+    from bodiff_jax.data.prepare import open_split
+    from experiments import common
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    tiny = args.tiny_test
+    clock.log(f"JAX {jax.__version__} on {jax.devices()[0].platform}; outputs in {out}")
+
+    # 1. data -------------------------------------------------------------------------------
+    if args.data is not None:
+        data = E.resolve_data_dir(args.data)
+        clock.log(f"step 1/5: data: {data}")
+    else:
+        clock.log("step 1/5: the synthetic motion set (generated and prepared on first use, "
+                  "then cached)")
+        data = _tiny_synthetic_data(clock) if tiny else E.resolve_data_dir(None)
+    test = open_split(data, "test")
+    clock.log(f"data ready: {data} ({len(open_split(data, 'train'))} train / {len(test)} "
+              f"test sequences)")
+
+    # 2-3. training -------------------------------------------------------------------------
+    trained = {}
+    specs = [("bodiffusion", "BoDiffusion", common.bodiffusion_model(tiny_test=tiny)),
+             ("avatarposer", "AvatarPoser", common.avatarposer_model("single_frame",
+                                                                     tiny_test=tiny))]
+    for i, (key, label, model) in enumerate(specs):
+        workdir = out / key
+        _check_workdir(workdir, _DEMO_NAMES[key])
+        cfg = common.experiment_config(model, name=_DEMO_NAMES[key], data_root=args.data and
+                                       str(data), budget_s=args.budget_s, tiny_test=tiny,
+                                       seed=args.seed)
+        if tiny:  # the tiny set lives in the cache, not at the default synthetic root
+            import dataclasses
+
+            cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, root=str(data)))
+        n_params = models.count_params(jax.eval_shape(
+            lambda k, m=model: models.init_params(k, m), jax.random.key(0)))
+        clock.log(f"step {2 + i}/5: training {label} ({type(model).__name__}, {n_params:,} "
+                  f"parameters) for up to {args.budget_s:.0f} s "
+                  + ("" if tiny else "(the bar counts steps toward a large cap; the time "
+                     "budget stops it)"))
+        params, cfg, info = common.train_or_load(cfg, workdir, retrain=not args.reuse,
+                                                 label=label)
+        info["params"] = n_params
+        trained[key] = (label, params, cfg, info)
+        clock.log(f"{label}: {info['steps']} steps" + (
+            f" in {info['seconds']:.0f} s" if info.get("seconds") else " (reused)"))
+
+    # 4. evaluation -------------------------------------------------------------------------
+    options = E.EvalOptions(
+        steps=2 if tiny else args.steps, sampler="official",
+        max_sequences=1 if tiny else args.eval_sequences,
+        max_frames=60 if tiny else (args.eval_frames or None),
+        fid=not args.no_fid, fid_steps=2 if tiny else args.fid_steps,
+        fid_max_train_windows=64 if tiny else 4000, seed=args.seed)
+    count = len(test) if options.max_sequences is None else min(len(test),
+                                                                options.max_sequences)
+    crop = f", first {options.max_frames} frames each" if options.max_frames else ""
+    clock.log(f"step 4/5: evaluating both on the test split ({count} sequences{crop})")
+    extractor = common.fid_extractor(data, options)
+    gif_name = test.names[0]
+    results = []
+    for key in ("bodiffusion", "avatarposer"):
+        label, params, cfg, _ = trained[key]
+        t0 = time.monotonic()
+        result = common.evaluate_model(params, cfg, data, options, method=label,
+                                       extractor=extractor, keep_predictions=True)
+        results.append(result)
+        clock.log(f"{label}: MPJPE {result.overall['mpjpe_cm']:.2f} cm, jitter "
+                  f"{result.overall['jitter_km_s3']:.2f} km/s^3 "
+                  f"({time.monotonic() - t0:.0f} s)")
+    trained_for = (f"{common.TINY_TEST_STEPS} steps" if tiny
+                   else f"up to {args.budget_s:.0f} s")
+    note = (f"Data `{data}`, test split, {count} sequence(s){crop}; BoDiffusion: official "
+            f"sampler, {options.steps} steps; models trained {trained_for} each "
+            f"(`bodiff demo`, {jax.devices()[0].platform}).")
+    notes = [note]
+    json_path, md_path = E.write_results(out, results, title="bodiff demo", notes=notes,
+                                         meta={"data": str(data), "options": options,
+                                               "budget_s": args.budget_s})
+
+    # 5. pictures ---------------------------------------------------------------------------
+    files = {"table": out / "table.md", "results": out / "results.json",
+             "metrics": md_path, "metrics_json": json_path}
+    if not args.no_gif:
+        clock.log("step 5/5: the GIF of one test sequence and the per-joint error plot")
+        try:
+            files.update(_pictures(out, test, results, gif_name, options, args, tiny))
+        except Exception as err:  # noqa: BLE001  pictures are a bonus: keep the table
+            clock.log(f"warning: could not draw the pictures ({type(err).__name__}: {err})")
+    else:
+        clock.log("step 5/5: pictures skipped (--no-gif)")
+
+    # the table ------------------------------------------------------------------------------
+    gt_jitter = results[0].overall["gt_jitter_km_s3"]
+    training = common.simple_table(
+        ["Method", "parameters", "train steps", "train s", "final loss"],
+        [[label, f"{info['params']:,}", info["steps"], info.get("seconds") or "-",
+          common.fmt(info.get("final_loss"), 4)]
+         for label, _, _, info in trained.values()])
+    ours = metrics_lib.metrics_markdown({r.method: r.overall for r in results},
+                                        metrics_lib.TABLE1_COLUMNS)
+    sections = [
+        (notes[0] + f" Ground-truth jitter of these clips: {gt_jitter:.2f} km/s^3."
+         + (" TINY TEST: the numbers mean nothing." if tiny else "") + "\n"),
+        "## Ours (bodiff demo)\n", ours,
+        "## Training\n", training,
+        "## Published (seed Table 1, AMASS protocol 1, days of GPU training)\n",
+        common.published_markdown(E.PUBLISHED_TABLE1, metrics_lib.TABLE1_COLUMNS),
+        E.PUBLISHED_NOTE + "\n",
+    ]
+    text = "# bodiff demo: BoDiffusion vs AvatarPoser\n\n" + "\n\n".join(
+        s.strip("\n") for s in sections) + "\n"
+    E.write_text(files["table"], text)
+    E.write_json(files["results"], {
+        "data": str(data), "options": options, "budget_s": args.budget_s,
+        "methods": {r.method: {"overall": r.overall, "train": trained[k][3]}
+                    for k, r in zip(("bodiffusion", "avatarposer"), results)},
+        "published": E.PUBLISHED_TABLE1, "gif_sequence": gif_name,
+        "seconds": round(clock.elapsed(), 1), "machine": common.machine_info()})
+    print()
+    print(text, flush=True)
+    clock.log(f"done in {clock.elapsed():.0f} s. Files:")
+    for what, path in files.items():
+        print(f"  {what:<14} {path}")
+    print(f"  {'workdirs':<14} {out / 'bodiffusion'}, {out / 'avatarposer'} (checkpoints: "
+          f"`bodiff evaluate --checkpoint {out / 'bodiffusion'}`, "
+          f"`bodiff sample --checkpoint {out / 'bodiffusion'} --input FILE`)", flush=True)
+    return 0
+
+
+def _pictures(out: Path, test, results, name: str, options, args, tiny: bool) -> dict:
+    import numpy as np
+
+    from bodiff_jax import metrics as metrics_lib
+    from bodiff_jax import viz
+
+    seq = test.sequence(0)
+    stop = options.max_frames or len(seq["positions"])
+    gt = np.asarray(seq["positions"][:stop])
+    panels = [gt] + [r.predictions[name]["positions"] for r in results]
+    labels = ["Ground truth"] + [r.method for r in results]
+    gif = viz.animate_skeletons(panels, labels, out / "demo.gif", fps=30.0,
+                                max_frames=5 if tiny else args.gif_frames,
+                                dpi=50 if tiny else 70,
+                                title=f"test sequence {name} (markers: tracked head and hands)")
+    frame = viz.save_frame_png(panels, labels, out / "demo_frame.png",
+                               frame=min(len(gt) - 1, 60), dpi=60 if tiny else 100,
+                               title=f"test sequence {name}")
+    index = {n: i for i, n in enumerate(test.names)}
+    errors = {}
+    for r in results:  # mean over the evaluated sequences of each one's per-joint error
+        per = [metrics_lib.per_joint_position_error_cm(
+            p["positions"], test.sequence(index[n])["positions"][: len(p["positions"])])
+            for n, p in r.predictions.items()]
+        errors[r.method] = np.mean(per, axis=0)
+    plot = viz.plot_per_joint_error(errors, out / "per_joint_error.png",
+                                    title="Per-joint position error, synthetic test split"
+                                    if args.data is None else "Per-joint position error")
+    return {"gif": Path(gif), "gif_frame": Path(frame), "per_joint_plot": Path(plot)}
+
+
+if __name__ == "__main__":
+    sys.exit(main())

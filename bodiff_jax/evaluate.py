@@ -1,0 +1,761 @@
+"""The evaluation pipeline: sparse tracking -> predicted body -> metrics, per sequence and overall.
+
+    sparse (T, 54) --predict_sequence--> local 6D (T, 22, 6)
+        --FK (body model rest offsets)--> positions (T, 22, 3)
+        --head alignment (REFERENCE §9)--> the head joint on the tracked head, every frame
+        --motion_metrics vs ground truth--> per-sequence dict --aggregate_metrics--> overall
+    (+ optional FID with a project-trained extractor, "FID (bodiff extractor)")
+
+`predict_sequence` dispatches on the model config: BoDiffusion (DiT / UNet denoisers) samples
+with `inference.sample_sequence`; AvatarPoser (a regressor) runs `avatarposer_sequence`.
+
+    result = evaluate_checkpoint("runs/tiny", data_dir=None, split="test")  # synthetic set
+    print(result.overall["mpjpe_cm"])
+
+`evaluate_checkpoint` writes `metrics.json` (options, overall, per sequence) and `metrics.md`
+(the Table-1 columns, all metrics, per-sequence rows) atomically into its output directory.
+
+Root placement: the network predicts local rotations only (the root's is its global
+orientation). FK places the pelvis at the body model's rest pelvis; every frame is then
+translated so that its head joint sits exactly on the tracked head position (sparse columns
+36:39), which is the evaluation protocol of the paper. The root translation reported by
+`place_prediction` is the one that puts the FK body there.
+
+FID: an autoencoder over 41-frame windows of joint positions (bodiff_jax.fid), trained once on
+the training split's windows and cached in `<cache>/fid/` under a digest of the data and the
+extractor settings (the cache is $BODIFF_CACHE or ~/.cache/bodiff_jax). FID compares windows of
+the ground-truth test positions with windows of the predicted, head-aligned ones; numbers are
+comparable between methods measured with the same extractor, never with the paper's.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from bodiff_jax import kinematics, rotations, tracking
+from bodiff_jax import metrics as metrics_lib
+from bodiff_jax.metrics import METRIC_KEYS, TABLE1_COLUMNS
+
+__all__ = [
+    "ALL_COLUMNS",
+    "PUBLISHED_NOTE",
+    "PUBLISHED_SIZE",
+    "PUBLISHED_SPEED",
+    "PUBLISHED_TABLE1",
+    "PUBLISHED_TABLE2",
+    "EvalOptions",
+    "EvalResult",
+    "cache_dir",
+    "check_body_model",
+    "default_stride",
+    "evaluate_checkpoint",
+    "evaluate_split",
+    "fid_extractor_for",
+    "is_regressor",
+    "load_model",
+    "make_predictor",
+    "method_name",
+    "place_prediction",
+    "predict_sequence",
+    "resolve_data_dir",
+    "results_markdown",
+    "write_bytes",
+    "write_json",
+    "write_results",
+    "write_text",
+]
+
+# ---------------------------------------------------------------------------------------------
+# Published numbers (REFERENCE §11), printed beside ours for reference.
+
+PUBLISHED_TABLE1: dict[str, dict[str, float]] = {
+    "BoDiffusion": {"jitter_km_s3": 0.49, "mpjve_cm_s": 14.39, "mpjpe_cm": 3.63,
+                    "mpjre_deg": 2.70, "fid": 0.056},
+    "AvatarPoser, single frames": {"jitter_km_s3": 1.53, "mpjve_cm_s": 28.23, "mpjpe_cm": 4.20,
+                                   "mpjre_deg": 3.08, "fid": 0.075},
+    "AvatarPoser, predicting sequences": {"jitter_km_s3": 2.02, "mpjve_cm_s": 65.22,
+                                          "mpjpe_cm": 12.07, "mpjre_deg": 4.37, "fid": 0.107},
+}
+PUBLISHED_TABLE2: dict[int, dict[str, float]] = {  # window W -> metrics
+    1: {"jitter_km_s3": 19.71, "mpjve_cm_s": 174.9, "mpjpe_cm": 4.77, "mpjre_deg": 3.13},
+    21: {"jitter_km_s3": 0.53, "mpjve_cm_s": 16.09, "mpjpe_cm": 3.96, "mpjre_deg": 2.86},
+    41: {"jitter_km_s3": 0.49, "mpjve_cm_s": 14.39, "mpjpe_cm": 3.63, "mpjre_deg": 2.70},
+    81: {"jitter_km_s3": 0.46, "mpjve_cm_s": 13.69, "mpjpe_cm": 3.77, "mpjre_deg": 2.86},
+}
+PUBLISHED_SPEED = {"bodiffusion_forward_s": 0.021, "avatarposer_forward_s": 0.003,
+                   "bodiffusion_50_steps_s": 1.046}  # paper A.3 (a GPU)
+PUBLISHED_SIZE = {  # paper A.4 ("GFLOPs" there are multiply-accumulates per forward)
+    "BoDiffusion (official DiT)": {"params_m": 21.94, "gmacs": 0.48},
+    "AvatarPoser": {"params_m": 4.0, "gmacs": 0.16},
+    "AvatarPoser-Large": {"params_m": 22.0, "gmacs": 0.91},
+}
+PUBLISHED_NOTE = ("published: protocol 1 on real AMASS (REFERENCE §11); ours: the data named "
+                  "above, CPU-sized models trained for minutes unless stated. FID values use "
+                  "different extractors and are not comparable.")
+
+# Every metric column, in display order, for the long tables.
+ALL_COLUMNS: tuple[str, ...] = TABLE1_COLUMNS + (
+    "geodesic_deg", "hand_pe_cm", "upper_pe_cm", "lower_pe_cm", "root_pe_cm",
+    "gt_jitter_km_s3", "num_sequences")
+SEQUENCE_COLUMNS: tuple[str, ...] = ("frames", "mpjpe_cm", "mpjre_deg", "mpjve_cm_s",
+                                     "jitter_km_s3", "hand_pe_cm", "geodesic_deg")
+_PLACE_CHUNK = 256  # frames per FK call: one compiled shape for every sequence length
+
+
+# ---------------------------------------------------------------------------------------------
+# Options and results
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class EvalOptions:
+    """How to evaluate.
+
+    steps / stride / sampler: BoDiffusion sampling (`inference.sample_sequence`); stride None =
+      20 at W = 41 (the paper), else max(1, W // 2).
+    ik_steps: AvatarPoser's optional hand IK refinement steps (0 = off, the paper's table).
+    max_sequences: evaluate the first N sequences of the split (None: all).
+    max_frames: crop each sequence to its first N frames (None: whole sequences).
+    fid: also compute the FID; fid_steps: extractor training steps (cached);
+      fid_window / fid_stride: the windows compared; fid_max_train_windows: subsample of the
+      training split the extractor sees.
+    seed: sampling key (sequence i uses fold_in(key(seed), i)).
+    """
+
+    steps: int = 50
+    stride: int | None = None
+    sampler: str = "official"
+    ik_steps: int = 0
+    max_sequences: int | None = None
+    max_frames: int | None = None
+    fid: bool = True
+    fid_steps: int = 300
+    fid_window: int = 41
+    fid_stride: int = 10
+    fid_max_train_windows: int = 4000
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.steps < 1:
+            raise ValueError(f"EvalOptions.steps must be >= 1, got {self.steps}")
+        if self.stride is not None and self.stride < 1:
+            raise ValueError(f"EvalOptions.stride must be >= 1 or None, got {self.stride}")
+        if self.sampler not in ("official", "ddim", "ddpm"):
+            raise ValueError(f"EvalOptions.sampler must be official|ddim|ddpm, got "
+                             f"{self.sampler!r}")
+        for name in ("max_sequences", "max_frames"):
+            value = getattr(self, name)
+            if value is not None and value < 1:
+                raise ValueError(f"EvalOptions.{name} must be >= 1 or None, got {value}")
+        if self.max_frames is not None and self.max_frames < metrics_lib.MIN_FRAMES:
+            raise ValueError(f"EvalOptions.max_frames must be >= {metrics_lib.MIN_FRAMES} "
+                             f"(the jitter needs them), got {self.max_frames}")
+        for name in ("ik_steps", "fid_steps"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"EvalOptions.{name} must be >= 0, got {getattr(self, name)}")
+        if self.fid_window < 2 or self.fid_stride < 1 or self.fid_max_train_windows < 2:
+            raise ValueError("EvalOptions: fid_window >= 2, fid_stride >= 1 and "
+                             "fid_max_train_windows >= 2 are needed")
+
+
+@dataclasses.dataclass
+class EvalResult:
+    """What `evaluate_split` measured.
+
+    per_sequence: one dict a sequence (name, frames, the METRIC_KEYS).
+    overall: aggregate_metrics over sequences (+ "fid" when computed, + num_sequences).
+    predictions: name -> dict(positions (T, 22, 3), pose_aa (T, 22, 3), rot6d (T, 22, 6)) when
+      keep_predictions was set, else empty.
+    """
+
+    method: str
+    per_sequence: list[dict[str, Any]]
+    overall: dict[str, float]
+    predictions: dict[str, dict[str, np.ndarray]] = dataclasses.field(default_factory=dict)
+    info: dict[str, Any] = dataclasses.field(default_factory=dict)
+
+
+# ---------------------------------------------------------------------------------------------
+# Models
+
+
+def _import_model_modules() -> None:
+    """Registers the baseline configs (AvatarPoser, UNet) so stored configs can be rebuilt."""
+    import importlib
+
+    for name in ("avatarposer", "unet"):
+        try:
+            importlib.import_module(f"bodiff_jax.models.{name}")
+        except ModuleNotFoundError as err:
+            if err.name != f"bodiff_jax.models.{name}":
+                raise
+
+
+def _model_config(config):
+    """(model config, diffusion config or None) from an ExperimentConfig or a model config."""
+    if hasattr(config, "model") and hasattr(config, "train"):
+        return config.model, getattr(config, "diffusion", None)
+    return config, None
+
+
+def is_regressor(config) -> bool:
+    """True for models that map sparse -> pose directly (AvatarPoser), False for denoisers."""
+    model, _ = _model_config(config)
+    return getattr(model, "backbone", None) == "avatarposer"
+
+
+def method_name(config) -> str:
+    """A display name: "BoDiffusion", "BoDiffusion-UNet", "AvatarPoser (single frame)", ..."""
+    model, _ = _model_config(config)
+    backbone = getattr(model, "backbone", None)
+    if backbone == "avatarposer":
+        kind = "sequence" if getattr(model, "predict", "last") == "sequence" else "single frame"
+        return f"AvatarPoser ({kind})"
+    if backbone == "unet":
+        return "BoDiffusion-UNet"
+    return "BoDiffusion"
+
+
+def default_stride(window: int) -> int:
+    """Frames between window starts: 20 at W = 41 (the paper), else half a window."""
+    return 20 if window == 41 else max(1, window // 2)
+
+
+def predict_sequence(
+    params,
+    config,
+    sparse,
+    key: jax.Array,
+    *,
+    steps: int = 50,
+    stride: int | None = None,
+    sampler: str = "official",
+    ik_steps: int = 0,
+    rest_offsets=None,
+) -> jax.Array:
+    """Local 6D rotations (T, 22, 6) for a sparse signal (T, 54), whatever the model.
+
+    config: an ExperimentConfig (its diffusion config is used) or a bare model config.
+    BoDiffusion: `sample_sequence(..., steps, stride, sampler)` (key drives the noise).
+    AvatarPoser: `avatarposer_sequence` (deterministic; key unused), then `ik_steps` steps of
+    hand IK refinement when > 0 (with `rest_offsets`, default skeleton if None).
+    """
+    model, diffusion = _model_config(config)
+    sparse = jnp.asarray(sparse, jnp.float32)
+    if is_regressor(model):
+        from bodiff_jax.models.avatarposer import avatarposer_sequence, ik_refine
+
+        out = avatarposer_sequence(params, model, sparse)
+        if ik_steps:
+            out = ik_refine(out, sparse, rest_offsets, steps=ik_steps)
+        return out
+    from bodiff_jax.inference import sample_sequence
+
+    window = getattr(model, "window", 41)
+    return sample_sequence(
+        params, model, sparse, key, steps=steps,
+        stride=default_stride(window) if stride is None else stride,
+        sampler=sampler, diffusion_config=diffusion)
+
+
+Predictor = Callable[[Mapping[str, Any], jax.Array], Any]  # (sequence dict, key) -> (T, 22, 6)
+
+
+def make_predictor(params, config, options: EvalOptions = EvalOptions(), *,
+                   rest_offsets=None) -> Predictor:
+    """A predictor for `evaluate_split`: (sequence dict, key) -> (T, 22, 6); it reads only
+    the sequence's "sparse" field."""
+
+    def predict(seq, key):
+        return predict_sequence(params, config, seq["sparse"], key, steps=options.steps,
+                                stride=options.stride, sampler=options.sampler,
+                                ik_steps=options.ik_steps, rest_offsets=rest_offsets)
+
+    return predict
+
+
+def load_model(checkpoint: str | os.PathLike, *, use_ema: bool = True):
+    """(params, ExperimentConfig, step dir) of a training workdir / checkpoints dir / step dir."""
+    from bodiff_jax import checkpoint as ckpt_lib
+
+    _import_model_modules()
+    step_dir = ckpt_lib.find_checkpoint_dir(checkpoint)
+    ema, raw, cfg = ckpt_lib.load_for_inference(checkpoint)
+    return (ema if use_ema else raw), cfg, step_dir
+
+
+# ---------------------------------------------------------------------------------------------
+# Placement: FK + head alignment
+
+
+@jax.jit
+def _place_chunk(rot6d, head, offsets):
+    """(C, 22, 6) local 6D, (C, 3) tracked head, (22, 3) offsets -> rotmats, positions, aa."""
+    rotm = rotations.sixd_to_matrix(rot6d)  # (C, 22, 3, 3), Gram-Schmidt: always a rotation
+    _, pos = kinematics.forward_kinematics(rotm, offsets)  # (C, 22, 3), pelvis at rest
+    pos = tracking.head_align(pos, head)  # (C, 22, 3) head joint on the tracked head
+    return rotm, pos, rotations.matrix_to_axis_angle(rotm)  # aa (C, 22, 3)
+
+
+def place_prediction(rot6d, sparse, rest_offsets=None) -> dict[str, np.ndarray]:
+    """FK of predicted local rotations and head alignment to the tracked head.
+
+    Args:
+      rot6d: (T, 22, 6) predicted local 6D (root first = global orientation).
+      sparse: (T, 54) the sparse signal it was predicted from (head position: columns 36:39).
+      rest_offsets: (22, 3) body model rest offsets (row 0 = rest pelvis); None = default
+        skeleton.
+    Returns:
+      dict of float32 numpy arrays: positions (T, 22, 3) head-aligned world joints,
+      pose_aa (T, 22, 3) local axis-angle, local_rotmats (T, 22, 3, 3), trans (T, 3) the root
+      translation that puts FK(rotations, offsets, trans) there, rot6d (T, 22, 6).
+    """
+    from bodiff_jax import skeleton
+
+    rot6d = np.asarray(rot6d, np.float32)
+    sparse = np.asarray(sparse, np.float32)
+    if rot6d.ndim != 3 or rot6d.shape[1:] != (22, 6):
+        raise ValueError(f"rot6d must have shape (T, 22, 6), got {rot6d.shape}")
+    if sparse.shape != (rot6d.shape[0], 54):
+        raise ValueError(f"sparse must have shape ({rot6d.shape[0]}, 54), got {sparse.shape}")
+    offsets = np.asarray(skeleton.default_rest_offsets() if rest_offsets is None
+                         else rest_offsets, np.float32)
+    if offsets.shape != (22, 3):
+        raise ValueError(f"rest_offsets must have shape (22, 3), got {offsets.shape}")
+    head = sparse[:, tracking.SPARSE_HEAD_POS]  # (T, 3)
+    num = rot6d.shape[0]
+    parts: list[list[np.ndarray]] = [[], [], []]
+    for start in range(0, num, _PLACE_CHUNK):
+        idx = np.minimum(np.arange(start, start + _PLACE_CHUNK), num - 1)  # pad: last frame
+        outs = _place_chunk(rot6d[idx], head[idx], offsets)
+        keep = min(_PLACE_CHUNK, num - start)
+        for p, o in zip(parts, outs):
+            p.append(np.asarray(o)[:keep])
+    rotm, pos, aa = (np.concatenate(p) for p in parts)
+    return {"positions": pos, "pose_aa": aa, "local_rotmats": rotm,
+            "trans": pos[:, 0] - offsets[0], "rot6d": rot6d}
+
+
+# ---------------------------------------------------------------------------------------------
+# Data and the FID extractor
+
+
+def resolve_data_dir(data_dir: str | os.PathLike | None, *, progress: bool = True) -> Path:
+    """A prepared data directory; None = the bundled synthetic set (built on first use)."""
+    if data_dir is None:
+        from bodiff_jax.data.prepare import prepare_synthetic_default
+
+        return Path(prepare_synthetic_default(progress=progress))
+    path = Path(data_dir).expanduser()
+    if not path.is_dir():
+        raise ValueError(f"{path}: no such data directory (expected the --out of `bodiff "
+                         "prepare`)")
+    return path
+
+
+def cache_dir() -> Path:
+    """The project cache: $BODIFF_CACHE, else ~/.cache/bodiff_jax."""
+    cache = os.environ.get("BODIFF_CACHE")
+    return Path(cache).expanduser() if cache else Path.home() / ".cache" / "bodiff_jax"
+
+
+def _split_digest(split) -> str:
+    meta = getattr(split, "meta", {}) or {}
+    ident = {k: meta.get(k) for k in ("fingerprint", "listed_digest", "content_digest",
+                                      "num_frames", "num_sequences", "version")}
+    ident["folder"] = str(Path(split.folder).resolve()) if hasattr(split, "folder") else None
+    return hashlib.sha256(json.dumps(ident, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def fid_extractor_for(
+    train_split,
+    *,
+    steps: int = 300,
+    window: int = 41,
+    stride: int = 10,
+    max_windows: int = 4000,
+    seed: int = 0,
+    cache: str | os.PathLike | None = None,
+    progress: bool = True,
+):
+    """(extractor params, path) trained on the training split's position windows, cached.
+
+    train_split: a PreparedSplit (or a data dir, then its "train" split). The extractor is
+    stored at `<cache>/fid/extractor_<digest>.npz` (+ .json), the digest covering the split's
+    identity and these settings; a later call with the same inputs loads it.
+    """
+    from bodiff_jax import fid
+    from bodiff_jax.data.prepare import open_split
+
+    if isinstance(train_split, (str, os.PathLike)):
+        train_split = open_split(train_split, "train")
+    settings = {"steps": steps, "window": window, "stride": stride, "max_windows": max_windows,
+                "seed": seed, "split": _split_digest(train_split), "kind": "positions"}
+    digest = hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:16]
+    folder = Path(cache) if cache is not None else cache_dir() / "fid"
+    path = folder / f"extractor_{digest}.npz"
+    if path.is_file():
+        try:
+            params, _ = fid.load_extractor(path)
+            return params, path
+        except (ValueError, OSError) as err:
+            _say(f"[fid] cached extractor {path} unreadable ({err}); training a new one",
+                 progress)
+    seqs = [np.asarray(train_split.sequence(i)["positions"]) for i in range(len(train_split))]
+    windows = fid.windows_from_sequences(seqs, window, stride)  # (N, W, 22, 3)
+    if windows.shape[0] > max_windows:  # an even subsample, deterministic
+        pick = np.linspace(0, windows.shape[0] - 1, max_windows).round().astype(int)
+        windows = windows[pick]
+    t0 = time.monotonic()
+    _say(f"[fid] training the FID feature extractor on {windows.shape[0]} training windows "
+         f"({steps} steps; cached afterwards in {folder})", progress)
+
+    def report(step, loss):
+        _say(f"[fid]   step {step}/{steps}  loss {loss:.4f}  ({time.monotonic() - t0:.0f} s)",
+             progress)
+
+    params, losses = fid.train_extractor(jax.random.key(seed), windows, steps,
+                                         progress=report if progress else None)
+    fid.save_extractor(path, params, metadata={**settings, "final_loss": float(losses[-1]),
+                                               "train_windows": int(windows.shape[0])})
+    return params, path
+
+
+# ---------------------------------------------------------------------------------------------
+# The pipeline
+
+
+def _say(msg: str, enabled: bool = True) -> None:
+    if enabled:
+        print(msg, file=sys.stderr, flush=True)
+
+
+def _rest_offsets(body_model) -> np.ndarray:
+    if body_model is None:
+        from bodiff_jax import skeleton
+
+        return np.asarray(skeleton.default_rest_offsets(), np.float32)
+    if isinstance(body_model, (str, os.PathLike)):
+        from bodiff_jax.body_model import load_body_model
+
+        body_model = load_body_model(body_model)
+    return np.asarray(body_model.rest_offsets(None), np.float32)
+
+
+def check_body_model(split, body_model) -> str | None:
+    """A warning when `body_model` is not the one the split was prepared with, else None."""
+    from bodiff_jax.body_model import load_body_model
+    from bodiff_jax.data.prepare import body_model_fingerprint
+
+    meta = getattr(split, "meta", None) or {}
+    stored = meta.get("fingerprint")
+    if stored is None:
+        return None
+    model = load_body_model(body_model) if isinstance(body_model, (str, os.PathLike)) or \
+        body_model is None else body_model
+    if body_model_fingerprint(model) != stored:
+        return (f"the body model used for FK differs from the one {split.folder} was prepared "
+                "with: predicted and ground-truth skeletons differ (pass the same --body-model)")
+    return None
+
+
+def evaluate_split(
+    predict: Predictor,
+    split,
+    *,
+    method: str = "model",
+    options: EvalOptions = EvalOptions(),
+    body_model=None,
+    fid_extractor=None,
+    keep_predictions: bool | Sequence[str] = False,
+    progress: bool = True,
+    fps: float = 60.0,
+) -> EvalResult:
+    """Runs `predict` on every sequence of `split` and measures it.
+
+    predict: (sequence dict, key) -> (T, 22, 6) local 6D; sequence dicts are those of
+      `PreparedSplit.sequence(i)` (cropped to options.max_frames); a model predictor reads
+      only "sparse" (see make_predictor); an oracle may return seq["x0"].
+    split: a PreparedSplit (or anything with __len__ and .sequence(i)).
+    body_model: None (default skeleton), a path, or a BodyModel: its rest offsets drive FK.
+    fid_extractor: extractor params (fid_extractor_for) to add "fid" to overall; None skips.
+    keep_predictions: True keeps every sequence's placed prediction, or a list of names.
+    Returns: EvalResult (sequence metrics are means over frames; overall is the mean over
+      sequences, the papers' protocol).
+    """
+    from tqdm.auto import tqdm
+
+    offsets = _rest_offsets(body_model)
+    count = len(split) if options.max_sequences is None else min(len(split),
+                                                                 options.max_sequences)
+    if count == 0:
+        raise ValueError(f"{getattr(split, 'folder', split)}: no sequences to evaluate")
+    key = jax.random.key(options.seed)
+    per_seq: list[dict[str, Any]] = []
+    kept: dict[str, dict[str, np.ndarray]] = {}
+    fid_real, fid_fake = [], []
+    t0 = time.monotonic()
+    bar = tqdm(range(count), desc=f"evaluate {method}", disable=not progress,
+               file=sys.stderr, dynamic_ncols=True, mininterval=1.0, unit="seq")
+    for i in bar:
+        raw = split.sequence(i)
+        name = str(raw.get("name", f"seq_{i:04d}"))
+        stop = len(raw["sparse"]) if options.max_frames is None else options.max_frames
+        seq = {k: (np.asarray(v[:stop]) if hasattr(v, "shape") else v) for k, v in raw.items()}
+        frames = int(seq["sparse"].shape[0])
+        if frames < metrics_lib.MIN_FRAMES:
+            _say(f"[eval] {name}: {frames} frames, skipped (the jitter needs "
+                 f"{metrics_lib.MIN_FRAMES})", progress)
+            continue
+        pred6d = np.asarray(predict(seq, jax.random.fold_in(key, i)), np.float32)
+        if pred6d.shape != (frames, 22, 6):
+            raise ValueError(f"{method}: prediction for {name} has shape {pred6d.shape}, "
+                             f"expected ({frames}, 22, 6)")
+        if not np.all(np.isfinite(pred6d)):
+            raise ValueError(f"{method}: prediction for {name} contains NaN/inf (diverged "
+                             "model or bad input)")
+        placed = place_prediction(pred6d, seq["sparse"], offsets)
+        row = metrics_lib.motion_metrics(placed["positions"], placed["pose_aa"],
+                                         seq["positions"], seq["pose_aa"], fps=fps)
+        per_seq.append({"name": name, "frames": frames, **row})
+        if keep_predictions is True or (keep_predictions and name in keep_predictions):
+            kept[name] = {"positions": placed["positions"], "pose_aa": placed["pose_aa"],
+                          "rot6d": pred6d, "trans": placed["trans"]}
+        if fid_extractor is not None and frames >= options.fid_window:
+            fid_real.append(np.asarray(seq["positions"], np.float32))
+            fid_fake.append(placed["positions"])
+        bar.set_postfix(mpjpe=f"{row['mpjpe_cm']:.2f}cm")
+    bar.close()
+    if not per_seq:
+        raise ValueError(f"{method}: no sequence long enough to evaluate")
+    overall = metrics_lib.aggregate_metrics(
+        [{k: r[k] for k in METRIC_KEYS} for r in per_seq])
+    info: dict[str, Any] = {"seconds": round(time.monotonic() - t0, 2),
+                            "frames": int(sum(r["frames"] for r in per_seq))}
+    if fid_extractor is not None:
+        from bodiff_jax import fid
+
+        if fid_real:
+            real = fid.windows_from_sequences(fid_real, options.fid_window, options.fid_stride)
+            fake = fid.windows_from_sequences(fid_fake, options.fid_window, options.fid_stride)
+            overall["fid"] = float(fid.compute_fid(fid_extractor, real, fake))
+            info["fid_windows"] = int(real.shape[0])
+        else:
+            _say(f"[eval] no sequence has {options.fid_window} frames: FID skipped", progress)
+    return EvalResult(method=method, per_sequence=per_seq, overall=overall,
+                      predictions=kept, info=info)
+
+
+# ---------------------------------------------------------------------------------------------
+# Writing results
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    write_bytes(path, text.encode("utf-8"))
+
+
+def write_bytes(path: str | os.PathLike, data: bytes) -> Path:
+    """Bytes written atomically (tmp file in the same folder, then os.replace) -> path."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give a normal file's mode
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def _jsonable(obj):
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, (np.floating, np.integer)):
+        return obj.item()
+    if isinstance(obj, Path):
+        return str(obj)
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return _jsonable(dataclasses.asdict(obj))
+    return obj
+
+
+def write_json(path: str | os.PathLike, obj) -> Path:
+    """JSON (numpy scalars, paths, dataclasses made plain), written atomically."""
+    path = Path(path)
+    _atomic_write_text(path, json.dumps(_jsonable(obj), indent=1) + "\n")
+    return path
+
+
+def write_text(path: str | os.PathLike, text: str) -> Path:
+    """Text written atomically (tmp file in the same folder, then os.replace)."""
+    path = Path(path)
+    _atomic_write_text(path, text)
+    return path
+
+
+def results_markdown(results: Sequence[EvalResult], *, title: str | None = None,
+                     notes: Sequence[str] = (), per_sequence: bool = True) -> str:
+    """Markdown: the Table-1 columns, every metric, then each method's per-sequence rows."""
+    from bodiff_jax.fid import FID_NAME
+
+    rows = {r.method: r.overall for r in results}
+    parts = []
+    if title:
+        parts.append(f"# {title}\n")
+    parts += [*(f"{n}\n" for n in notes)]
+    parts.append("## Table 1 columns\n")
+    parts.append(metrics_lib.metrics_markdown(rows, TABLE1_COLUMNS))
+    parts.append("## All metrics\n")
+    parts.append(metrics_lib.metrics_markdown(rows, ALL_COLUMNS))
+    if any("fid" in r.overall for r in results):
+        parts.append(f"FID column: {FID_NAME}, a project-trained extractor; not comparable "
+                     "with the paper's FID.\n")
+    if per_sequence:
+        for r in results:
+            parts.append(f"## Per sequence: {r.method}\n")
+            parts.append(_sequence_table(r.per_sequence))
+    return "\n\n".join(p.strip("\n") for p in parts) + "\n"
+
+
+def _sequence_table(rows: Sequence[Mapping[str, Any]]) -> str:
+    """Per-sequence Markdown rows: name, frames (an integer), then SEQUENCE_COLUMNS[1:]."""
+    info = metrics_lib.COLUMN_INFO
+    cols = SEQUENCE_COLUMNS[1:]
+    lines = ["| Sequence | frames | " + " | ".join(info[c][0] for c in cols) + " |",
+             "|---|---:|" + "---:|" * len(cols)]
+    for r in rows:
+        cells = [str(r["name"]), str(int(r["frames"]))]
+        cells += [f"{float(r[c]):.{info[c][1]}f}" for c in cols]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def write_results(out_dir: str | os.PathLike, results: Sequence[EvalResult], *,
+                  meta: Mapping[str, Any] | None = None, title: str | None = None,
+                  notes: Sequence[str] = ()) -> tuple[Path, Path]:
+    """Writes out_dir/metrics.json (meta, then per method overall + per sequence) and
+    out_dir/metrics.md, both atomically -> their paths."""
+    from bodiff_jax.fid import FID_NAME
+
+    out = Path(out_dir)
+    payload = {
+        **(dict(meta) if meta else {}),
+        "fid_name": FID_NAME,
+        "methods": {r.method: {"overall": r.overall, "per_sequence": r.per_sequence,
+                               "info": r.info} for r in results},
+    }
+    if len(results) == 1:  # the common single-model case, flat for easy reading
+        payload["overall"] = results[0].overall
+    json_path = write_json(out / "metrics.json", payload)
+    md_path = write_text(out / "metrics.md", results_markdown(results, title=title, notes=notes))
+    return json_path, md_path
+
+
+# ---------------------------------------------------------------------------------------------
+# One checkpoint
+
+
+def _workdir_of(step_dir: Path) -> Path:
+    return step_dir.parent.parent if step_dir.parent.name == "checkpoints" else step_dir.parent
+
+
+def evaluate_checkpoint(
+    checkpoint: str | os.PathLike,
+    data_dir: str | os.PathLike | None = None,
+    split: str = "test",
+    *,
+    out_dir: str | os.PathLike | None = None,
+    options: EvalOptions = EvalOptions(),
+    body_model: str | os.PathLike | None = "default",
+    use_ema: bool = True,
+    fid_extractor_path: str | os.PathLike | None = None,
+    progress: bool = True,
+) -> EvalResult:
+    """Evaluates a trained model on a prepared split and writes metrics.json / metrics.md.
+
+    checkpoint: a training workdir, its checkpoints/ dir or one step dir.
+    data_dir: a prepared directory (`bodiff prepare --out`); None = the bundled synthetic set.
+    out_dir: where to write (default: <workdir>/eval_<split>).
+    body_model: "default" (the default skeleton) or a body model .npz/.pkl, for FK of the
+      prediction (use the one the data was prepared with).
+    fid_extractor_path: a saved extractor to use instead of the cached/trained one.
+    """
+    from bodiff_jax.data.prepare import open_split
+
+    t0 = time.monotonic()
+    params, cfg, step_dir = load_model(checkpoint, use_ema=use_ema)
+    data = resolve_data_dir(data_dir, progress=progress)
+    test = open_split(data, split)
+    warning = check_body_model(test, body_model)
+    if warning:
+        _say(f"[eval] warning: {warning}", progress)
+    from bodiff_jax.body_model import load_body_model
+
+    model = load_body_model(body_model)
+    offsets = _rest_offsets(model)
+    extractor, extractor_path = None, None
+    if options.fid:
+        if fid_extractor_path is not None:
+            from bodiff_jax import fid
+
+            extractor, _ = fid.load_extractor(fid_extractor_path)
+            extractor_path = Path(fid_extractor_path)
+        else:
+            try:
+                extractor, extractor_path = fid_extractor_for(
+                    open_split(data, "train"), steps=options.fid_steps,
+                    window=options.fid_window, stride=options.fid_stride,
+                    max_windows=options.fid_max_train_windows, seed=options.seed,
+                    progress=progress)
+            except ValueError as err:  # no training split / no sequence as long as a window
+                _say(f"[eval] cannot train the FID extractor ({err}); FID skipped", progress)
+    method = method_name(cfg)
+    _say(f"[eval] {method} ({cfg.name}) from {step_dir} on {data}/{split}: "
+         f"{len(test)} sequences", progress)
+    result = evaluate_split(make_predictor(params, cfg, options, rest_offsets=offsets), test,
+                            method=method, options=options, body_model=model,
+                            fid_extractor=extractor, progress=progress)
+    out = Path(out_dir) if out_dir is not None else _workdir_of(step_dir) / f"eval_{split}"
+    result.info.update({"checkpoint": str(step_dir), "data": str(data), "split": split,
+                        "fid_extractor": str(extractor_path) if extractor_path else None,
+                        "params": "ema" if use_ema else "raw",
+                        "total_seconds": round(time.monotonic() - t0, 2)})
+    from bodiff_jax import config as config_lib
+
+    meta = {"checkpoint": str(step_dir), "data": str(data), "split": split,
+            "options": dataclasses.asdict(options), "body_model": str(body_model),
+            "config": config_lib.to_dict(cfg), "params": "ema" if use_ema else "raw",
+            "fid_extractor": str(extractor_path) if extractor_path else None}
+    json_path, md_path = write_results(
+        out, [result], meta=meta, title=f"{method} on {split}",
+        notes=[f"checkpoint `{step_dir}`, data `{data}`, split `{split}`, "
+               f"{result.overall['num_sequences']} sequences, sampler {options.sampler} "
+               f"{options.steps} steps" if not is_regressor(cfg) else
+               f"checkpoint `{step_dir}`, data `{data}`, split `{split}`, "
+               f"{result.overall['num_sequences']} sequences"])
+    result.info.update({"metrics_json": str(json_path), "metrics_md": str(md_path)})
+    return result
