@@ -29,7 +29,5 @@ def test_subcommand_help(name):
         text=True,
         timeout=120,
     )
-    if "is not available in this build" in proc.stderr:
-        pytest.skip(f"command {name} not built yet")
     assert proc.returncode == 0, proc.stderr
     assert "usage" in proc.stdout.lower()
