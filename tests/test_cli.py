@@ -25,6 +25,7 @@ def test_subcommand_help(name):
     # Each subcommand parses its own argv; --help must exit 0 and print a usage line.
     proc = subprocess.run(
         [sys.executable, "-m", "bodiff_jax", name, "--help"],
+        check=False,
         capture_output=True,
         text=True,
         timeout=120,
