@@ -202,7 +202,7 @@ def _generate(seed, config, *, style_overrides: dict | None = None) -> dict:
     tests that change one hidden factor and keep everything else)."""
     config = SyntheticConfig() if config is None else config
     if not isinstance(config, SyntheticConfig):
-        raise ValueError(f"config must be a SyntheticConfig, got {type(config).__name__}")
+        raise TypeError(f"config must be a SyntheticConfig, got {type(config).__name__}")
     seed = int(seed)
     if seed < 0:
         raise ValueError(f"seed = {seed}: expected a non-negative integer")
@@ -342,7 +342,7 @@ def write_synthetic_set(
     """
     config = SyntheticConfig() if config is None else config
     if not isinstance(config, SyntheticConfig):
-        raise ValueError(f"config must be a SyntheticConfig, got {type(config).__name__}")
+        raise TypeError(f"config must be a SyntheticConfig, got {type(config).__name__}")
     for name, value in (("num_train", num_train), ("num_test", num_test)):
         if int(value) != value or value < 0:
             raise ValueError(f"{name} = {value}: expected a non-negative integer")

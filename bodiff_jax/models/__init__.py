@@ -92,7 +92,7 @@ __all__ = [
 
 # The baselines register themselves (backbone, trainer loss, config type) when imported, so a
 # checkpoint's config round-trips in a fresh process.
-from bodiff_jax.models.avatarposer import AvatarPoserConfig  # noqa: E402
-from bodiff_jax.models.unet import UNetConfig  # noqa: E402
+from bodiff_jax.models.avatarposer import AvatarPoserConfig
+from bodiff_jax.models.unet import UNetConfig
 
 __all__ += ["AvatarPoserConfig", "UNetConfig"]
