@@ -39,7 +39,8 @@ TRACE_COUNTS: collections.Counter = collections.Counter()
 
 @dataclasses.dataclass(frozen=True)
 class DenoiseApply:
-    """Hashable `apply_fn` for `models.denoise` with a fixed (hashable) model config."""
+    """Hashable `apply_fn` for `models.denoise` with a fixed (hashable) model config (the
+    reference path: every call runs the whole network from the raw sparse signal)."""
 
     config: Any
 
@@ -47,6 +48,80 @@ class DenoiseApply:
         from bodiff_jax import models
 
         return models.denoise(params, self.config, x_t, t, sparse)
+
+
+COMPUTE_DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
+
+
+@dataclasses.dataclass(frozen=True)
+class FastDiTApply:
+    """The DiT on inference-prepared weights (models/dit_fast.py), the samplers' default.
+
+    Besides being an `apply_fn`, it can `bind` a whole sampling run: the weights are folded
+    once (`prepare`), the condition term is computed once per sequence frame, and the adaLN
+    modulations once per respaced timestep; each step then runs only the x_t-dependent
+    part of the network on all windows. compute_dtype "bfloat16" runs the GEMMs with
+    bfloat16 operands (float32 accumulation; see dit_fast.prepare_inference).
+    """
+
+    config: Any
+    compute_dtype: str = "float32"
+
+    def __post_init__(self):
+        if self.compute_dtype not in COMPUTE_DTYPES:
+            raise ValueError(
+                f"compute_dtype must be one of {sorted(COMPUTE_DTYPES)}, got {self.compute_dtype!r}"
+            )
+
+    def prepare(self, params, timesteps):
+        """params (init_params layout) -> dit_fast.SamplerWeights (folded weights and the
+        modulations of `timesteps` (N,)); already prepared weights pass through."""
+        from bodiff_jax.models import dit_fast
+
+        if isinstance(params, dit_fast.SamplerWeights):
+            return params
+        dtype = COMPUTE_DTYPES[self.compute_dtype]
+        prepared = dit_fast.prepare_inference(params, self.config, dtype=dtype)
+        return dit_fast.prepare_sampler(prepared, self.config, timesteps)
+
+    def bind(self, params, sparse, timesteps):
+        """(model_fn(x_w, t, cond_w), per-frame features cond (T, D)) for one sequence."""
+        from bodiff_jax.models import dit_fast
+
+        weights = self.prepare(params, timesteps)
+        return dit_fast.sampler_model(weights, self.config, sparse)
+
+    def __call__(self, params, x_t, t, sparse):
+        from bodiff_jax.models import dit_fast
+
+        prepared = dit_fast.prepare_inference(
+            params, self.config, dtype=COMPUTE_DTYPES[self.compute_dtype]
+        )
+        mods = dit_fast.time_modulations(prepared, self.config, t)
+        cond = dit_fast.condition_term(prepared, self.config, sparse)
+        return dit_fast.denoise_prepared(prepared, self.config, x_t, mods, cond)
+
+
+def default_apply(model_config, *, fast: bool = True, compute_dtype: str = "float32"):
+    """The apply_fn the samplers use for `model_config`: FastDiTApply for a DiT when `fast`,
+    else DenoiseApply (models.denoise; any backbone)."""
+    from bodiff_jax.models import DiTConfig
+
+    if fast and isinstance(model_config, DiTConfig):
+        return FastDiTApply(model_config, compute_dtype)
+    if compute_dtype != "float32":
+        raise ValueError(
+            f"compute_dtype={compute_dtype!r} needs the fast DiT path (fast=True and a "
+            f"DiTConfig), got fast={fast} with {type(model_config).__name__}"
+        )
+    return DenoiseApply(model_config)
+
+
+def _bind(apply_fn, params, sparse, timesteps):
+    """(model_fn(x_w, t, s_w), per-frame features) for a sampling run of apply_fn."""
+    if hasattr(apply_fn, "bind"):
+        return apply_fn.bind(params, sparse, timesteps)
+    return (lambda x_t, t, s: apply_fn(params, x_t, t, s)), sparse
 
 
 @functools.lru_cache(maxsize=64)
@@ -77,12 +152,9 @@ def _sample_core(
     key_init, key_steps = jax.random.split(key)
     if init is None:
         init = jax.random.normal(key_init, (sparse.shape[0],) + frame_shape, jnp.float32)
-
-    def model_fn(x_t, t, s):
-        return apply_fn(params, x_t, t, s)
-
+    model_fn, features = _bind(apply_fn, params, sparse, sched.timestep_map)
     return sampler_lib.run_sampler(
-        model_fn, sched, init, sparse, starts, weights, counts, key_steps, opts, fusion=fusion
+        model_fn, sched, init, features, starts, weights, counts, key_steps, opts, fusion=fusion
     )
 
 
@@ -137,9 +209,10 @@ def sample_with_apply(
         eta=float(eta),
         clip_x0=bool(clip_x0),
         learn_sigma=dc.learn_sigma,
+        predict=dc.predict,
         window=window,
         chunk=plan.chunk,
-        shared_t=isinstance(apply_fn, DenoiseApply),
+        shared_t=isinstance(apply_fn, (DenoiseApply, FastDiTApply)),
     )
     shape = (num_frames, joints, feats)
     init = None
@@ -179,6 +252,8 @@ def sample_sequence(
     fusion: str = "step",
     window_chunk: int | None = None,
     diffusion_config: DiffusionConfig | None = None,
+    fast: bool = True,
+    compute_dtype: str = "float32",
 ) -> jax.Array:
     """Sample local 6D rotations (T, 22, 6) for a sparse signal (T, 54).
 
@@ -189,9 +264,14 @@ def sample_sequence(
         predicted x0 to [-1, 1] at every step. fusion: "step" (official, fuse every step) or
         "end" (windows independent, averaged at the end). window_chunk: windows per network
         call (default 256 on CPU, 2048 on an accelerator; lower it to save memory).
+    fast: a DiT runs on folded weights with the condition term computed once per sequence
+        and the adaLN modulations once per step (FastDiTApply; equal to the reference path
+        up to float32 rounding); False runs `models.denoise` per call (any backbone).
+    compute_dtype: "float32" or "bfloat16" GEMM operands on the fast path (bfloat16: about
+        1.6x faster on AVX512-BF16 CPUs, ~1e-3 relative error per forward).
     """
     return sample_with_apply(
-        DenoiseApply(model_config),
+        default_apply(model_config, fast=fast, compute_dtype=compute_dtype),
         params,
         sparse,
         key,
@@ -230,15 +310,12 @@ def _stream_core(apply_fn, params, sched, buffer, frame, prev, key, count, *, op
         shifted = jnp.concatenate([prev[1:], prev[-1:]], axis=0)  # (W, J, C)
         x_init = q_sample(sched, shifted[None], jnp.full((1,), warm_index), z[None])[0]
     window = shape[0]
-
-    def model_fn(x_t, t, s):
-        return apply_fn(params, x_t, t, s)
-
+    model_fn, features = _bind(apply_fn, params, buffer, sched.timestep_map)
     out = sampler_lib.sample_fused(
         model_fn,
         sched,
         x_init,
-        buffer,
+        features,
         jnp.zeros((1,), jnp.int32),
         jnp.ones((1,), jnp.float32),
         jnp.ones((window,), jnp.float32),
@@ -274,14 +351,20 @@ class Streamer:
         key: jax.Array,
         diffusion_config: DiffusionConfig | None = None,
         apply_fn: Callable | None = None,
+        fast: bool = True,
+        compute_dtype: str = "float32",
     ):
         dc = DiffusionConfig() if diffusion_config is None else diffusion_config
-        self._apply = DenoiseApply(model_config) if apply_fn is None else apply_fn
-        self._params = params
+        if apply_fn is None:
+            apply_fn = default_apply(model_config, fast=fast, compute_dtype=compute_dtype)
+        self._apply = apply_fn
         self._window = int(model_config.window)
         self._shape = (self._window, int(model_config.num_joints), int(model_config.feats))
         self._cond_dim = int(model_config.cond_dim)
         self._sched = _schedule(dc, steps)
+        if hasattr(apply_fn, "prepare"):  # fold the weights (and time tables) once, not per push
+            params = jax.jit(apply_fn.prepare)(params, self._sched.timestep_map)
+        self._params = params
         num_reverse = sampler_lib.num_reverse_steps(sampler, steps)
         self._opts = sampler_lib.StepOptions(
             rule=sampler,
@@ -289,9 +372,10 @@ class Streamer:
             eta=float(eta),
             clip_x0=bool(clip_x0),
             learn_sigma=dc.learn_sigma,
+            predict=dc.predict,
             window=self._window,
             chunk=1,
-            shared_t=isinstance(self._apply, DenoiseApply),
+            shared_t=isinstance(self._apply, (DenoiseApply, FastDiTApply)),
         )
         self._warm_opts = None
         self._warm_index = None

@@ -220,6 +220,7 @@ class StepOptions:
     window: int = 41
     chunk: int = 1  # windows per network call
     shared_t: bool = False  # pass t as one () scalar for the whole chunk instead of (B,)
+    predict: str = "eps"  # channels 0-5 of the network: "eps" (official) or "x0"
 
     def __post_init__(self):
         if self.rule not in SAMPLERS:
@@ -243,7 +244,7 @@ def step_proposal(sched: Schedule, x_w: jax.Array, i: jax.Array, out: jax.Array,
     """One chunk's proposal for x_{t-1}: (mean (B, W, J, C), variance (B, W, J, C) or a
     broadcastable scalar) from x_t windows and the network output at respaced index i."""
     eps, v = split_model_output(out, x_w.shape[-1], opts.learn_sigma)
-    pmv = p_mean_variance(sched, x_w, i, eps, v, clip_x0=opts.clip_x0)
+    pmv = p_mean_variance(sched, x_w, i, eps, v, clip_x0=opts.clip_x0, predict=opts.predict)
     if opts.rule in ("official", "ddpm"):
         return pmv["mean"], pmv["variance"]
     # DDIM (improved-diffusion ddim_sample), eps re-derived from the processed x0.

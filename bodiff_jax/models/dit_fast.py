@@ -77,10 +77,15 @@ class Modulations(NamedTuple):
     final: jax.Array | None
 
 
-def prepare_inference(params, config: DiTConfig) -> PreparedDiT:
-    """Fold and stack `params` (the `models.init_params` layout) for `denoise_prepared`.
+def prepare_inference(params, config: DiTConfig, *, dtype=jnp.float32) -> PreparedDiT:
+    """Fold `params` (the `models.init_params` layout) for `denoise_prepared`.
 
-    Pure and jit-able; costs about one window's forward, so do it once per set of weights.
+    dtype: the GEMM operand type of the per-step network (kernels are stored in it and
+    activations are cast to it before each matmul; accumulation, LayerNorm, softmax, the
+    residual stream and the output stay float32). jnp.bfloat16 about halves the GEMM time on
+    CPUs with AVX512-BF16 at ~3e-3 relative error per layer; float32 (default) is exact up
+    to rounding. The time and condition paths stay float32 (they run once per step or
+    sequence). Pure and jit-able; costs about one window's forward: do it once per weights.
     """
     j, f, d = config.num_joints, config.feats, config.width
     hp = jax.lax.Precision.HIGHEST  # the folds run once: keep them at full float32 accuracy
@@ -94,15 +99,18 @@ def prepare_inference(params, config: DiTConfig) -> PreparedDiT:
     heads = config.heads
     scale = 1.0 / math.sqrt(d // heads)
     qkv_scale = jnp.concatenate([jnp.full((d,), scale), jnp.ones((2 * d,))]).astype(jnp.float32)
+    def kernel(a):
+        return jnp.asarray(a, jnp.float32).astype(dtype)
+
     prepared_blocks = tuple(
         PreparedBlock(
-            qkv_kernel=jnp.asarray(b["attn"]["qkv"]["kernel"]) * qkv_scale,
+            qkv_kernel=kernel(jnp.asarray(b["attn"]["qkv"]["kernel"]) * qkv_scale),
             qkv_bias=jnp.asarray(b["attn"]["qkv"]["bias"]) * qkv_scale,
-            proj_kernel=jnp.asarray(b["attn"]["proj"]["kernel"]),
+            proj_kernel=kernel(b["attn"]["proj"]["kernel"]),
             proj_bias=jnp.asarray(b["attn"]["proj"]["bias"]),
-            fc1_kernel=jnp.asarray(b["mlp"]["fc1"]["kernel"]),
+            fc1_kernel=kernel(b["mlp"]["fc1"]["kernel"]),
             fc1_bias=jnp.asarray(b["mlp"]["fc1"]["bias"]),
-            fc2_kernel=jnp.asarray(b["mlp"]["fc2"]["kernel"]),
+            fc2_kernel=kernel(b["mlp"]["fc2"]["kernel"]),
             fc2_bias=jnp.asarray(b["mlp"]["fc2"]["bias"]),
         )
         for b in (params["blocks"][str(i)] for i in range(config.depth))
@@ -117,7 +125,7 @@ def prepare_inference(params, config: DiTConfig) -> PreparedDiT:
     adaln = params["adaln"]
     final = params.get("final_adaln")
     return PreparedDiT(
-        x_kernel=x_kernel,
+        x_kernel=kernel(x_kernel),
         sparse_kernel=sparse_kernel,
         in_bias=jnp.asarray(params["input_proj"]["bias"]),
         time_fc1_kernel=jnp.asarray(params["time_embed"]["fc1"]["kernel"]),
@@ -129,7 +137,7 @@ def prepare_inference(params, config: DiTConfig) -> PreparedDiT:
         final_kernel=None if final is None else jnp.asarray(final["kernel"]).reshape(d, -1),
         final_bias=None if final is None else jnp.asarray(final["bias"]).reshape(-1),
         blocks=prepared_blocks,
-        out_kernel=out_kernel.reshape(d, -1),
+        out_kernel=kernel(out_kernel.reshape(d, -1)),
         out_bias=out_bias.reshape(-1),
     )
 
@@ -164,15 +172,23 @@ def time_modulations(prepared: PreparedDiT, config: DiTConfig, t: jax.Array) -> 
     return Modulations(blocks=blocks, final=final)
 
 
-def _attention(qkv: jax.Array, b: int, w: int, heads: int) -> jax.Array:
+def _mm(x: jax.Array, kernel: jax.Array) -> jax.Array:
+    """x @ kernel with x cast to the kernel's dtype, accumulated and returned in float32."""
+    return jnp.dot(x.astype(kernel.dtype), kernel, preferred_element_type=jnp.float32)
+
+
+def _attention(qkv: jax.Array, b: int, w: int, heads: int, dtype) -> jax.Array:
     """qkv (B * W, 3D) with q pre-scaled -> softmax(q k^T) v merged over heads (B * W, D)."""
     d = qkv.shape[-1] // 3
     dh = d // heads
-    qkv = qkv.reshape(b, w, 3, heads, dh).transpose(2, 0, 3, 1, 4)  # (3, B, H, W, Dh)
-    qkv = qkv.reshape(3, b * heads, w, dh)
-    logits = jax.lax.dot_general(qkv[0], qkv[1], (((2,), (2,)), ((0,), (0,))))  # (Z, W, W)
-    weights = jax.nn.softmax(logits, axis=-1)
-    out = jax.lax.dot_general(weights, qkv[2], (((2,), (1,)), ((0,), (0,))))  # (Z, W, Dh)
+    qkv = qkv.astype(dtype).reshape(b, w, 3, heads, dh).transpose(2, 0, 3, 1, 4)
+    qkv = qkv.reshape(3, b * heads, w, dh)  # (3, Z = B*H, W, Dh)
+    f32 = jnp.float32
+    dims_qk = (((2,), (2,)), ((0,), (0,)))  # contract Dh, batch Z
+    logits = jax.lax.dot_general(qkv[0], qkv[1], dims_qk, preferred_element_type=f32)
+    weights = jax.nn.softmax(logits, axis=-1).astype(dtype)  # (Z, W, W)
+    dims_wv = (((2,), (1,)), ((0,), (0,)))  # contract Wk, batch Z
+    out = jax.lax.dot_general(weights, qkv[2], dims_wv, preferred_element_type=f32)
     return out.reshape(b, heads, w, dh).transpose(0, 2, 1, 3).reshape(b * w, d)
 
 
@@ -185,11 +201,12 @@ def _block(h, mod, blk: PreparedBlock, b: int, w: int, heads: int):
     def mod_ln(x, shift, scale):  # modulate(LN(x)) on (B, W, D) -> (B * W, D)
         return (layer_norm(x) * (1.0 + m[:, scale]) + m[:, shift]).reshape(n, d)
 
-    a = mod_ln(h3, 0, 1) @ blk.qkv_kernel + blk.qkv_bias  # (B*W, 3D)
-    a = _attention(a, b, w, heads) @ blk.proj_kernel + blk.proj_bias  # (B*W, D)
+    dt = blk.qkv_kernel.dtype
+    a = _mm(mod_ln(h3, 0, 1), blk.qkv_kernel) + blk.qkv_bias  # (B*W, 3D)
+    a = _mm(_attention(a, b, w, heads, dt), blk.proj_kernel) + blk.proj_bias  # (B*W, D)
     h3 = h3 + m[:, 2] * a.reshape(b, w, d)
-    u = mod_ln(h3, 3, 4) @ blk.fc1_kernel + blk.fc1_bias  # (B*W, Hm)
-    u = jax.nn.gelu(u, approximate=True) @ blk.fc2_kernel + blk.fc2_bias  # (B*W, D)
+    u = _mm(mod_ln(h3, 3, 4), blk.fc1_kernel) + blk.fc1_bias  # (B*W, Hm)
+    u = _mm(jax.nn.gelu(u, approximate=True), blk.fc2_kernel) + blk.fc2_bias  # (B*W, D)
     return (h3 + m[:, 5] * u.reshape(b, w, d)).reshape(n, d)
 
 
@@ -208,7 +225,7 @@ def denoise_prepared(
     rounding. scan_blocks: run the blocks as a lax.scan (smaller program, slower on CPU)."""
     b, w = x_t.shape[:2]
     d, n = config.width, b * w
-    h = x_t.reshape(n, -1) @ prepared.x_kernel + cond.reshape(n, d)  # (B*W, D)
+    h = _mm(x_t.reshape(n, -1), prepared.x_kernel) + cond.reshape(n, d)  # (B*W, D)
     if config.pos_embed == "sincos":
         h = (h.reshape(b, w, d) + jnp.asarray(sincos_pos_embed(w, d))).reshape(n, d)
     mod_blocks = jnp.swapaxes(mods.blocks, 0, 1)  # (L, Nm, 6, D)
@@ -225,11 +242,13 @@ def denoise_prepared(
     if mods.final is not None:
         fm = mods.final[:, :, None, :]  # (Nm, 2, 1, D)
         h = (layer_norm(h.reshape(b, w, d)) * (1.0 + fm[:, 1]) + fm[:, 0]).reshape(n, d)
-    out = h @ prepared.out_kernel + prepared.out_bias  # (B*W, J*out_c)
+    out = _mm(h, prepared.out_kernel) + prepared.out_bias  # (B*W, J*out_c)
     return out.reshape(b, w, config.num_joints, config.out_channels)
 
 
-def denoise_fast(params, config: DiTConfig, x_t, t, sparse, *, scan_blocks: bool = False):
+def denoise_fast(
+    params, config: DiTConfig, x_t, t, sparse, *, dtype=jnp.float32, scan_blocks: bool = False
+):
     """Drop-in `models.denoise` on the optimized path (prepares the weights inside: under jit
     with constant params XLA folds that once; samplers should call the pieces themselves).
     x_t (B, W, J, F), t (B,) or () shared, sparse (B, W, S) -> (B, W, J, out_channels)."""
@@ -238,9 +257,44 @@ def denoise_fast(params, config: DiTConfig, x_t, t, sparse, *, scan_blocks: bool
         raise ValueError(
             f"pos_embed='sincos' was built for W = {config.window} frames, got x_t {x_t.shape}"
         )
-    prepared = prepare_inference(params, config)
+    prepared = prepare_inference(params, config, dtype=dtype)
     mods = time_modulations(prepared, config, jnp.asarray(t))
     cond = condition_term(prepared, config, jnp.asarray(sparse))
     return denoise_prepared(
         prepared, config, jnp.asarray(x_t), mods, cond, scan_blocks=scan_blocks
     )
+
+
+
+class SamplerWeights(NamedTuple):
+    """Prepared weights plus the adaLN modulations of every timestep a sampler will use."""
+
+    prepared: PreparedDiT
+    timesteps: jax.Array  # (N,) int32 original timesteps
+    table: Modulations  # blocks (N, L, 6, D), final (N, 2, D) | None
+
+
+def prepare_sampler(prepared: PreparedDiT, config: DiTConfig, timesteps) -> SamplerWeights:
+    """Tabulate the modulations of `timesteps` (N,) (e.g. `Schedule.timestep_map`) once."""
+    timesteps = jnp.asarray(timesteps, jnp.int32).reshape(-1)
+    return SamplerWeights(prepared, timesteps, time_modulations(prepared, config, timesteps))
+
+
+def sampler_model(weights: SamplerWeights, config: DiTConfig, sparse: jax.Array):
+    """The per-sequence pieces of a sampling run: sparse (T, S) the tracking signal ->
+    (model_fn, cond): cond (T, D) the per-frame condition term (computed here, once), and
+    model_fn(x_w (B, W, J, F), t () or (B,), cond_w (B, W, D)) -> (B, W, J, out_channels),
+    which looks t up in the modulation table (t must be one of `weights.timesteps`). The
+    sampler gathers cond's frames per window exactly as it would the sparse signal.
+    """
+    prepared, timesteps, table = weights
+    cond = condition_term(prepared, config, sparse)  # (T, D)
+
+    def model_fn(x_w, t, cond_w):
+        t = jnp.asarray(t, jnp.int32)
+        row = jnp.argmax(timesteps == t[..., None], axis=-1).reshape(-1)  # (1,) or (B,)
+        final = None if table.final is None else table.final[row]
+        mods = Modulations(blocks=table.blocks[row], final=final)
+        return denoise_prepared(prepared, config, x_w, mods, cond_w)
+
+    return model_fn, cond
