@@ -14,7 +14,12 @@ whose window counts share a bucket (sampler.bucket_windows) reuse one compile.
 
 Lower level: `sample_with_apply(apply_fn, params, sparse, key, ...)` takes any hashable
 pure `apply_fn(params, x_t (B, W, J, C), t (B,), sparse (B, W, S)) -> (B, W, J, 2C)`
-(tests use fake denoisers there).
+(tests use fake denoisers there). An apply_fn with a `bind(params, sparse (T, S),
+timesteps (N,)) -> (model_fn, features (T, F))` method gets a whole run at once: the sampler
+then gathers `features` per window instead of the sparse signal and calls model_fn(x_w, t,
+features_w). `FastDiTApply` (the default for a DiT, see models/dit_fast.py) binds that way:
+folded weights, the condition term once per sequence frame, the adaLN modulations once per
+respaced timestep; `fast=False` selects `DenoiseApply` (models.denoise on every call).
 """
 
 from __future__ import annotations

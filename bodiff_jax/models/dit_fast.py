@@ -6,6 +6,11 @@ re-associated so that a sampler does the least work per step.
     mods = time_modulations(prepared, config, t)              # once per step (or a table)
     out = denoise_prepared(prepared, config, x_w, mods, cond_w)  # per step, all windows
 
+Samplers use `prepare_sampler` (the modulations of every respaced timestep tabulated once)
+and `sampler_model` (cond once per sequence, a model_fn that looks t up); this is what
+`inference.FastDiTApply` does. `models.denoise` stays the reference path; tests/test_dit_fast.py
+checks that this one equals it.
+
 What is folded (each an exact identity of real arithmetic; float32 rounding differs by ~1e-6):
 - Condition. The bias-free Linear(3 -> J) over the sparse signal's group axis and the 18
   condition rows of every joint in the 528 -> D input projection are both linear in the
@@ -22,8 +27,13 @@ What is folded (each an exact identity of real arithmetic; float32 rounding diff
   `lax.dot_general`s over a flattened (B * H) batch axis (3x faster on CPU than
   `jax.nn.dot_product_attention` for 41-token windows).
 
+- GEMM operand dtype. `prepare_inference(..., dtype=jnp.bfloat16)` stores the kernels in
+  bfloat16 and casts activations to it before each matmul (float32 accumulation; LayerNorm,
+  softmax and the residual stream stay float32): about 1.6x faster on CPUs with AVX512-BF16
+  (measured in benchmarks/README.md) at ~0.2% RMS error of the output.
+
 The blocks run as a Python loop (default) or as a `lax.scan` over stacked weights (smaller
-programs, faster compiles).
+programs, but the per-block weight slices are copies: slower on CPU).
 """
 
 from __future__ import annotations
@@ -52,7 +62,8 @@ class PreparedBlock(NamedTuple):
 
 
 class PreparedDiT(NamedTuple):
-    """DiT weights re-associated for inference (a pytree of float32 arrays)."""
+    """DiT weights re-associated for inference (a pytree; GEMM kernels in the prepared
+    dtype, everything else float32)."""
 
     x_kernel: jax.Array  # (J * F, D) the x_t rows of the input projection, joint-major
     sparse_kernel: jax.Array  # (S, D) cond_proj folded into the condition rows
