@@ -2,7 +2,7 @@
 with the official PyTorch loop side by side.
 
     python benchmarks/sampler.py                      # T = 400, 1600, 6400; 50 steps, stride 20
-    python benchmarks/sampler.py --sizes 400 --repeats 3 --impls fast reference torch
+    python benchmarks/sampler.py --sizes 400 --rounds 3 --impls fast reference torch
     python benchmarks/sampler.py --quick              # T = 100 and 400, 10 steps, 2 repeats
     python benchmarks/sampler.py --hour               # T = 216,000 (one hour at 60 fps), 2 steps
     python benchmarks/sampler.py --compile-check      # compile time vs steps; bucket re-use
@@ -18,7 +18,11 @@ The official-size DiT (21.9 M parameters, random init) runs the "official" sampl
   torch        benchmarks/torch_sampler_reference.py: the official per-step loop in PyTorch
                with the official dense (windows x T) fusion, same windows and work
   torch-index_add  the same loop with an O(T) index_add_ fusion
-Each (implementation, T) runs in its own subprocess; "peak RSS" is the high-water mark of
+  torch-1thr   "torch" with one intra-op thread (on a loaded machine OpenMP's spinning
+               barriers make torch's default 2 threads several times slower than 1)
+Each (implementation, T) runs in its own subprocess, --rounds times, the implementations taking
+turns (A/B interleaved, so that a busy machine slows all alike); min and median are over every
+timed run of every round. "peak RSS" is the high-water mark of
 the sampling phase alone (VmHWM reset after the model is built; ru_maxrss of the whole process
 where /proc is missing), "RSS before" the resident memory just before sampling. Frames/s are
 T / time from the min and median of --repeats runs after a first (compiling) call; "compile
@@ -50,7 +54,7 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 JAX_IMPLS = ("fast", "fast-bf16", "reference")
-TORCH_IMPLS = ("torch", "torch-index_add")
+TORCH_IMPLS = ("torch", "torch-index_add", "torch-1thr")
 HOUR_FRAMES = 216_000
 
 
@@ -243,6 +247,7 @@ def child_jax(args) -> dict:
         "init_s": init_s,
         "compile_s": compile_s,  # trace + lowering + XLA compile of the first call
         "first_call_s": first_s,
+        "times": times,
         "min_s": best,
         "median_s": med,
         "fps_max": T / best,
@@ -286,7 +291,9 @@ def child_torch(args) -> dict:
     sys.path.insert(0, str(HERE))
     import torch_sampler_reference as ts
 
-    if args.torch_threads:
+    if args.child == "torch-1thr":
+        torch.set_num_threads(1)
+    elif args.torch_threads:
         torch.set_num_threads(args.torch_threads)
     model = ts.official_model()
     peak_reset = reset_peak_rss()
@@ -294,7 +301,7 @@ def child_torch(args) -> dict:
     T = args.T
     sparse, noise = _inputs(T)
     sparse_t, noise_t = torch.from_numpy(sparse), torch.from_numpy(noise)
-    fusion = "dense" if args.child == "torch" else "index_add"
+    fusion = "index_add" if args.child == "torch-index_add" else "dense"
     chunk = args.window_chunk or 256
 
     def run(r):
@@ -316,6 +323,7 @@ def child_torch(args) -> dict:
         "reverse_steps": n_rev,
         "compile_s": max(first_s - best, 0.0),  # torch: first-call (warm-up) overhead
         "first_call_s": first_s,
+        "times": times,
         "min_s": best,
         "median_s": statistics.median(times),
         "fps_max": T / best,
@@ -364,18 +372,42 @@ def compile_check(args) -> None:
     print(f"  lengths {lengths} (one bucket): {inference.TRACE_COUNTS['sample'] - before} trace(s)")
 
 
-def _run_child(args, impl: str, T: int, steps: int) -> dict | None:
+def _merge(rows: list[dict]) -> dict:
+    """One implementation's rounds at one T -> one row: min / median over every timed run,
+    the largest peak RSS, the median compile time, the mean load."""
+    out = dict(rows[0])
+    times = [t for r in rows for t in r["times"]]
+    best, med = min(times), statistics.median(times)
+    T = out["T"]
+    out.update(
+        min_s=best, median_s=med, fps_max=T / best, fps_median=T / med,
+        cpu_s_min=min(r["cpu_s_min"] for r in rows),
+        fps_cpu_time=max(r["fps_cpu_time"] for r in rows),
+        ms_per_window_forward=1e3 * best / (out["reverse_steps"] * out["padded_windows"]),
+        peak_rss_mib=max(r["peak_rss_mib"] for r in rows),
+        rss_model_mib=min(r["rss_model_mib"] for r in rows),
+        compile_s=statistics.median(r["compile_s"] for r in rows),
+        load=statistics.fmean(r["load"] for r in rows), rounds=len(rows), times=times,
+    )  # fmt: skip
+    if any(r.get("recompiled_in_bucket") for r in rows):
+        out["recompiled_in_bucket"] = True
+    return out
+
+
+def _run_child(args, impl: str, T: int, steps: int, *, checks: bool = True) -> dict | None:
+    """Run one (implementation, T) child; checks=False skips its bucket / bf16 checks."""
     cmd = [
         sys.executable, os.path.abspath(__file__), "--child", impl, "--T", str(T),
         "--steps", str(steps), "--stride", str(args.stride), "--sampler", args.sampler,
         "--repeats", str(args.repeats), "--torch-repeats", str(args.torch_repeats),
-        "--model", args.model, "--accuracy-max-T", str(args.accuracy_max_T),
+        "--model", args.model,
+        "--accuracy-max-T", str(args.accuracy_max_T if checks else 0),
     ]  # fmt: skip
     if args.torch_threads:
         cmd += ["--torch-threads", str(args.torch_threads)]
     if args.window_chunk:
         cmd += ["--window-chunk", str(args.window_chunk)]
-    if args.no_bucket_check:
+    if args.no_bucket_check or not checks:
         cmd += ["--no-bucket-check"]
     proc = subprocess.run(cmd, check=False, capture_output=True, text=True)
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
@@ -391,7 +423,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", type=int, default=None, help="respaced steps (default 50)")
     p.add_argument("--stride", type=int, default=20)
     p.add_argument("--sampler", default="official", choices=["official", "ddim", "ddpm"])
-    p.add_argument("--repeats", type=int, default=None, help="timed runs per T (default 3)")
+    p.add_argument("--repeats", type=int, default=None, help="timed runs per child (default 2)")
+    p.add_argument(
+        "--rounds", type=int, default=2,
+        help="rounds per T; each round runs every implementation once, in turn (A/B)",
+    )  # fmt: skip
     p.add_argument("--torch-repeats", type=int, default=1, help="timed torch runs per T")
     p.add_argument(
         "--torch-threads", type=int, default=None,
@@ -416,11 +452,12 @@ def main(argv: list[str] | None = None) -> int:
         args.sizes = args.sizes or [HOUR_FRAMES]
         args.steps = args.steps or 2
         args.repeats = args.repeats or 1
+        args.rounds = 1
         args.no_bucket_check = True
         args.impls = [i for i in args.impls if i in JAX_IMPLS]
     args.sizes = args.sizes or ([100, 400] if args.quick else [400, 1600, 6400])
     args.steps = args.steps or (10 if args.quick else 50)
-    args.repeats = args.repeats or (2 if args.quick else 3)
+    args.repeats = args.repeats or 2
 
     if args.child is not None:
         fn = child_torch if args.child in TORCH_IMPLS else child_jax
@@ -443,8 +480,9 @@ def main(argv: list[str] | None = None) -> int:
             args.impls = [i for i in args.impls if i not in TORCH_IMPLS]
     print(
         f"model {args.model}, sampler {args.sampler}, steps {args.steps}, stride {args.stride}, "
-        f"window_chunk {args.window_chunk or 'default'}, {args.repeats} timed runs per T "
-        f"({args.torch_repeats} for torch)"
+        f"window_chunk {args.window_chunk or 'default'}; {args.rounds} round(s) per T, each "
+        f"implementation once a round (a subprocess: compile + {args.repeats} timed runs; "
+        f"{args.torch_repeats} for torch)"
     )
     header = (
         f"{'impl':>15} {'T':>7} {'win':>5} {'pad':>5} {'steps':>5} {'fps max':>8} {'median':>7} "
@@ -454,15 +492,23 @@ def main(argv: list[str] | None = None) -> int:
     print(header)
     results = []
     for T in args.sizes:
-        torch_min = None
-        rows = []
-        for impl in sorted(args.impls, key=lambda i: i not in TORCH_IMPLS):  # torch first
-            r = _run_child(args, impl, T, args.steps)
-            if r is None:
+        per_impl: dict[str, list[dict]] = {}
+        order = sorted(args.impls, key=lambda i: i not in TORCH_IMPLS)  # torch first
+        for rnd in range(args.rounds):  # rounds alternate the implementations (A/B)
+            for impl in order:
+                r = _run_child(args, impl, T, args.steps, checks=rnd == 0)
+                if r is not None:
+                    per_impl.setdefault(impl, []).append(r)
+                    if args.rounds > 1:
+                        print(f"    (round {rnd + 1}: {impl} T={T} min {r['min_s']:.2f} s, "
+                              f"load {r['load']:.1f})", flush=True)
+        merged = {impl: _merge(rs) for impl, rs in per_impl.items()}
+        torch_min = merged["torch"]["min_s"] if "torch" in merged else None
+        for impl in order:
+            if impl not in merged:
                 continue
-            if impl == "torch":
-                torch_min = r["min_s"]
-            rows.append(r)
+            r = merged[impl]
+            results.append(r)
             ratio = f"{torch_min / r['min_s']:7.2f}x" if torch_min else "       -"
             extra = ""
             if "device_peak_mib" in r:
@@ -485,11 +531,12 @@ def main(argv: list[str] | None = None) -> int:
                 per_step = r["min_s"] / r["reverse_steps"]
                 est = per_step * 49
                 print(f"    one hour, 49 reverse steps (estimate): {est / 60:.1f} min = "
-                      f"{T / est:.1f} frames/s; peak RSS {r['peak_rss_mib']:.0f} MiB "
-                      f"({r['peak_rss_mib'] / (T / 1000):.1f} MiB per 1000 frames)")
+                      f"{T / est:.1f} frames/s; peak RSS {r['peak_rss_mib']:.0f} MiB, "
+                      f"{r['peak_rss_mib'] - r['rss_model_mib']:.0f} MiB above the RSS before "
+                      f"sampling ({(r['peak_rss_mib'] - r['rss_model_mib']) / (T / 1000):.1f} "
+                      f"MiB per 1000 frames)")
             if args.json:
                 print(json.dumps(r))
-        results.extend(rows)
     print(f"load average at end: {load():.1f}")
     return 0 if results else 1
 

@@ -61,8 +61,10 @@ def machine() -> str:
     import jax
 
     devs = ", ".join(sorted({d.device_kind for d in jax.devices()}))
-    return (f"{platform.system()} {platform.machine()}, {cpu}, {os.cpu_count()} CPUs visible, "
-            f"jax {jax.__version__} on {jax.default_backend()} ({devs})")
+    return (
+        f"{platform.system()} {platform.machine()}, {cpu}, {os.cpu_count()} CPUs visible, "
+        f"jax {jax.__version__} on {jax.default_backend()} ({devs})"
+    )
 
 
 def load() -> float:
@@ -102,8 +104,10 @@ def stream(streamer, sparse: np.ndarray, *, warmup: int = 2):
 
 def fmt_ms(ms: np.ndarray) -> str:
     ok = "meets" if np.percentile(ms, 50) <= BUDGET_MS else "misses"
-    return (f"mean {ms.mean():7.1f}  p50 {np.percentile(ms, 50):7.1f}  "
-            f"p95 {np.percentile(ms, 95):7.1f} ms  (n={ms.size}; p50 {ok} 16.7 ms)")
+    return (
+        f"mean {ms.mean():7.1f}  p50 {np.percentile(ms, 50):7.1f}  "
+        f"p95 {np.percentile(ms, 95):7.1f} ms  (n={ms.size}; p50 {ok} 16.7 ms)"
+    )
 
 
 def bench_latency(frames: int, modes) -> None:
@@ -115,15 +119,19 @@ def bench_latency(frames: int, modes) -> None:
     params = jax.jit(models.init_params, static_argnums=1)(jax.random.key(0), config)
     rng = np.random.default_rng(0)
     sparse = (rng.standard_normal((frames + 1, 54)) * 0.3).astype(np.float32)
-    print(f"\n[latency] official-size DiT ({models.count_params(params) / 1e6:.2f} M, random "
-          f"init), {frames} pushes per mode; load {load():.1f}")
+    print(
+        f"\n[latency] official-size DiT ({models.count_params(params) / 1e6:.2f} M, random "
+        f"init), {frames} pushes per mode; load {load():.1f}"
+    )
     for mode in modes:
         n = min(frames, 6) if MODES[mode][0] >= 50 else frames  # 49 calls a push: a few
         t0 = time.perf_counter()
         st = make_streamer(params, config, mode)
         _, ms = stream(st, sparse[: n + 1])
-        print(f"  {mode:10s} {fmt_ms(ms)}  [setup+compile+run {time.perf_counter() - t0:.0f} s]",
-              flush=True)
+        print(
+            f"  {mode:10s} {fmt_ms(ms)}  [setup+compile+run {time.perf_counter() - t0:.0f} s]",
+            flush=True,
+        )
     print(f"  load average now {load():.1f}")
 
 
@@ -149,10 +157,12 @@ def bench_accuracy(args) -> None:
     cfg, dc = exp.model, exp.diffusion
     split = open_split(data, "test")
     offsets = None
-    print(f"\n[accuracy] CPU-size BoDiffusion (DiT {cfg.width} x {cfg.depth}, predict "
-          f"{dc.predict}), {info['steps']} training steps"
-          f"{' (reused)' if info.get('reused') else ''}; synthetic test split, "
-          f"{args.sequences} sequences x <= {args.frames} frames; load {load():.1f}")
+    print(
+        f"\n[accuracy] CPU-size BoDiffusion (DiT {cfg.width} x {cfg.depth}, predict "
+        f"{dc.predict}), {info['steps']} training steps"
+        f"{' (reused)' if info.get('reused') else ''}; synthetic test split, "
+        f"{args.sequences} sequences x <= {args.frames} frames; load {load():.1f}"
+    )
     rows: dict[str, list[dict]] = {}
     lat: dict[str, list[np.ndarray]] = {}
     for i in range(min(args.sequences, len(split))):
@@ -160,8 +170,11 @@ def bench_accuracy(args) -> None:
         sparse = np.asarray(seq["sparse"][: args.frames], np.float32)
         gt_pos = np.asarray(seq["positions"][: args.frames])
         gt_aa = np.asarray(seq["pose_aa"][: args.frames])
-        offline = np.asarray(inference.sample_sequence(
-            params, cfg, sparse, jax.random.key(i), steps=50, stride=20, diffusion_config=dc))
+        offline = np.asarray(
+            inference.sample_sequence(
+                params, cfg, sparse, jax.random.key(i), steps=50, stride=20, diffusion_config=dc
+            )
+        )
         off_placed = _placed(offline, sparse, offsets)
         preds = {"offline 50 (stride 20)": (offline, None)}
         for mode in MODES:
@@ -173,23 +186,30 @@ def bench_accuracy(args) -> None:
             m = metrics.motion_metrics(placed["positions"], placed["pose_aa"], gt_pos, gt_aa)
             ra = rotations.sixd_to_matrix(rot6d)
             rb = rotations.sixd_to_matrix(offline)
-            m["vs50_deg"] = float(np.degrees(np.mean(np.asarray(
-                rotations.geodesic_angle(ra, rb)))))
-            m["vs50_cm"] = float(100 * np.mean(np.linalg.norm(
-                placed["positions"] - off_placed["positions"], axis=-1)))
+            m["vs50_deg"] = float(np.degrees(np.mean(np.asarray(rotations.geodesic_angle(ra, rb)))))
+            m["vs50_cm"] = float(
+                100
+                * np.mean(np.linalg.norm(placed["positions"] - off_placed["positions"], axis=-1))
+            )
             rows.setdefault(name, []).append(m)
             if ms is not None:
                 lat.setdefault(name, []).append(ms)
-    print(f"  {'method':26s} {'MPJRE deg':>9s} {'MPJPE cm':>9s} {'jitter':>7s} "
-          f"{'vs 50-step: deg':>15s} {'cm':>6s} {'ms/frame p50':>12s}")
+    print(
+        f"  {'method':26s} {'MPJRE deg':>9s} {'MPJPE cm':>9s} {'jitter':>7s} "
+        f"{'vs 50-step: deg':>15s} {'cm':>6s} {'ms/frame p50':>12s}"
+    )
     for name, ms_list in rows.items():
         mean = {k: float(np.mean([r[k] for r in ms_list])) for k in ms_list[0]}
         p50 = f"{np.percentile(np.concatenate(lat[name]), 50):12.2f}" if name in lat else " " * 12
-        print(f"  {name:26s} {mean['mpjre_deg']:9.2f} {mean['mpjpe_cm']:9.2f} "
-              f"{mean['jitter_km_s3']:7.1f} {mean['vs50_deg']:15.2f} {mean['vs50_cm']:6.2f} {p50}")
-    print("  (vs 50-step: against the offline 50-step sampler's own output, same weights;"
-          " jitter in km/s^3; GT jitter "
-          f"{np.mean([r['gt_jitter_km_s3'] for r in next(iter(rows.values()))]):.1f})")
+        print(
+            f"  {name:26s} {mean['mpjre_deg']:9.2f} {mean['mpjpe_cm']:9.2f} "
+            f"{mean['jitter_km_s3']:7.1f} {mean['vs50_deg']:15.2f} {mean['vs50_cm']:6.2f} {p50}"
+        )
+    print(
+        "  (vs 50-step: against the offline 50-step sampler's own output, same weights;"
+        " jitter in km/s^3; GT jitter "
+        f"{np.mean([r['gt_jitter_km_s3'] for r in next(iter(rows.values()))]):.1f})"
+    )
 
 
 def main(argv=None) -> int:

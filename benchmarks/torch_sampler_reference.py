@@ -33,7 +33,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from torch_reference import TorchDiT  # noqa: E402  (the network, REFERENCE §6)
+from torch_reference import TorchDiT
 
 NOISE_OFFSET = 50  # the official script: noise iff idx <= len(indices) - 50
 
@@ -183,10 +183,12 @@ def main(argv=None) -> int:
         t0 = time.perf_counter()
         sample_official(model, sparse, x_init, steps=args.steps, fusion=args.fusion)
         times.append(time.perf_counter() - t0)
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads: T={args.T}, "
-          f"{(999 * args.steps) // 1000} reverse steps, fusion {args.fusion}: "
-          f"{args.T / min(times):.1f} frames/s (best of {args.repeats}), "
-          f"{math.fsum(times) / len(times):.2f} s mean")
+    print(
+        f"torch {torch.__version__}, {torch.get_num_threads()} threads: T={args.T}, "
+        f"{(999 * args.steps) // 1000} reverse steps, fusion {args.fusion}: "
+        f"{args.T / min(times):.1f} frames/s (best of {args.repeats}), "
+        f"{math.fsum(times) / len(times):.2f} s mean"
+    )
     return 0
 
 

@@ -56,6 +56,9 @@ class DenoiseApply:
 
 
 COMPUTE_DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
+# Above this, FastDiTApply computes the condition term per window chunk instead of once per
+# sequence (64 MiB: T ~ 43,000 frames at width 384; a one-hour sequence would need 330 MiB).
+COND_TABLE_MAX_BYTES = 64 * 2**20
 
 
 @dataclasses.dataclass(frozen=True)
@@ -90,11 +93,14 @@ class FastDiTApply:
         return dit_fast.prepare_sampler(prepared, self.config, timesteps)
 
     def bind(self, params, sparse, timesteps):
-        """(model_fn(x_w, t, cond_w), per-frame features cond (T, D)) for one sequence."""
+        """(model_fn(x_w, t, features_w), per-frame features) for one sequence: the
+        condition term (T, D) computed once, or for sequences whose term would exceed
+        COND_TABLE_MAX_BYTES, the sparse signal itself (the term then per window chunk)."""
         from bodiff_jax.models import dit_fast
 
         weights = self.prepare(params, timesteps)
-        return dit_fast.sampler_model(weights, self.config, sparse)
+        small = sparse.shape[0] * self.config.width * 4 <= COND_TABLE_MAX_BYTES
+        return dit_fast.sampler_model(weights, self.config, sparse, precompute_cond=small)
 
     def __call__(self, params, x_t, t, sparse):
         from bodiff_jax.models import dit_fast

@@ -34,7 +34,9 @@ def _random_params(config, seed=0):
     leaves, treedef = jax.tree.flatten(shapes)
     rng = np.random.default_rng(seed)
     scaled = [
-        jnp.asarray(rng.uniform(-1, 1, s.shape) / np.sqrt(s.shape[0] if s.ndim > 1 else 16), s.dtype)
+        jnp.asarray(
+            rng.uniform(-1, 1, s.shape) / np.sqrt(s.shape[0] if s.ndim > 1 else 16), s.dtype
+        )
         for s in leaves
     ]
     return jax.tree.unflatten(treedef, scaled)
@@ -90,15 +92,20 @@ def test_sampler_model_table_lookup_equals_direct_modulations():
     def run(params, t):
         prepared = dit_fast.prepare_inference(params, ONE_BLOCK)
         weights = dit_fast.prepare_sampler(prepared, ONE_BLOCK, timesteps)
-        model_fn, cond = dit_fast.sampler_model(weights, ONE_BLOCK, sparse.reshape(-1, 54))
-        assert cond.shape == (2 * 41, ONE_BLOCK.width)
-        return model_fn(x_t, t, cond.reshape(2, 41, -1))
+        outs = []
+        for precompute in (True, False):  # condition term per sequence or per call
+            model_fn, feats = dit_fast.sampler_model(
+                weights, ONE_BLOCK, sparse.reshape(-1, 54), precompute_cond=precompute
+            )
+            assert feats.shape == (2 * 41, ONE_BLOCK.width if precompute else 54)
+            outs.append(model_fn(x_t, t, feats.reshape(2, 41, -1)))
+        return outs
 
     for t in (jnp.int32(40), jnp.asarray([980, 0], jnp.int32)):
-        got = run(params, t)
-        want = _ref(params, ONE_BLOCK, x_t, t, sparse)
-        # As in test_fast_forward_equals_reference (outputs of size ~1).
-        np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=0, atol=1e-5)
+        want = np.asarray(_ref(params, ONE_BLOCK, x_t, t, sparse))
+        for got in run(params, t):
+            # As in test_fast_forward_equals_reference (outputs of size ~1).
+            np.testing.assert_allclose(np.asarray(got), want, rtol=0, atol=1e-5)
 
 
 def test_sample_sequence_fast_equals_reference_path():
@@ -106,18 +113,14 @@ def test_sample_sequence_fast_equals_reference_path():
     sparse = np.random.default_rng(4).standard_normal((70, 54)).astype(np.float32)
     kw = {"steps": 5, "stride": 20}
     fast = inference.sample_sequence(params, ONE_BLOCK, sparse, jax.random.key(0), **kw)
-    ref = inference.sample_sequence(
-        params, ONE_BLOCK, sparse, jax.random.key(0), fast=False, **kw
-    )
+    ref = inference.sample_sequence(params, ONE_BLOCK, sparse, jax.random.key(0), fast=False, **kw)
     assert fast.shape == (70, 22, 6)
     # The same sampler on two float32 evaluations of one network (1e-6 apart, above),
     # through 4 steps of x_{t-1} = c1 clip(x0) + c2 x_t (|c| <= 1 / sqrt(abar) ~ 6 at the
     # first step): 1e-4 leaves room; a wrong step or window fusion is off by > 1e-2.
     np.testing.assert_allclose(np.asarray(fast), np.asarray(ref), rtol=0, atol=1e-4)
     with pytest.raises(ValueError, match="compute_dtype"):
-        inference.sample_sequence(
-            params, ONE_BLOCK, sparse, jax.random.key(0), compute_dtype="fp8"
-        )
+        inference.sample_sequence(params, ONE_BLOCK, sparse, jax.random.key(0), compute_dtype="fp8")
     with pytest.raises(ValueError, match="fast DiT path"):
         inference.sample_sequence(
             params, ONE_BLOCK, sparse, jax.random.key(0), fast=False, compute_dtype="bfloat16"

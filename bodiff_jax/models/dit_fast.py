@@ -110,6 +110,7 @@ def prepare_inference(params, config: DiTConfig, *, dtype=jnp.float32) -> Prepar
     heads = config.heads
     scale = 1.0 / math.sqrt(d // heads)
     qkv_scale = jnp.concatenate([jnp.full((d,), scale), jnp.ones((2 * d,))]).astype(jnp.float32)
+
     def kernel(a):
         return jnp.asarray(a, jnp.float32).astype(dtype)
 
@@ -271,10 +272,7 @@ def denoise_fast(
     prepared = prepare_inference(params, config, dtype=dtype)
     mods = time_modulations(prepared, config, jnp.asarray(t))
     cond = condition_term(prepared, config, jnp.asarray(sparse))
-    return denoise_prepared(
-        prepared, config, jnp.asarray(x_t), mods, cond, scan_blocks=scan_blocks
-    )
-
+    return denoise_prepared(prepared, config, jnp.asarray(x_t), mods, cond, scan_blocks=scan_blocks)
 
 
 class SamplerWeights(NamedTuple):
@@ -291,21 +289,29 @@ def prepare_sampler(prepared: PreparedDiT, config: DiTConfig, timesteps) -> Samp
     return SamplerWeights(prepared, timesteps, time_modulations(prepared, config, timesteps))
 
 
-def sampler_model(weights: SamplerWeights, config: DiTConfig, sparse: jax.Array):
+def sampler_model(
+    weights: SamplerWeights, config: DiTConfig, sparse: jax.Array, *, precompute_cond: bool = True
+):
     """The per-sequence pieces of a sampling run: sparse (T, S) the tracking signal ->
-    (model_fn, cond): cond (T, D) the per-frame condition term (computed here, once), and
-    model_fn(x_w (B, W, J, F), t () or (B,), cond_w (B, W, D)) -> (B, W, J, out_channels),
-    which looks t up in the modulation table (t must be one of `weights.timesteps`). The
-    sampler gathers cond's frames per window exactly as it would the sparse signal.
+    (model_fn, features); the sampler gathers the features' frames per window exactly as it
+    would the sparse signal and calls model_fn(x_w (B, W, J, F), t () or (B,), features_w)
+    -> (B, W, J, out_channels), which looks t up in the modulation table (t must be one of
+    `weights.timesteps`).
+
+    precompute_cond: features = the condition term (T, D), computed here once per frame;
+    False: features = sparse (T, S) and model_fn computes the term of its windows per call
+    (0.2% more FLOPs a step, 7x less memory for very long sequences).
     """
     prepared, timesteps, table = weights
-    cond = condition_term(prepared, config, sparse)  # (T, D)
 
-    def model_fn(x_w, t, cond_w):
+    def model_fn(x_w, t, features_w):
         t = jnp.asarray(t, jnp.int32)
         row = jnp.argmax(timesteps == t[..., None], axis=-1).reshape(-1)  # (1,) or (B,)
         final = None if table.final is None else table.final[row]
         mods = Modulations(blocks=table.blocks[row], final=final)
+        cond_w = features_w if precompute_cond else condition_term(prepared, config, features_w)
         return denoise_prepared(prepared, config, x_w, mods, cond_w)
 
-    return model_fn, cond
+    if not precompute_cond:
+        return model_fn, sparse
+    return model_fn, condition_term(prepared, config, sparse)  # (T, D)
