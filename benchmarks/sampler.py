@@ -360,9 +360,11 @@ def compile_check(args) -> None:
                 params, config, sparse, jax.random.key(0), steps=steps, **kw
             ).block_until_ready()
             first = time.perf_counter() - t0
-            print(f"  {impl:9s} T=400 steps {steps:2d}: compile {_COMPILE_SECONDS[0]:4.1f} s "
-                  f"(trace + lower + XLA), first call {first:5.1f} s; load {load():.1f}",
-                  flush=True)
+            print(
+                f"  {impl:9s} T=400 steps {steps:2d}: compile {_COMPILE_SECONDS[0]:4.1f} s "
+                f"(trace + lower + XLA), first call {first:5.1f} s; load {load():.1f}",
+                flush=True,
+            )
     before = inference.TRACE_COUNTS["sample"]
     lengths = (381, 390, 400)  # 19 windows each: one 20-window bucket
     for T in lengths:
@@ -500,8 +502,11 @@ def main(argv: list[str] | None = None) -> int:
                 if r is not None:
                     per_impl.setdefault(impl, []).append(r)
                     if args.rounds > 1:
-                        print(f"    (round {rnd + 1}: {impl} T={T} min {r['min_s']:.2f} s, "
-                              f"load {r['load']:.1f})", flush=True)
+                        print(
+                            f"    (round {rnd + 1}: {impl} T={T} min {r['min_s']:.2f} s, "
+                            f"load {r['load']:.1f})",
+                            flush=True,
+                        )
         merged = {impl: _merge(rs) for impl, rs in per_impl.items()}
         torch_min = merged["torch"]["min_s"] if "torch" in merged else None
         for impl in order:
@@ -514,11 +519,15 @@ def main(argv: list[str] | None = None) -> int:
             if "device_peak_mib" in r:
                 extra += f"  device peak {r['device_peak_mib']:.0f} MiB"
             if "recompiled_in_bucket" in r:
-                extra += (f"  T={r['bucket_check_T']} same bucket: "
-                          f"{'RECOMPILED' if r['recompiled_in_bucket'] else 'no recompile'}")
+                extra += (
+                    f"  T={r['bucket_check_T']} same bucket: "
+                    f"{'RECOMPILED' if r['recompiled_in_bucket'] else 'no recompile'}"
+                )
             if "bf16_vs_f32_max_abs" in r:
-                extra += (f"  bf16 vs f32 sample: max|d| {r['bf16_vs_f32_max_abs']:.3f}, "
-                          f"mean {r['bf16_vs_f32_mean_deg']:.2f} deg")
+                extra += (
+                    f"  bf16 vs f32 sample: max|d| {r['bf16_vs_f32_max_abs']:.3f}, "
+                    f"mean {r['bf16_vs_f32_mean_deg']:.2f} deg"
+                )
             print(
                 f"{impl:>15} {r['T']:>7} {r['windows']:>5} {r['padded_windows']:>5} "
                 f"{r['reverse_steps']:>5} {r['fps_max']:>8.1f} {r['fps_median']:>7.1f} "
@@ -530,11 +539,13 @@ def main(argv: list[str] | None = None) -> int:
             if args.hour:
                 per_step = r["min_s"] / r["reverse_steps"]
                 est = per_step * 49
-                print(f"    one hour, 49 reverse steps (estimate): {est / 60:.1f} min = "
-                      f"{T / est:.1f} frames/s; peak RSS {r['peak_rss_mib']:.0f} MiB, "
-                      f"{r['peak_rss_mib'] - r['rss_model_mib']:.0f} MiB above the RSS before "
-                      f"sampling ({(r['peak_rss_mib'] - r['rss_model_mib']) / (T / 1000):.1f} "
-                      f"MiB per 1000 frames)")
+                print(
+                    f"    one hour, 49 reverse steps (estimate): {est / 60:.1f} min = "
+                    f"{T / est:.1f} frames/s; peak RSS {r['peak_rss_mib']:.0f} MiB, "
+                    f"{r['peak_rss_mib'] - r['rss_model_mib']:.0f} MiB above the RSS before "
+                    f"sampling ({(r['peak_rss_mib'] - r['rss_model_mib']) / (T / 1000):.1f} "
+                    f"MiB per 1000 frames)"
+                )
             if args.json:
                 print(json.dumps(r))
     print(f"load average at end: {load():.1f}")
