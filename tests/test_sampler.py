@@ -276,3 +276,23 @@ def test_bad_options_raise():
         SM.num_reverse_steps("official", 1)
     with pytest.raises(ValueError, match="stride"):
         SM.plan_windows(100, 41, 0)
+
+
+def test_ddpm_keeps_the_learned_variance_in_range_official_does_not():
+    # v = 20 (seen at small t from an undertrained model) lies far outside the learned range
+    # [-1, 1]; ddpm clips it to beta_t, the official rule keeps the improved-diffusion formula
+    # (frac = (v + 1) / 2 extrapolated), which the official script would also compute.
+    sched = S.sampling_schedule(CONFIG, 50)
+    x = jnp.zeros((1, W, J, C))
+    out = jnp.concatenate([jnp.zeros((1, W, J, C)), jnp.full((1, W, J, C), 20.0)], axis=-1)
+    i = jnp.asarray([1])
+    beta = float(sched.betas[1])
+    beta_tilde = float(np.exp(sched.posterior_log_variance_clipped[1]))
+    _, var_ddpm = SM.step_proposal(sched, x, i, out, SM.StepOptions(rule="ddpm"))
+    _, var_off = SM.step_proposal(sched, x, i, out, SM.StepOptions(rule="official"))
+    # float32 exp(log beta): relative rounding ~1e-7; 1e-5 leaves margin.
+    np.testing.assert_allclose(np.asarray(var_ddpm), beta, rtol=1e-5)
+    frac = 10.5
+    expected_off = np.exp(frac * np.log(beta) + (1 - frac) * np.log(beta_tilde))
+    np.testing.assert_allclose(np.asarray(var_off), expected_off, rtol=1e-4)
+    assert expected_off > 10 * beta  # the extrapolation the clip guards against

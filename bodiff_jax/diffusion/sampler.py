@@ -17,7 +17,8 @@ Step rules (`rule`), each a pure function of one chunk of windows:
 - "official": ancestral posterior-mean step with the learned variance, x0 clipped (by the
   caller's clip_x0); noise only at reverse-step positions p <= num_reverse - 50 (p = 0 is the
   first, noisiest step), so never in the 49-step run of "ddim50".
-- "ddpm": the same step with noise at every step but the last (t != 0).
+- "ddpm": the same step with noise at every step but the last (t != 0), the learned variance
+  clipped to its range [beta_tilde_t, beta_t] (v in [-1, 1]).
 - "ddim": improved-diffusion's ddim_sample: eps re-derived from the (clipped) x0,
   x_{t-1} = sqrt(abar_{t-1}) x0 + sqrt(1 - abar_{t-1} - sigma^2) eps + sigma z,
   sigma = eta sqrt((1 - abar_{t-1}) / (1 - abar_t)) sqrt(1 - abar_t / abar_{t-1}).
@@ -244,6 +245,11 @@ def step_proposal(sched: Schedule, x_w: jax.Array, i: jax.Array, out: jax.Array,
     """One chunk's proposal for x_{t-1}: (mean (B, W, J, C), variance (B, W, J, C) or a
     broadcastable scalar) from x_t windows and the network output at respaced index i."""
     eps, v = split_model_output(out, x_w.shape[-1], opts.learn_sigma)
+    if opts.rule == "ddpm" and v is not None:
+        # Keep the learned variance inside its range [beta_tilde_t, beta_t]: an undertrained
+        # model's v at small t (measured 5-22 on a CPU-trained one) extrapolates the log
+        # interpolation to variances ~1e3 x beta_t, and the ancestral chain explodes.
+        v = jnp.clip(v, -1.0, 1.0)
     pmv = p_mean_variance(sched, x_w, i, eps, v, clip_x0=opts.clip_x0, predict=opts.predict)
     if opts.rule in ("official", "ddpm"):
         return pmv["mean"], pmv["variance"]
