@@ -1,0 +1,189 @@
+"""The streaming core: DeviceFrames -> full-body PoseRecords, one frame at a time.
+
+Per frame: device poses -> tracked joints in the training frame (`DeviceAdapter`, calibrated)
+-> the 54-D sparse frame (`TrackerSignal`) -> ``streamer.push`` (an `inference.Streamer` or
+anything with ``push(sparse (54,)) -> (22, 6)`` and ``reset()``) -> local 6D rotations ->
+forward kinematics on the default skeleton, translated so that the head joint sits on the
+tracked head. The first frame has no predecessor (no rotation velocity) and gets no pose.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable, Iterable, Iterator
+
+import numpy as np
+
+from bodiff_jax import skeleton as sk
+from bodiff_jax.vr.adapter import DeviceAdapter
+from bodiff_jax.vr.calibration import Calibration, CalibrationError, calibrate, reference_pose
+from bodiff_jax.vr.geometry import forward_kinematics_np, sixd_to_matrix_gs
+from bodiff_jax.vr.resample import OK, DeviceFrame
+from bodiff_jax.vr.tracker_signal import TrackerSignal
+
+
+@dataclasses.dataclass
+class PoseRecord:
+    """One output frame: frame index, time t (s), status (3,) int8 per device (vr.STATUS_NAMES),
+    sparse (54,) the model input, local6d (22, 6), positions (22, 3) (training frame, head on
+    the tracked head), compute_ms (Streamer.push until the pose is on the host), pipeline_ms
+    (device poses to pose record)."""
+
+    frame: int
+    t: float
+    status: np.ndarray
+    sparse: np.ndarray
+    local6d: np.ndarray
+    positions: np.ndarray
+    compute_ms: float
+    pipeline_ms: float
+
+
+def pose_positions(local6d: np.ndarray, head_position: np.ndarray) -> np.ndarray:
+    """Local 6D (22, 6) -> joint positions (22, 3) of the default skeleton (Gram-Schmidt
+    decoding), translated so that the head joint sits at head_position (3,)."""
+    _, pos = forward_kinematics_np(sixd_to_matrix_gs(local6d))
+    return pos + (np.asarray(head_position) - pos[sk.HEAD])
+
+
+class StreamPipeline:
+    """DeviceFrames -> PoseRecords: adapter -> TrackerSignal -> Streamer -> FK.
+
+    push(frame) -> list of records (empty for the first frame, while calibrating, or when the
+    frame starts a restarted grid). calibrate_seconds > 0: the first frames (that long) are
+    used to estimate a calibration (vr.calibrate, `calibration_pose`, `scale_from`; retried on
+    the next frames while the user moves), then streamed with it. on_message: a callable(str).
+    """
+
+    def __init__(
+        self,
+        streamer,
+        adapter: DeviceAdapter,
+        *,
+        calibrate_seconds: float = 0.0,
+        calibration_pose: str = "T",
+        scale_from: str = "head",
+        on_message: Callable[[str], None] | None = None,
+        on_calibrated: Callable[[Calibration, dict], None] | None = None,
+    ):
+        self.streamer = streamer
+        self.adapter = adapter
+        self.signal = TrackerSignal(first_frame="skip")
+        self.calibrate_seconds = float(calibrate_seconds)
+        self.calibration_pose, self.scale_from = calibration_pose, scale_from
+        self._msg = on_message or (lambda m: None)
+        self._on_calibrated = on_calibrated
+        self._calib_buffer: list[DeviceFrame] = []
+        self.calibration_report: dict | None = None
+        self.calibrating = self.calibrate_seconds > 0
+
+    def push(self, frame: DeviceFrame) -> list[PoseRecord]:
+        if self.calibrating:
+            return self._calibration_step(frame)
+        rec = self._process(frame)
+        return [] if rec is None else [rec]
+
+    def finish(self) -> list[PoseRecord]:
+        if self.calibrating:
+            self._msg(f"input ended while calibrating ({len(self._calib_buffer)} frames): no "
+                      "calibration, nothing streamed")
+        return []
+
+    def _calibration_step(self, frame: DeviceFrame) -> list[PoseRecord]:
+        buf = self._calib_buffer
+        if frame.restart:
+            buf.clear()
+        if not buf or frame.t - buf[0].t + 1e-9 < self.calibrate_seconds:
+            buf.append(frame)  # the calibration window: frames within the first seconds
+            return []
+        good = [f for f in buf if np.all(f.status == OK)]
+        try:
+            if len(good) < max(2, len(buf) // 2):
+                raise CalibrationError("devices were not tracked during calibration")
+            cal, report = calibrate(
+                self.adapter,
+                np.stack([f.positions for f in good]),
+                np.stack([f.quats for f in good]),
+                pose=self.calibration_pose,
+                scale_from=self.scale_from,
+            )
+        except CalibrationError as err:
+            self._msg(f"calibration at t={frame.t:.2f} s failed: {err}; trying again")
+            del buf[: max(1, len(buf) // 2)]
+            buf.append(frame)
+            return []
+        self.adapter = self.adapter.with_calibration(cal)
+        self.calibration_report = report
+        self.calibrating = False
+        self._msg(
+            f"calibrated from {report['frames']} frames ({report['pose']}-pose): scale "
+            f"{report['scale']:.3f} (user about {report['user_height_m']:.2f} m), yaw "
+            f"{report['yaw_deg']:.1f} deg, floor {report['floor']:.3f}, residuals "
+            + ", ".join(f"{k} {v * 100:.1f} cm" for k, v in report["residual_m"].items()))
+        if self._on_calibrated is not None:
+            self._on_calibrated(cal, report)
+        frames, self._calib_buffer = buf + [frame], []
+        out = []
+        for f in frames:
+            rec = self._process(f)
+            if rec is not None:
+                out.append(rec)
+        return out
+
+    def _process(self, frame: DeviceFrame) -> PoseRecord | None:
+        t_start = time.perf_counter()
+        if frame.restart:
+            self.signal.reset()
+            self.streamer.reset()
+        rot, pos = self.adapter.joints_from_devices(frame.positions, frame.quats)
+        sparse = self.signal.push(rot, pos)
+        if sparse is None:
+            return None
+        t_model = time.perf_counter()
+        local6d = np.asarray(self.streamer.push(sparse.astype(np.float32)), np.float64)
+        compute_ms = (time.perf_counter() - t_model) * 1e3
+        positions = pose_positions(local6d, pos[0])
+        return PoseRecord(frame.index, frame.t, frame.status.copy(), sparse, local6d, positions,
+                          compute_ms, (time.perf_counter() - t_start) * 1e3)
+
+
+def stream_records(
+    pipeline: StreamPipeline,
+    frames: Iterable[DeviceFrame],
+    *,
+    max_records: int | None = None,
+    pacer=None,
+) -> Iterator[PoseRecord]:
+    """The records of frames as they come, then those of pipeline.finish(); stops (without
+    finish) once `max_records` are out. pacer: an object with ``wait(t)`` called before each
+    frame (`sources.RealtimePacer` replays at the frames' own speed), or None."""
+    count = 0
+    for frame in frames:
+        if pacer is not None:
+            pacer.wait(frame.t)
+        for rec in pipeline.push(frame):
+            yield rec
+            count += 1
+            if max_records is not None and count >= max_records:
+                return
+    yield from pipeline.finish()
+
+
+def run_frames(pipeline: StreamPipeline, frames: Iterable[DeviceFrame]) -> list[PoseRecord]:
+    """All records of an iterable of frames (then pipeline.finish())."""
+    return list(stream_records(pipeline, frames))
+
+
+def warm_up(streamer, pushes: int = 2) -> float:
+    """Compiles the Streamer's programs (cold and warm-start) on a T-pose signal, then resets
+    it. Returns the seconds it took."""
+    rot, pos = reference_pose("T")
+    idx = list(sk.TRACKED_JOINTS)
+    sig = TrackerSignal(first_frame="zero_velocity")
+    frame = sig.push(rot[idx], pos[idx]).astype(np.float32)
+    t0 = time.perf_counter()
+    for _ in range(pushes):
+        np.asarray(streamer.push(frame))
+    streamer.reset()
+    return time.perf_counter() - t0

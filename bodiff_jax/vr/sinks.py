@@ -1,0 +1,152 @@
+"""Output sinks of a pose stream: JSON lines and the npy-stream binary format.
+
+One record a frame:
+* JSON lines (`JsonlWriter`): ``{"frame": k, "t": seconds, "status": {"head": "ok",
+  "left": "held", "right": "ok"}, "rot6d": 22 x 6 (or "rot_aa": 22 x 3 with rotations "aa"),
+  "positions": 22 x 3, "compute_ms": model time}``. Rotations are local (root = global
+  orientation in the training frame), 6D = the first two columns of R. Positions are metres in
+  the training frame at the default skeleton's size (positions frame "training") or mapped back
+  into the input convention's world at the user's size ("device").
+* npy-stream (`NpyStreamWriter`): 8 bytes magic ``BDSTRM01``, a uint32 little-endian header
+  length H, H bytes of UTF-8 JSON (fields and shapes, status names, joint names, t0, fps,
+  frames), then one record per frame of ``record_floats`` little-endian float32 values: frame
+  index, t - t0 (seconds), status (3 codes: 0 ok, 1 interpolated, 2 held, 3 lost), compute_ms,
+  rotations (22 x 6 or 22 x 3), positions (22 x 3). `read_npy_stream` reads it back.
+
+Writers flush per record (a live stream can be followed; an interrupted run leaves the complete
+records so far), so they write to an open stream, not atomically.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import struct
+from collections.abc import Callable
+from typing import Any, BinaryIO, TextIO
+
+import numpy as np
+
+from bodiff_jax import skeleton as sk
+from bodiff_jax.vr.conventions import DEVICES
+from bodiff_jax.vr.geometry import matrix_to_axis_angle_np, sixd_to_matrix_gs
+from bodiff_jax.vr.pipeline import PoseRecord
+from bodiff_jax.vr.resample import STATUS_NAMES
+
+NPY_STREAM_MAGIC = b"BDSTRM01"
+ROTATIONS = ("6d", "aa")
+POSITION_FRAMES = ("training", "device")
+
+
+class RecordConverter:
+    """Record -> output arrays (rotations as 6D or axis-angle, positions in a frame).
+
+    adapter_fn: returns the current DeviceAdapter (it changes once a calibration is found);
+    used for positions frame "device" only."""
+
+    def __init__(self, rotations: str, positions_frame: str, adapter_fn: Callable[[], Any]):
+        if rotations not in ROTATIONS:
+            raise ValueError(f"rotations must be one of {ROTATIONS}, got {rotations!r}")
+        if positions_frame not in POSITION_FRAMES:
+            raise ValueError(f"positions frame must be one of {POSITION_FRAMES}")
+        self.rotations, self.positions_frame, self._adapter = rotations, positions_frame, adapter_fn
+
+    def rot(self, rec: PoseRecord) -> np.ndarray:
+        if self.rotations == "6d":
+            return rec.local6d
+        return matrix_to_axis_angle_np(sixd_to_matrix_gs(rec.local6d))
+
+    def positions(self, rec: PoseRecord) -> np.ndarray:
+        if self.positions_frame == "training":
+            return rec.positions
+        return self._adapter().positions_to_device(rec.positions)
+
+
+class JsonlWriter:
+    """One JSON object per line (flushed per record)."""
+
+    def __init__(self, stream: TextIO, conv: RecordConverter, *, digits: int = 6):
+        self.stream, self.conv, self.digits = stream, conv, digits
+
+    def write(self, rec: PoseRecord) -> None:
+        d = self.digits
+        key = "rot6d" if self.conv.rotations == "6d" else "rot_aa"
+        out = {
+            "frame": int(rec.frame),
+            "t": round(float(rec.t), 6),
+            "status": {n: STATUS_NAMES[int(s)] for n, s in zip(DEVICES, rec.status)},
+            key: np.round(self.conv.rot(rec), d).tolist(),
+            "positions": np.round(self.conv.positions(rec), d).tolist(),
+            "compute_ms": round(float(rec.compute_ms), 3),
+        }
+        self.stream.write(json.dumps(out, separators=(",", ":")) + "\n")
+        self.stream.flush()
+
+    def close(self) -> None:
+        self.stream.flush()
+
+
+class NpyStreamWriter:
+    """The npy-stream binary format (module docstring); the header is written with the first
+    record (it holds t0)."""
+
+    def __init__(self, stream: BinaryIO, conv: RecordConverter, *, meta: dict):
+        self.stream, self.conv, self.meta = stream, conv, meta
+        self.rot_shape = [22, 6] if conv.rotations == "6d" else [22, 3]
+        self.fields = [("frame", []), ("t", []), ("status", [3]), ("compute_ms", []),
+                       ("rot6d" if conv.rotations == "6d" else "rot_aa", self.rot_shape),
+                       ("positions", [22, 3])]
+        self.record_floats = sum(int(np.prod(s)) if s else 1 for _, s in self.fields)
+        self.t0: float | None = None
+
+    def _header(self, t0: float) -> bytes:
+        head = {
+            "format": "bodiff-npy-stream", "version": 1, "dtype": "<f4",
+            "record_floats": self.record_floats,
+            "fields": [{"name": n, "shape": s} for n, s in self.fields],
+            "status_names": list(STATUS_NAMES), "devices": list(DEVICES),
+            "joint_names": list(sk.JOINT_NAMES), "t0": t0,
+            "rotations": "local (root: global orientation, training frame); 6D = first two "
+                         "columns of R; aa = axis-angle radians",
+            **self.meta,
+        }
+        body = json.dumps(head).encode()
+        body += b" " * ((-(len(NPY_STREAM_MAGIC) + 4 + len(body))) % 16)
+        return NPY_STREAM_MAGIC + struct.pack("<I", len(body)) + body
+
+    def write(self, rec: PoseRecord) -> None:
+        if self.t0 is None:
+            self.t0 = float(rec.t)
+            self.stream.write(self._header(self.t0))
+        vals = np.concatenate([
+            [rec.frame, rec.t - self.t0], rec.status.astype(np.float64), [rec.compute_ms],
+            self.conv.rot(rec).reshape(-1), self.conv.positions(rec).reshape(-1)])
+        self.stream.write(vals.astype("<f4").tobytes())
+        self.stream.flush()
+
+    def close(self) -> None:
+        self.stream.flush()
+
+
+def read_npy_stream(source: str | os.PathLike | bytes) -> tuple[dict, dict[str, np.ndarray]]:
+    """Reads an npy-stream file (or its bytes) -> (header, dict of arrays (K, ...) by field).
+    A truncated last record is ignored."""
+    if isinstance(source, bytes):
+        data = source
+    else:
+        with open(os.fspath(source), "rb") as f:
+            data = f.read()
+    if data[:8] != NPY_STREAM_MAGIC:
+        raise ValueError("not an npy-stream (bad magic)")
+    (hlen,) = struct.unpack("<I", data[8:12])
+    header = json.loads(data[12 : 12 + hlen].decode())
+    n = header["record_floats"]
+    raw = data[12 + hlen :]
+    body = np.frombuffer(raw[: len(raw) // (4 * n) * (4 * n)], "<f4").reshape(-1, n)
+    out, col = {}, 0
+    for f in header["fields"]:
+        size = int(np.prod(f["shape"])) if f["shape"] else 1
+        arr = body[:, col : col + size]
+        out[f["name"]] = arr.reshape((-1, *f["shape"])) if f["shape"] else arr[:, 0]
+        col += size
+    return header, out
