@@ -12,26 +12,8 @@ milliseconds, so the sampler has to give well over 10 batches/s at 512 to stay o
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import sys
 import time
-
-
-def machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    return (
-        f"{platform.system()} {platform.release()} {platform.machine()}, {cpu}, "
-        f"{os.cpu_count()} CPUs visible, Python {platform.python_version()}"
-    )
 
 
 def bench(sampler, seconds: float) -> tuple[float, int]:
@@ -52,12 +34,13 @@ def main(argv: list[str] | None = None) -> int:
 
     from bodiff_jax.data.prepare import open_split, prepare_synthetic_default
     from bodiff_jax.data.windows import WindowSampler
+    from bodiff_jax.machine import describe
 
     t0 = time.perf_counter()
     out = prepare_synthetic_default(progress=False)
     ready = time.perf_counter() - t0
     split = open_split(out, "train")
-    print(f"machine: {machine()}")
+    print(f"machine: {describe()}")
     print(f"data: {split!r} (prepare_synthetic_default: {ready:.1f} s, imports included)")
     print(f"{'batch':>6} {'storage':>8} {'batches/s':>10} {'samples/s':>11} {'ms/batch':>9}")
     for bs in args.batch_sizes:

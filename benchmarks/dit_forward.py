@@ -29,8 +29,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import statistics
 import sys
 import time
@@ -44,28 +42,11 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-
-def machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    devs = ", ".join(sorted({d.device_kind for d in jax.devices()}))
-    return (
-        f"{platform.system()} {platform.machine()}, {cpu}, {os.cpu_count()} CPUs visible, "
-        f"jax {jax.__version__} on {jax.default_backend()} ({devs})"
-    )
+from bodiff_jax.machine import describe, load_average
 
 
 def load() -> str:
-    try:
-        return "load average " + " ".join(f"{x:.1f}" for x in os.getloadavg())
-    except OSError:
-        return "load average n/a"
+    return f"load average {load_average():.1f}"
 
 
 def window_flops(config) -> float:
@@ -208,7 +189,7 @@ def main(argv: list[str] | None = None) -> int:
 
     config = DiTConfig.official()
     flops = window_flops(config)
-    print(f"machine: {machine()}")
+    print(f"machine: {describe()}")
     print(f"{load()} (start)")
     if not args.no_torch:
         try:
@@ -249,7 +230,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{'% peak':>7s} {'cpu ms/win':>10s} {'% cpu-peak':>10s} {'vs torch':>8s}"
         )
         row = {"batch": batch, "gemm_peak_gflops": peak_gflops,
-               "gemm_peak_cpu_gflops": peak_cpu_gflops, "load": os.getloadavg()[0]}  # fmt: skip
+               "gemm_peak_cpu_gflops": peak_cpu_gflops, "load": load_average()}  # fmt: skip
         torch_min = min(timers["torch"].wall) if "torch" in timers else None
         for name, tm in timers.items():
             best, med, cpu = min(tm.wall), statistics.median(tm.wall), min(tm.cpu)

@@ -44,72 +44,18 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
-import resource
 import statistics
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+from bodiff_jax.machine import describe, gemm_peak_gflops, load_average, peak_rss_mib
+
 HERE = Path(__file__).resolve().parent
 JAX_IMPLS = ("fast", "fast-bf16", "reference")
 TORCH_IMPLS = ("torch", "torch-index_add", "torch-1thr")
 HOUR_FRAMES = 216_000
-
-
-def machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    import jax
-
-    devs = ", ".join(sorted({d.device_kind for d in jax.devices()}))
-    return (
-        f"{platform.system()} {platform.machine()}, {cpu}, {os.cpu_count()} CPUs visible, "
-        f"jax {jax.__version__} on {jax.default_backend()} ({devs})"
-    )
-
-
-def load() -> float:
-    try:
-        return os.getloadavg()[0]
-    except OSError:
-        return float("nan")
-
-
-def gemm_peak(n: int = 1536, repeats: int = 5) -> float:
-    """float32 GFLOP/s of an n x n x n jitted matmul, best of `repeats`."""
-    import jax
-    import jax.numpy as jnp
-
-    a = jnp.ones((n, n), jnp.float32) * 0.5
-    f = jax.jit(lambda x, y: x @ y)
-    f(a, a).block_until_ready()
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        f(a, a).block_until_ready()
-        best = min(best, time.perf_counter() - t0)
-    return 2 * n**3 / best / 1e9
-
-
-def rss_mib() -> float:
-    """Peak resident memory of this process in MiB: VmHWM (resettable), else ru_maxrss."""
-    try:
-        with open("/proc/self/status") as f:
-            for line in f:
-                if line.startswith("VmHWM:"):
-                    return int(line.split()[1]) / 1024.0
-    except OSError:
-        pass
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
 
 
 def current_rss_mib() -> float:
@@ -231,7 +177,7 @@ def child_jax(args) -> dict:
 
     first_s, times, cpu = _timed(run, args.repeats)
     compile_s = _COMPILE_SECONDS[0]  # every compile so far happened in the first call
-    peak = rss_mib()
+    peak = peak_rss_mib()
     out = np.asarray(holder["first"])
     assert np.all(np.isfinite(out)), "non-finite sample"
     traces = inference.TRACE_COUNTS["sample"]
@@ -258,7 +204,7 @@ def child_jax(args) -> dict:
         "rss_model_mib": rss_model,
         "peak_rss_mib": peak,
         "peak_is_sampling_only": peak_reset,
-        "load": load(),
+        "load": load_average(),
     }
     # Another length of the same window bucket must reuse the program (no new trace).
     same_bucket = [
@@ -295,12 +241,13 @@ def child_torch(args) -> dict:
         torch.set_num_threads(1)
     elif args.torch_threads:
         torch.set_num_threads(args.torch_threads)
-    model = ts.official_model()
+    device = "cuda" if torch.cuda.is_available() else "cpu"
+    model = ts.official_model().to(device)
     peak_reset = reset_peak_rss()
     rss_model = current_rss_mib()
     T = args.T
     sparse, noise = _inputs(T)
-    sparse_t, noise_t = torch.from_numpy(sparse), torch.from_numpy(noise)
+    sparse_t, noise_t = torch.from_numpy(sparse).to(device), torch.from_numpy(noise).to(device)
     fusion = "index_add" if args.child == "torch-index_add" else "dense"
     chunk = args.window_chunk or 256
 
@@ -308,7 +255,7 @@ def child_torch(args) -> dict:
         ts.sample_official(
             model, sparse_t, noise_t, steps=args.steps, stride=args.stride, chunk=chunk,
             fusion=fusion,
-        )  # fmt: skip
+        ).cpu()  # fmt: skip  (.cpu(): waits for a GPU to finish)
 
     first_s, times, cpu = _timed(run, args.torch_repeats)
     n = len(ts.window_starts(T, 41, args.stride))
@@ -332,10 +279,10 @@ def child_torch(args) -> dict:
         "fps_cpu_time": T * (os.cpu_count() or 1) / min(cpu),
         "ms_per_window_forward": 1e3 * best / (n_rev * n),
         "rss_model_mib": rss_model,
-        "peak_rss_mib": rss_mib(),
+        "peak_rss_mib": peak_rss_mib(),
         "peak_is_sampling_only": peak_reset,
         "threads": torch.get_num_threads(),
-        "load": load(),
+        "load": load_average(),
     }
 
 
@@ -362,7 +309,7 @@ def compile_check(args) -> None:
             first = time.perf_counter() - t0
             print(
                 f"  {impl:9s} T=400 steps {steps:2d}: compile {_COMPILE_SECONDS[0]:4.1f} s "
-                f"(trace + lower + XLA), first call {first:5.1f} s; load {load():.1f}",
+                f"(trace + lower + XLA), first call {first:5.1f} s; load {load_average():.1f}",
                 flush=True,
             )
     before = inference.TRACE_COUNTS["sample"]
@@ -466,9 +413,9 @@ def main(argv: list[str] | None = None) -> int:
         print("RESULT " + json.dumps(fn(args)), flush=True)
         return 0
 
-    print(f"machine: {machine()}")
-    print(f"load average at start: {load():.1f}")
-    print(f"float32 GEMM peak (1536^3 matmul): {gemm_peak():.0f} GFLOP/s")
+    print(f"machine: {describe()}")
+    print(f"load average at start: {load_average():.1f}")
+    print(f"float32 GEMM peak (1536^3 matmul): {gemm_peak_gflops():.0f} GFLOP/s")
     if args.compile_check:
         compile_check(args)
         return 0
@@ -548,7 +495,7 @@ def main(argv: list[str] | None = None) -> int:
                 )
             if args.json:
                 print(json.dumps(r))
-    print(f"load average at end: {load():.1f}")
+    print(f"load average at end: {load_average():.1f}")
     return 0 if results else 1
 
 

@@ -23,8 +23,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import subprocess
 import sys
 import time
@@ -35,26 +33,10 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from bodiff_jax.machine import describe, load_average
+
 # (steps, warm_start, warm_start_frac): the paper's 50 steps, then fast modes
 SETTINGS = [(50, False, 0.3), (10, False, 0.3), (10, True, 0.3), (5, True, 0.4)]
-
-
-def machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    import jax
-
-    devs = ", ".join(sorted({d.device_kind for d in jax.devices()}))
-    return (f"{platform.system()} {platform.machine()}, {cpu}, {os.cpu_count()} CPUs visible, "
-            f"jax {jax.__version__} on {jax.default_backend()} ({devs}), "
-            f"load average {os.getloadavg()[0]:.1f}")
 
 
 def _stats(ms: list[float]) -> str:
@@ -150,7 +132,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     from bodiff_jax.models import DiTConfig
 
-    print("machine:", machine())
+    print("machine:", describe())
     print("caveat: a shared machine; other jobs' load inflates these figures (upper bounds).")
     tiny_frames = 40 if args.quick else args.frames
     bench_compute("tiny DiT", DiTConfig.tiny(), tiny_frames, SETTINGS)
@@ -160,7 +142,7 @@ def main(argv=None) -> int:
     print("\n[end-to-end through `bodiff stream` (stdin -> stdout, closed loop)]")
     for steps, warm in ((50, False), (10, True)):
         bench_end_to_end(tiny_frames, steps, warm)
-    print("\nload average at the end:", f"{os.getloadavg()[0]:.1f}")
+    print("\nload average at the end:", f"{load_average():.1f}")
     return 0
 
 

@@ -28,8 +28,6 @@ Prints the machine and the load average: on a shared machine the figures are upp
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -39,6 +37,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from bodiff_jax.machine import describe, load_average
+
 # name -> (steps, warm_start, warm_start_frac, compute_dtype)
 MODES = {
     "paper 50": (50, False, 1.0, "float32"),
@@ -47,31 +47,6 @@ MODES = {
     "fast-bf16": (10, True, 0.1, "bfloat16"),
 }
 BUDGET_MS = 1000.0 / 60.0
-
-
-def machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    import jax
-
-    devs = ", ".join(sorted({d.device_kind for d in jax.devices()}))
-    return (
-        f"{platform.system()} {platform.machine()}, {cpu}, {os.cpu_count()} CPUs visible, "
-        f"jax {jax.__version__} on {jax.default_backend()} ({devs})"
-    )
-
-
-def load() -> float:
-    try:
-        return os.getloadavg()[0]
-    except OSError:
-        return float("nan")
 
 
 def make_streamer(params, config, mode: str, diffusion_config=None):
@@ -121,7 +96,7 @@ def bench_latency(frames: int, modes) -> None:
     sparse = (rng.standard_normal((frames + 1, 54)) * 0.3).astype(np.float32)
     print(
         f"\n[latency] official-size DiT ({models.count_params(params) / 1e6:.2f} M, random "
-        f"init), {frames} pushes per mode; load {load():.1f}"
+        f"init), {frames} pushes per mode; load {load_average():.1f}"
     )
     for mode in modes:
         n = min(frames, 6) if MODES[mode][0] >= 50 else frames  # 49 calls a push: a few
@@ -132,7 +107,7 @@ def bench_latency(frames: int, modes) -> None:
             f"  {mode:10s} {fmt_ms(ms)}  [setup+compile+run {time.perf_counter() - t0:.0f} s]",
             flush=True,
         )
-    print(f"  load average now {load():.1f}")
+    print(f"  load average now {load_average():.1f}")
 
 
 def _placed(rot6d, sparse, offsets):
@@ -161,7 +136,7 @@ def bench_accuracy(args) -> None:
         f"\n[accuracy] CPU-size BoDiffusion (DiT {cfg.width} x {cfg.depth}, predict "
         f"{dc.predict}), {info['steps']} training steps"
         f"{' (reused)' if info.get('reused') else ''}; synthetic test split, "
-        f"{args.sequences} sequences x <= {args.frames} frames; load {load():.1f}"
+        f"{args.sequences} sequences x <= {args.frames} frames; load {load_average():.1f}"
     )
     rows: dict[str, list[dict]] = {}
     lat: dict[str, list[np.ndarray]] = {}
@@ -223,13 +198,13 @@ def main(argv=None) -> int:
     ap.add_argument("--no-latency", action="store_true")
     ap.add_argument("--modes", nargs="+", default=list(MODES), choices=list(MODES))
     args = ap.parse_args(argv)
-    print("machine:", machine())
-    print(f"load average at start: {load():.1f} (a shared machine: figures are upper bounds)")
+    print("machine:", describe())
+    print(f"load average at start: {load_average():.1f} (a shared machine: figures are upper bounds)")
     if not args.no_latency:
         bench_latency(args.latency_frames, args.modes)
     if not args.no_accuracy:
         bench_accuracy(args)
-    print(f"\nload average at end: {load():.1f}")
+    print(f"\nload average at end: {load_average():.1f}")
     return 0
 
 

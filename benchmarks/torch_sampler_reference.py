@@ -85,21 +85,25 @@ def sample_official(
     fusion: str = "dense",
     generator: torch.Generator | None = None,
 ) -> torch.Tensor:
-    """sparse (T, 54), x_init (T, J, 6) the starting noise -> x_0 (T, J, 6), T >= window."""
-    tb = {k: torch.tensor(v) for k, v in respaced_tables(steps).items()}
+    """sparse (T, 54), x_init (T, J, 6) the starting noise -> x_0 (T, J, 6), T >= window.
+    Runs on x_init's device (the model must be there too)."""
+    dev = x_init.device
+    tb = {k: torch.tensor(v, device=dev) for k, v in respaced_tables(steps).items()}
     f32 = {k: v.float() for k, v in tb.items() if k != "timestep"}
     num_frames = x_init.shape[0]
-    starts = torch.as_tensor(window_starts(num_frames, window, stride))
-    idx = starts[:, None] + torch.arange(window)  # (n, W)
+    starts = torch.as_tensor(window_starts(num_frames, window, stride), device=dev)
+    idx = starts[:, None] + torch.arange(window, device=dev)  # (n, W)
     n = idx.shape[0]
-    count = torch.zeros(num_frames).index_add_(0, idx.reshape(-1), torch.ones(idx.numel()))
+    count = torch.zeros(num_frames, device=dev).index_add_(
+        0, idx.reshape(-1), torch.ones(idx.numel(), device=dev)
+    )
     count = count[:, None, None]
     sp_w = sparse[idx]  # (n, W, 54)
     n_rev = (999 * steps) // 1000
     x = x_init.clone()
     for p in range(n_rev):
         i = n_rev - 1 - p
-        t = torch.full((min(chunk, n),), int(tb["timestep"][i]), dtype=torch.long)
+        t = torch.full((min(chunk, n),), int(tb["timestep"][i]), dtype=torch.long, device=dev)
         means, variances = [], []
         for c0 in range(0, n, chunk):  # the network on all windows, `chunk` at a time
             x_w = x[idx[c0 : c0 + chunk]]  # (b, W, J, 6)
@@ -112,7 +116,7 @@ def sample_official(
         mean_w, var_w = torch.cat(means), torch.cat(variances)  # (n, W, J, 6)
         if fusion == "dense":  # official: a (windows, T, ...) tensor per step
             big = x.new_zeros((n,) + x.shape)
-            rows = torch.arange(n)[:, None].expand_as(idx)
+            rows = torch.arange(n, device=dev)[:, None].expand_as(idx)
             big[rows, idx] = mean_w
             sum_mean = big.sum(0)
             big.zero_()
@@ -127,7 +131,7 @@ def sample_official(
             raise ValueError(f"fusion must be 'dense' or 'index_add', got {fusion!r}")
         x = sum_mean / count
         if p <= n_rev - NOISE_OFFSET:  # never in a 49-step run
-            z = torch.randn(x.shape, generator=generator)
+            z = torch.randn(x.shape, generator=generator, device=dev)
             x = x + torch.sqrt(sum_var) / count * z
     return x
 

@@ -26,25 +26,16 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from bodiff_jax.machine import cpu_model, describe, load_average
+
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # torch_reference beside this file
 
 
 def machine_info() -> dict:
-    cpu = platform.processor() or "?"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    try:
-        load = os.getloadavg()[0]
-    except OSError:
-        load = float("nan")
-    return {"cpu": cpu, "cores": os.cpu_count(), "load_1min": round(load, 2),
+    """The machine as JSON fields (the bodiff_jax.machine figures)."""
+    return {"cpu": cpu_model(), "cores": os.cpu_count(), "load_1min": round(load_average(), 2),
             "python": platform.python_version(), "jax": jax.__version__,
-            "jax_devices": [str(d) for d in jax.devices()]}
+            "jax_devices": [str(d) for d in jax.devices()], "describe": describe()}
 
 
 def make_batch(batch: int, window: int, seed: int = 0):
@@ -133,8 +124,7 @@ def main(argv=None) -> int:
     n_params = count_params(jax.eval_shape(lambda: init_params(jax.random.key(0),
                                                                model_config)))
     info = machine_info()
-    print(f"machine: {info['cpu']}, {info['cores']} cores, load {info['load_1min']}; "
-          f"python {info['python']}, jax {info['jax']}")
+    print(f"machine: {info['describe']}")
     print(f"model: DiT {args.model} ({n_params:,} parameters), batch {args.batch}, "
           f"window {model_config.window}; {args.rounds} rounds x {args.steps} steps")
 

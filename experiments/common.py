@@ -27,7 +27,6 @@ import dataclasses
 import io
 import json
 import os
-import platform
 import shutil
 import sys
 import time
@@ -36,6 +35,7 @@ from pathlib import Path
 from typing import Any
 
 from bodiff_jax import evaluate as E
+from bodiff_jax import fileio, machine
 
 DEFAULT_RUNS = Path("runs") / "experiments"
 DEFAULT_BUDGET_S = 180.0
@@ -387,35 +387,16 @@ def fmt(value, decimals: int = 2) -> str:
 
 
 def machine_info() -> str:
-    """CPU model, core count and JAX backend (timings belong with the machine)."""
-    import jax
-
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    dev = jax.devices()[0]
-    load = ""
-    try:
-        load = f", load average {os.getloadavg()[0]:.1f}"
-    except OSError:
-        pass
-    return (f"{cpu}, {os.cpu_count()} CPU cores{load}; JAX {jax.__version__} on "
-            f"{dev.platform} ({getattr(dev, 'device_kind', dev.platform)}); "
-            f"Python {platform.python_version()}")
+    """CPU model, cores, load and JAX backend (timings belong with the machine)."""
+    return machine.describe()
 
 
 def write_table(out: Path, *, title: str, sections: Sequence[str], results: Mapping[str, Any]
                 ) -> tuple[Path, Path]:
     """out/table.md (title + sections) and out/results.json, atomically; prints the table."""
     text = f"# {title}\n\n" + "\n\n".join(s.strip("\n") for s in sections) + "\n"
-    md = E.write_text(out / "table.md", text)
-    js = E.write_json(out / "results.json", {"title": title, **results})
+    md = fileio.write_text(out / "table.md", text)
+    js = fileio.write_json(out / "results.json", {"title": title, **results})
     print(text, flush=True)
     print(f"wrote {md} and {js}", flush=True)
     return md, js

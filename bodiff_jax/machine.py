@@ -1,0 +1,77 @@
+"""The machine a figure was measured on: CPU, cores, load, backend, and a GEMM peak.
+
+Benchmarks and experiment reports print :func:`describe` (and, where a percentage of peak is
+quoted, :func:`gemm_peak_gflops` measured in the same run), so every timing carries its
+machine.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import time
+
+__all__ = ["cpu_model", "describe", "gemm_peak_gflops", "load_average", "peak_rss_mib"]
+
+
+def cpu_model() -> str:
+    """The CPU's model name from /proc/cpuinfo, else what ``platform`` reports."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def load_average() -> float:
+    """The 1-minute load average (NaN where the OS has none)."""
+    try:
+        return os.getloadavg()[0]
+    except OSError:
+        return float("nan")
+
+
+def describe() -> str:
+    """One line: OS, CPU, visible cores, load, JAX version, backend and devices."""
+    import jax
+
+    devices = jax.devices()
+    kinds = ", ".join(sorted({getattr(d, "device_kind", d.platform) for d in devices}))
+    return (
+        f"{platform.system()} {platform.machine()}, {cpu_model()}, {os.cpu_count()} CPUs "
+        f"visible, load average {load_average():.1f}; jax {jax.__version__} on "
+        f"{jax.default_backend()} ({len(devices)} x {kinds}); Python {platform.python_version()}"
+    )
+
+
+def gemm_peak_gflops(n: int = 1536, repeats: int = 5, dtype: str = "float32") -> float:
+    """GFLOP/s of a jitted ``n x n @ n x n`` matmul on the default device, best of ``repeats``."""
+    import jax
+    import jax.numpy as jnp
+
+    a = jnp.full((n, n), 0.5, dtype)
+    matmul = jax.jit(lambda x, y: x @ y)
+    matmul(a, a).block_until_ready()
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        matmul(a, a).block_until_ready()
+        best = min(best, time.perf_counter() - t0)
+    return 2 * n**3 / best / 1e9
+
+
+def peak_rss_mib() -> float:
+    """This process's peak resident memory in MiB (VmHWM, else ``ru_maxrss``)."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
