@@ -39,6 +39,7 @@ import orbax.checkpoint as ocp
 from etils import epath
 
 from bodiff_jax import config as config_lib
+from bodiff_jax import fileio
 
 __all__ = [
     "CheckpointMismatchError",
@@ -119,9 +120,7 @@ def _step_files(step_dir: Path) -> list[Path]:
 def write_manifest(step_dir: Path) -> None:
     files = {str(p.relative_to(step_dir)): {"size": p.stat().st_size, "sha256": _file_digest(p)}
              for p in _step_files(step_dir)}
-    tmp = step_dir / (MANIFEST + ".tmp")
-    tmp.write_text(json.dumps({"files": files}, indent=1))
-    os.replace(tmp, step_dir / MANIFEST)
+    fileio.write_json(step_dir / MANIFEST, {"files": files})
 
 
 def verify_step_dir(step_dir: Path) -> bool:
@@ -321,7 +320,7 @@ class CheckpointStore:
 def restore_step_dir(step_dir: Path, abstract_state,
                      config: config_lib.ExperimentConfig | None = None) -> Restored:
     """Verifies and restores one step directory (see the module docstring for the checks)."""
-    step_dir = Path(step_dir)
+    step_dir = Path(step_dir).absolute()  # Orbax refuses relative paths
     verify_step_dir(step_dir)
     saved_config = read_config(step_dir)
     if config is not None:
@@ -369,7 +368,7 @@ def load_for_inference(path: str | os.PathLike):
     Damaged steps are reported and skipped (not moved); arrays land on the default device."""
     from bodiff_jax import models
 
-    path = Path(path)
+    path = Path(path).absolute()  # Orbax refuses relative paths
     find_checkpoint_dir(path)  # clear errors for a wrong path
     candidates = _candidate_step_dirs(path)
     device = jax.sharding.SingleDeviceSharding(jax.devices()[0])

@@ -19,7 +19,6 @@ from __future__ import annotations
 import dataclasses
 import os
 import re
-import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -28,6 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from bodiff_jax import fileio
 from bodiff_jax.models.dit import DiTConfig, param_shapes
 from bodiff_jax.models.layers import sincos_pos_embed
 
@@ -344,15 +344,7 @@ def _config_from_params(params) -> DiTConfig:
 
 
 def save_official_npz(path, params, config: DiTConfig | None = None) -> Path:
-    """Write the official-layout state dict as an `.npz` (atomic: tmp file, then rename)."""
+    """Write the official-layout state dict as an `.npz` (atomic, see bodiff_jax.fileio)."""
     path = Path(path)
     state = export_official_state_dict(params, config)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp.npz")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **state)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return fileio.write_npz(path, state)

@@ -35,7 +35,6 @@ import hashlib
 import json
 import os
 import sys
-import tempfile
 import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -47,6 +46,7 @@ import numpy as np
 
 from bodiff_jax import kinematics, rotations, tracking
 from bodiff_jax import metrics as metrics_lib
+from bodiff_jax.fileio import write_bytes, write_json, write_text  # re-exported for callers
 from bodiff_jax.metrics import METRIC_KEYS, TABLE1_COLUMNS
 
 __all__ = [
@@ -560,61 +560,6 @@ def evaluate_split(
 
 # ---------------------------------------------------------------------------------------------
 # Writing results
-
-
-def _atomic_write_text(path: Path, text: str) -> None:
-    write_bytes(path, text.encode("utf-8"))
-
-
-def write_bytes(path: str | os.PathLike, data: bytes) -> Path:
-    """Bytes written atomically (tmp file in the same folder, then os.replace) -> path."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give a normal file's mode
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-def _jsonable(obj):
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, (np.floating, np.integer)):
-        return obj.item()
-    if isinstance(obj, Path):
-        return str(obj)
-    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return _jsonable(dataclasses.asdict(obj))
-    return obj
-
-
-def write_json(path: str | os.PathLike, obj) -> Path:
-    """JSON (numpy scalars, paths, dataclasses made plain), written atomically."""
-    path = Path(path)
-    _atomic_write_text(path, json.dumps(_jsonable(obj), indent=1) + "\n")
-    return path
-
-
-def write_text(path: str | os.PathLike, text: str) -> Path:
-    """Text written atomically (tmp file in the same folder, then os.replace)."""
-    path = Path(path)
-    _atomic_write_text(path, text)
-    return path
 
 
 def results_markdown(results: Sequence[EvalResult], *, title: str | None = None,

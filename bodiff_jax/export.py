@@ -27,12 +27,12 @@ from __future__ import annotations
 import io
 import os
 import re
-import tempfile
 from collections.abc import Sequence
 from typing import NamedTuple
 
 import numpy as np
 
+from bodiff_jax import fileio
 from bodiff_jax.skeleton import JOINT_NAMES, SMPL_PARENTS
 
 _AXES = {"X": 0, "Y": 1, "Z": 2}
@@ -93,25 +93,6 @@ def matrix_to_euler(rotmats: np.ndarray, order: str = "ZXY") -> np.ndarray:
         a = np.where(locked, a_lock, a)
         c = np.where(locked, 0.0, c)
     return np.stack([a, b, c], axis=-1)
-
-
-# ----------------------------------------------------------------------------- atomic writes
-
-
-def _atomic_write(path: str, data: bytes) -> None:
-    directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(
-        dir=directory, prefix="." + os.path.basename(path) + ".", suffix=".tmp"
-    )
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 # ----------------------------------------------------------------------------- BVH
@@ -238,7 +219,7 @@ def write_bvh(
     )  # (T, 3 + 3J): root position, then rotations in hierarchy order
     for row in values:
         out.write(fmt(row) + "\n")
-    _atomic_write(path, out.getvalue().encode("ascii"))
+    fileio.write_bytes(path, out.getvalue().encode("ascii"))
     return path
 
 
@@ -431,15 +412,13 @@ def write_amass_npz(
             raise ValueError(f"{name}: contains NaN or inf")
     poses = np.zeros((t, AMASS_POSE_DIM))
     poses[:, : pose.shape[1]] = pose
-    buf = io.BytesIO()
-    np.savez(
-        buf,
-        poses=poses,
-        trans=trans,
-        betas=b,
-        gender=np.asarray(gender),
-        mocap_framerate=np.asarray(float(fps)),
-        dmpls=np.zeros((t, NUM_DMPLS)),
-    )
-    _atomic_write(path, buf.getvalue())
+    arrays = {
+        "poses": poses,
+        "trans": trans,
+        "betas": b,
+        "gender": np.asarray(gender),
+        "mocap_framerate": np.asarray(float(fps)),
+        "dmpls": np.zeros((t, NUM_DMPLS)),
+    }
+    fileio.write_npz(path, arrays)
     return path

@@ -36,7 +36,6 @@ import dataclasses
 import functools
 import json
 import os
-import tempfile
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -44,6 +43,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+
+from bodiff_jax import fileio
 
 FID_NAME = "FID (bodiff extractor)"
 _FORMAT_VERSION = 1
@@ -477,22 +478,6 @@ def _unflatten(flat: dict[str, np.ndarray]) -> dict:
     return tree
 
 
-def _atomic_write_bytes(path: str, write: Callable[[Any], None]) -> None:
-    directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(
-        dir=directory, prefix="." + os.path.basename(path) + ".", suffix=".tmp"
-    )
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def save_extractor(
     path: str | os.PathLike,
     params: Params,
@@ -516,9 +501,8 @@ def save_extractor(
     }
     flat = _flatten(params)
     flat["__config__"] = np.asarray(json.dumps(info))
-    _atomic_write_bytes(path, lambda f: np.savez(f, **flat))
-    text = json.dumps(info, indent=2, sort_keys=True) + "\n"
-    _atomic_write_bytes(path[:-4] + ".json", lambda f: f.write(text.encode()))
+    fileio.write_npz(path, flat)
+    fileio.write_text(path[:-4] + ".json", json.dumps(info, indent=2, sort_keys=True) + "\n")
     return path
 
 

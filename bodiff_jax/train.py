@@ -42,6 +42,7 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from bodiff_jax import config as config_lib
+from bodiff_jax import fileio
 from bodiff_jax.config import ExperimentConfig, TrainConfig
 
 __all__ = [
@@ -266,12 +267,6 @@ class _Logger:
             self._tb.close()
 
 
-def _write_json_atomic(path: Path, obj) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=2) + "\n")
-    os.replace(tmp, path)
-
-
 def _mean_metrics(history: list[dict]) -> dict[str, float]:
     fetched = jax.device_get(history)
     return {k: float(np.mean([m[k] for m in fetched])) for k in fetched[0]}
@@ -367,7 +362,7 @@ def train_and_evaluate(config: ExperimentConfig, workdir: str | os.PathLike, *,
     resolved = config_lib.to_dict(config)
     if lead:
         print(json.dumps(resolved, indent=2), flush=True)
-        _write_json_atomic(workdir / "config.json", resolved)
+        fileio.write_json(workdir / "config.json", resolved, indent=2)
 
     mesh = make_mesh()
     num_devices = mesh.size

@@ -14,7 +14,6 @@ axis as vertical.
 from __future__ import annotations
 
 import os
-import tempfile
 from collections.abc import Mapping, Sequence
 
 import numpy as np
@@ -24,6 +23,7 @@ from matplotlib.figure import Figure
 from mpl_toolkits.mplot3d.art3d import Line3DCollection
 from PIL import Image
 
+from bodiff_jax import fileio
 from bodiff_jax.skeleton import (
     HEAD,
     JOINT_NAMES,
@@ -40,15 +40,6 @@ _COLORS = ("#333333", "#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e")
 
 
 # ----------------------------------------------------------------------------- helpers
-
-
-def _tmp_path(path: str) -> str:
-    directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    base, ext = os.path.splitext(os.path.basename(path))
-    fd, tmp = tempfile.mkstemp(dir=directory, prefix=f".{base}.", suffix=f".tmp{ext}")
-    os.close(fd)
-    return tmp
 
 
 def _check_sequences(sequences, labels) -> list[np.ndarray]:
@@ -267,21 +258,15 @@ def animate_skeletons(
         if max_frames < 1:
             raise ValueError(f"max_frames must be >= 1, got {max_frames}")
         frames = frames[:max_frames]
-    tmp = _tmp_path(path)
-    try:
+    with fileio.atomic_path(path, suffix=ext) as tmp:
         if ext == ".gif":
-            _write_gif(scene, frames, tmp, out_fps)
+            _write_gif(scene, frames, str(tmp), out_fps)
         else:
             writer = FFMpegWriter(fps=out_fps)
-            with writer.saving(scene.fig, tmp, dpi):
+            with writer.saving(scene.fig, str(tmp), dpi):
                 for f in frames:
                     scene.update(f)
                     writer.grab_frame()
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
     return path
 
 
@@ -346,14 +331,8 @@ def save_frame_png(
 
 def _save_figure(fig: Figure, path: str) -> None:
     ext = os.path.splitext(path)[1].lstrip(".").lower() or "png"
-    tmp = _tmp_path(path)
-    try:
-        fig.savefig(tmp, format=ext)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with fileio.atomic_path(path) as tmp:
+        fig.savefig(str(tmp), format=ext)
 
 
 def plot_per_joint_error(

@@ -85,6 +85,18 @@ def test_load_for_inference_from_workdir_takes_the_newest(tmp_path):
         ckpt.load_for_inference(tmp_path / "checkpoints" / "2" / "data")
 
 
+def test_relative_paths_load_and_restore(tmp_path, monkeypatch):
+    # Orbax rejects relative paths; users type them (`bodiff sample runs/x`), so both loaders
+    # must resolve them rather than report every step as damaged.
+    cfg = tiny_config()
+    states, abstract = save_steps(tmp_path / "work" / "checkpoints", cfg)
+    monkeypatch.chdir(tmp_path)
+    _, params, _ = ckpt.load_for_inference(Path("work"))
+    assert_trees_equal(params, states[2].params)
+    restored = ckpt.restore_step_dir(Path("work/checkpoints/1"), abstract, cfg)
+    assert_trees_equal(restored.state, states[1])
+
+
 def _truncate_largest(step_dir: Path) -> Path:
     victim = max((p for p in step_dir.rglob("*") if p.is_file() and "ocdbt.process" in str(p)),
                  key=lambda p: p.stat().st_size)

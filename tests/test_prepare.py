@@ -199,7 +199,9 @@ def test_interrupted_writes_leave_no_partial_output(tmp_path, model_path, monkey
         prepare.prepare_dataset(tree, model_path, out, splits=splits, progress=False)
     monkeypatch.setattr(np, "savez", real_savez)
     cache = out / "cache" / "train"
-    assert any(p.name.endswith(".tmp") for p in cache.iterdir())
+    # the interrupted write removed its temporary (a SIGKILL would leave it for the next run
+    # to delete: test_resume_redoes_nothing_and_cleans_tmp)
+    assert not any(p.name.endswith(".tmp") for p in cache.iterdir())
     summary = prepare.prepare_dataset(tree, model_path, out, splits=splits, progress=False)
     assert summary.splits["train"].prepared == 1 and summary.splits["train"].reused == 1
     assert not any(p.name.endswith(".tmp") for p in cache.iterdir())

@@ -121,8 +121,8 @@ def main(argv: list[str] | None = None) -> int:
     import jax
 
     from bodiff_jax import evaluate as E
+    from bodiff_jax import fileio, models
     from bodiff_jax import metrics as metrics_lib
-    from bodiff_jax import models
     from bodiff_jax.data.prepare import open_split
     from experiments import common
 
@@ -236,8 +236,8 @@ def main(argv: list[str] | None = None) -> int:
     ]
     text = "# bodiff demo: BoDiffusion vs AvatarPoser\n\n" + "\n\n".join(
         s.strip("\n") for s in sections) + "\n"
-    E.write_text(files["table"], text)
-    E.write_json(files["results"], {
+    fileio.write_text(files["table"], text)
+    fileio.write_json(files["results"], {
         "data": str(data), "options": options, "budget_s": args.budget_s,
         "methods": {r.method: {"overall": r.overall, "train": trained[k][3]}
                     for k, r in zip(("bodiffusion", "avatarposer"), results)},

@@ -120,6 +120,7 @@ def main(argv: list[str] | None = None) -> int:
     import jax
 
     from bodiff_jax import evaluate as E
+    from bodiff_jax import fileio
     from bodiff_jax.body_model import load_body_model
 
     try:
@@ -150,7 +151,7 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out) if args.out else Path.cwd() / f"{Path(args.input).stem}_pred.npz"
     if out.suffix != ".npz":
         out = out.with_suffix(".npz")
-    _save_npz(out, {**placed, "sparse": sparse, "fps": np.asarray(60.0),
+    fileio.write_npz(out, {**placed, "sparse": sparse, "fps": np.asarray(60.0),
                     "method": np.asarray(method), "checkpoint": np.asarray(str(step_dir))})
     print(f"wrote {out}")
     if gt is not None and len(sparse) >= 4:
@@ -181,16 +182,6 @@ def main(argv: list[str] | None = None) -> int:
                               title=Path(args.input).name)
         print(f"wrote {args.gif}")
     return 0
-
-
-def _save_npz(path: Path, arrays: dict) -> None:
-    import io
-
-    from bodiff_jax.evaluate import write_bytes
-
-    buf = io.BytesIO()
-    np.savez(buf, **{k: np.asarray(v) for k, v in arrays.items()})
-    write_bytes(path, buf.getvalue())
 
 
 if __name__ == "__main__":

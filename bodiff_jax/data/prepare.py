@@ -47,6 +47,7 @@ from typing import Any
 
 import numpy as np
 
+from bodiff_jax import fileio
 from bodiff_jax.data.amass import (
     SPLITS,
     AmassFormatError,
@@ -186,34 +187,15 @@ def safe_name(relpath: str) -> str:
     return re.sub(r"[^A-Za-z0-9._-]", "_", stem.strip("/").replace("/", "__"))
 
 
-def _tmp_path(path: Path) -> Path:
-    return path.with_name(f".{path.name}.{os.getpid()}.tmp")
-
-
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    tmp = _tmp_path(path)
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def _atomic_write_json(path: Path, obj: Any) -> None:
-    _atomic_write_bytes(path, (json.dumps(obj, indent=1, sort_keys=True) + "\n").encode())
-
-
-def _atomic_savez(path: Path, arrays: Mapping[str, np.ndarray]) -> None:
+def _write_sequence_cache(path: Path, arrays: Mapping[str, np.ndarray]) -> None:
     """Atomic against a killed process (no fsync: a cache file damaged by a power cut fails
     to load and is simply redone, and fsync per sequence costs more than preparing it)."""
-    tmp = _tmp_path(path)
-    with open(tmp, "wb") as f:
+    with fileio.atomic_path(path) as tmp, open(tmp, "wb") as f:
         np.savez(f, **arrays)
-    os.replace(tmp, path)
 
 
 def _remove_stale_tmp(folder: Path) -> int:
-    """Delete temporaries ('.<name>.<pid>.tmp' files, '.<split>.tmp-*' folders) of killed runs."""
+    """Delete temporaries ('.<name>.*.tmp' files, '.<split>.tmp-*' folders) of killed runs."""
     removed = 0
     if not folder.is_dir():
         return 0
@@ -452,7 +434,7 @@ def _prepare_split(
                     else f"bad file: key {err.key!r}: {err.reason}"
                 )
             if reason is not None:
-                _atomic_write_json(
+                fileio.write_json(
                     skip_file,
                     {
                         "reason": reason,
@@ -474,7 +456,7 @@ def _prepare_split(
             "source_fps": np.asarray(seq.source_fps),
             "gender": np.asarray(seq.gender),
         }
-        _atomic_savez(cache_file, {**arrays, **extra})
+        _write_sequence_cache(cache_file, {**arrays, **extra})
         skip_file.unlink(missing_ok=True)
         summary.prepared += 1
         entries.append((rel, cache_file, t, stamp))
@@ -616,7 +598,7 @@ def prepare_dataset(
             )
         summary.splits[split] = s
     summary.seconds = time.perf_counter() - t0
-    _atomic_write_json(out / "summary.json", summary.to_json())
+    fileio.write_json(out / "summary.json", summary.to_json())
     return summary
 
 

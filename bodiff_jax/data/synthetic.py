@@ -50,6 +50,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bodiff_jax import fileio
 from bodiff_jax.data import synth_body, synth_plan
 from bodiff_jax.data import synth_rig as rig
 from bodiff_jax.data.synth_plan import ACTIVITIES
@@ -266,23 +267,11 @@ def relpath(split: str, index: int) -> str:
     return f"{SUBSET}/{split}/seq_{index:04d}_poses.npz"
 
 
-def _write_npz(path: Path, arrays: dict) -> None:
-    """np.savez_compressed to path via a temporary file in the same folder."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".tmp.npz", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez_compressed(f, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def _write_one(job) -> int:
     """Worker: generate and write one sequence; returns its frame count."""
     folder, split, index, seq_seed, config = job
     data = generate_sequence(seq_seed, config)
-    _write_npz(Path(folder) / relpath(split, index), data)
+    fileio.write_npz(Path(folder) / relpath(split, index), data, compressed=True)
     return int(data["poses"].shape[0])
 
 
@@ -359,6 +348,7 @@ def write_synthetic_set(
     counts = {"train": int(num_train), "test": int(num_test)}
     tmp = Path(tempfile.mkdtemp(prefix=f".{root.name}.tmp-", dir=root.parent))
     try:
+        os.chmod(tmp, fileio.dir_mode())  # mkdtemp makes 0700; the set gets a normal mode
         jobs = []
         for split in SPLITS:
             (tmp / SUBSET / split).mkdir(parents=True)
@@ -425,7 +415,12 @@ def _install(tmp: Path, root: Path) -> None:
     if root.exists():
         trash = Path(tempfile.mkdtemp(prefix=f".{root.name}.old-", dir=root.parent))
         os.replace(root, trash / root.name)
-        os.replace(tmp, root)
+        try:
+            os.replace(tmp, root)
+        except BaseException:
+            os.replace(trash / root.name, root)  # the previous set stays in place
+            shutil.rmtree(trash, ignore_errors=True)
+            raise
         shutil.rmtree(trash, ignore_errors=True)
     else:
         os.replace(tmp, root)
