@@ -21,7 +21,7 @@ import jax
 import numpy as np
 
 from bodiff_jax import evaluate as E
-from bodiff_jax import export, skeleton, viz
+from bodiff_jax import export, fileio, skeleton, viz
 from bodiff_jax.data.prepare import open_split
 from bodiff_jax.metrics import TABLE1_COLUMNS, metrics_markdown
 from experiments import common
@@ -65,7 +65,7 @@ def main(argv: list[str] | None = None) -> int:
     placed = E.place_prediction(np.asarray(rot6d), sparse)  # FK + head alignment
     offsets = skeleton.default_rest_offsets()
     files = {
-        "npz": E.write_bytes(out / "sample.npz", _npz(placed)),
+        "npz": fileio.write_npz(out / "sample.npz", placed),
         "bvh": export.write_bvh(out / "sample.bvh", placed["local_rotmats"], offsets,
                                 placed["trans"], fps=60.0, z_up_to_y_up=True),
         "amass_npz": export.write_amass_npz(out / "sample_amass.npz", placed["pose_aa"],
@@ -90,14 +90,6 @@ def main(argv: list[str] | None = None) -> int:
                                 "overall": result.overall,
                                 "files": {k: str(v) for k, v in files.items()}})
     return 0
-
-
-def _npz(arrays: dict) -> bytes:
-    import io
-
-    buf = io.BytesIO()
-    np.savez(buf, **arrays)
-    return buf.getvalue()
 
 
 if __name__ == "__main__":
