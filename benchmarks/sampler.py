@@ -5,6 +5,7 @@ with the official PyTorch loop side by side.
     python benchmarks/sampler.py --sizes 400 --rounds 3 --impls fast reference torch
     python benchmarks/sampler.py --quick              # T = 100 and 400, 10 steps, 2 repeats
     python benchmarks/sampler.py --hour               # T = 216,000 (one hour at 60 fps), 2 steps
+    python benchmarks/sampler.py --hour --steps 50    # the whole 50-step hour (~50 min here)
     python benchmarks/sampler.py --compile-check      # compile time vs steps; bucket re-use
 
 The official-size DiT (21.9 M parameters, random init) runs the "official" sampler (steps=50:
@@ -110,10 +111,17 @@ def _install_compile_clock() -> None:
 
 
 def _timed(run, repeats: int):
-    """(first call s, [wall s], [cpu s]) of run(r) for r = 0 (compiling) .. repeats."""
-    t0 = time.perf_counter()
+    """(first call s, [wall s], [cpu s]) of run(r) for r = 0 (compiling) .. repeats.
+
+    repeats = 0 (runs too long to repeat, e.g. the 50-step hour): the first call is the timed
+    one, less the compile seconds the jax.monitoring clock counted inside it."""
+    _COMPILE_SECONDS[0] = 0.0
+    t0, c0 = time.perf_counter(), time.process_time()
     run(0)
     first = time.perf_counter() - t0
+    if repeats == 0:
+        compile_s = _COMPILE_SECONDS[0]
+        return first, [first - compile_s], [time.process_time() - c0 - compile_s]
     times, cpu = [], []
     for r in range(repeats):
         t0, c0 = time.perf_counter(), time.process_time()
@@ -213,8 +221,10 @@ def child_jax(args) -> dict:
         if SM.plan_windows(t2, config.window, args.stride).padded_windows == plan.padded_windows
     ]
     if same_bucket and not args.no_bucket_check:
-        s2 = sparse[: same_bucket[0]]
-        inference.sample_sequence(params, config, s2, jax.random.key(9), **kw).block_until_ready()
+        t2 = same_bucket[0]  # with the same kind of init as the first call (given noise)
+        inference.sample_sequence(
+            params, config, sparse[:t2], jax.random.key(9), init_noise=noise[:t2], **kw
+        ).block_until_ready()
         res["bucket_check_T"] = same_bucket[0]
         res["recompiled_in_bucket"] = inference.TRACE_COUNTS["sample"] != traces
     if args.child == "fast-bf16" and T <= args.accuracy_max_T:
@@ -372,7 +382,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", type=int, default=None, help="respaced steps (default 50)")
     p.add_argument("--stride", type=int, default=20)
     p.add_argument("--sampler", default="official", choices=["official", "ddim", "ddpm"])
-    p.add_argument("--repeats", type=int, default=None, help="timed runs per child (default 2)")
+    p.add_argument("--repeats", type=int, default=None, help="timed runs per child after the compiling one (default 2; 0: time the first call, less its compile time)")
     p.add_argument(
         "--rounds", type=int, default=2,
         help="rounds per T; each round runs every implementation once, in turn (A/B)",
@@ -400,13 +410,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.hour:
         args.sizes = args.sizes or [HOUR_FRAMES]
         args.steps = args.steps or 2
-        args.repeats = args.repeats or 1
+        args.repeats = 1 if args.repeats is None else args.repeats
         args.rounds = 1
         args.no_bucket_check = True
         args.impls = [i for i in args.impls if i in JAX_IMPLS]
     args.sizes = args.sizes or ([100, 400] if args.quick else [400, 1600, 6400])
     args.steps = args.steps or (10 if args.quick else 50)
-    args.repeats = args.repeats or 2
+    args.repeats = 2 if args.repeats is None else args.repeats
 
     if args.child is not None:
         fn = child_torch if args.child in TORCH_IMPLS else child_jax
@@ -486,8 +496,10 @@ def main(argv: list[str] | None = None) -> int:
             if args.hour:
                 per_step = r["min_s"] / r["reverse_steps"]
                 est = per_step * 49
+                how = "measured" if r["reverse_steps"] == 49 else (
+                    f"estimate from {r['reverse_steps']} step(s)")
                 print(
-                    f"    one hour, 49 reverse steps (estimate): {est / 60:.1f} min = "
+                    f"    one hour, 49 reverse steps ({how}): {est / 60:.1f} min = "
                     f"{T / est:.1f} frames/s; peak RSS {r['peak_rss_mib']:.0f} MiB, "
                     f"{r['peak_rss_mib'] - r['rss_model_mib']:.0f} MiB above the RSS before "
                     f"sampling ({(r['peak_rss_mib'] - r['rss_model_mib']) / (T / 1000):.1f} "

@@ -1,0 +1,42 @@
+"""machine.py: the description every benchmark prints, the GEMM peak, the peak RSS."""
+
+import math
+import platform
+import subprocess
+import sys
+
+import jax
+
+from bodiff_jax import machine
+
+
+def test_describe_names_the_cpu_the_backend_and_the_jax_version():
+    line = machine.describe()
+    assert machine.cpu_model() in line
+    assert f"jax {jax.__version__} on {jax.default_backend()}" in line
+    assert platform.python_version() in line
+    assert "\n" not in line  # one line, so it can head a table
+
+
+def test_load_average_is_a_nonnegative_number_or_nan():
+    load = machine.load_average()
+    assert math.isnan(load) or load >= 0.0
+
+
+def test_gemm_peak_is_positive_and_finite():
+    gflops = machine.gemm_peak_gflops(n=128, repeats=2)
+    assert math.isfinite(gflops) and gflops > 0.0
+
+
+def test_peak_rss_rises_by_what_a_fresh_process_touches():
+    # a fresh interpreter (machine.py imports nothing heavy), so the high-water mark before
+    # the allocation is small and the 256 MiB written afterwards must show in it
+    code = (
+        "import numpy as np; from bodiff_jax import machine; b = machine.peak_rss_mib(); "
+        "x = np.ones(256 * 2**20 // 8); print(b, machine.peak_rss_mib())"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    before, after = map(float, out.stdout.split())
+    assert 0.0 < before < after
+    # 256 MiB written page by page; 8 MiB of slack for pages freed and reused by the allocator
+    assert after - before >= 248.0
