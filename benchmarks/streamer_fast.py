@@ -37,14 +37,18 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from bodiff_jax.inference import STREAMER_MODES
 from bodiff_jax.machine import describe, load_average
 
 # name -> (steps, warm_start, warm_start_frac, compute_dtype)
 MODES = {
     "paper 50": (50, False, 1.0, "float32"),
     "10 cold": (10, False, 1.0, "float32"),
-    "fast": (10, True, 0.1, "float32"),
-    "fast-bf16": (10, True, 0.1, "bfloat16"),
+    **{  # the documented presets (inference.STREAMER_MODES)
+        name: (m["steps"], m["warm_start"], m.get("warm_start_frac", 1.0), m["compute_dtype"])
+        for name, m in STREAMER_MODES.items()
+        if name != "paper"
+    },
 }
 BUDGET_MS = 1000.0 / 60.0
 
@@ -54,6 +58,9 @@ def make_streamer(params, config, mode: str, diffusion_config=None):
 
     from bodiff_jax.inference import Streamer
 
+    if mode in STREAMER_MODES:  # the documented presets, exactly as users get them
+        return Streamer.for_mode(params, config, mode, key=jax.random.key(1),
+                                 diffusion_config=diffusion_config)  # fmt: skip
     steps, warm, frac, dtype = MODES[mode]
     return Streamer(params, config, steps=steps, warm_start=warm, warm_start_frac=frac,
                     compute_dtype=dtype, key=jax.random.key(1),

@@ -336,6 +336,21 @@ def _stream_core(apply_fn, params, sched, buffer, frame, prev, key, count, *, op
     return out[-1], buffer, out
 
 
+# Documented Streamer presets (`Streamer.for_mode`, `bodiff stream --mode`), each measured by
+# benchmarks/streamer_fast.py (latency at the official size, accuracy against the 50-step
+# sampler). "paper": the paper's 50 cold steps a frame. "fast": a 10-step schedule, every push
+# after the first started from the previous window's result re-noised to the last respaced
+# step: one network call a frame (the 60 fps mode on 2 CPU cores). "fast-bf16": the same with
+# bfloat16 GEMM operands (float32 accumulation).
+STREAMER_MODES: dict[str, dict[str, Any]] = {
+    "paper": {"steps": 50, "warm_start": False, "compute_dtype": "float32"},
+    "fast": {"steps": 10, "warm_start": True, "warm_start_frac": 0.1, "compute_dtype": "float32"},
+    "fast-bf16": {
+        "steps": 10, "warm_start": True, "warm_start_frac": 0.1, "compute_dtype": "bfloat16"
+    },
+}
+
+
 class Streamer:
     """Online, causal sampling at stride 1: push one sparse frame (54,), get one pose (22, 6).
 
@@ -402,6 +417,14 @@ class Streamer:
         self._buffer = None
         self._prev = None
         self.num_pushed = 0
+
+    @classmethod
+    def for_mode(cls, params, model_config, mode: str = "fast", *, key: jax.Array, **overrides):
+        """A Streamer with the settings of a preset in STREAMER_MODES ("paper", "fast",
+        "fast-bf16"); keyword overrides (sampler, diffusion_config, ...) go to __init__."""
+        if mode not in STREAMER_MODES:
+            raise ValueError(f"mode must be one of {sorted(STREAMER_MODES)}, got {mode!r}")
+        return cls(params, model_config, key=key, **{**STREAMER_MODES[mode], **overrides})
 
     def reset(self):
         """Forget the history (the next push primes a new window)."""

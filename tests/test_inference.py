@@ -145,6 +145,34 @@ def test_streamer_returns_each_frames_pose(warm):
         streamer.push(np.zeros(53))
 
 
+@pytest.mark.parametrize("mode", sorted(inference.STREAMER_MODES))
+def test_streamer_presets_run_the_documented_number_of_network_calls(mode):
+    x0 = clean(45, seed=7)
+    streamer = inference.Streamer.for_mode(
+        {"x0": jnp.asarray(x0)}, FakeConfig(), mode, key=jax.random.key(0),
+        sampler="ddim", apply_fn=true_noise_apply,
+    )  # fmt: skip
+    preset = inference.STREAMER_MODES[mode]
+    assert streamer._sched.timestep_map.shape == (preset["steps"],)
+    if preset["warm_start"]:  # "fast": one network call a push after the first
+        assert streamer._warm_opts.num_reverse == 1
+    else:  # "paper": every push runs the whole 50-step chain
+        assert streamer._warm_opts is None and streamer._opts.num_reverse == 50
+    poses = np.stack([np.asarray(streamer.push(frame)) for frame in index_sparse(45)])
+    # The exact-noise denoiser recovers the clean poses. Cold chains: float32 rounding (2e-5).
+    # The fast presets restart at t = 0 (1 - abar = 1e-4) from a window whose new last frame
+    # is the previous one's (up to 1.8 away): its eps is ~1.8 / sqrt(1e-4) = 180, and
+    # sqrt(1 - abar) rounded in float32 (relative error ~6e-4 at abar = 0.9999) multiplies
+    # that back into x0 with an error up to ~1e-3; 2e-3 is far below a wrong frame's O(1).
+    tol = 2e-3 if preset["warm_start"] else 2e-5
+    np.testing.assert_allclose(poses, x0, rtol=0, atol=tol)
+
+
+def test_streamer_for_an_unknown_mode_names_the_modes():
+    with pytest.raises(ValueError, match="fast-bf16"):
+        inference.Streamer.for_mode(FAKE, FakeConfig(), "turbo", key=jax.random.key(0))
+
+
 def test_bad_inputs_raise():
     with pytest.raises(ValueError, match=r"\(T >= 1, 54\)"):
         inference.sample_sequence({}, FakeConfig(), np.zeros((10, 53)), jax.random.key(0))

@@ -267,6 +267,17 @@ def test_synthetic_replay_with_a_gif(tmp_path, capsys):
     assert len(out.splitlines()) == 12 and gif.stat().st_size > 0
 
 
+def test_mode_sets_the_preset_and_streams(capsys):
+    args = stream._parser().parse_args(["--random-tiny", "--steps", "50", "--mode", "fast-bf16"])
+    stream.apply_mode(args)  # the preset replaces the step settings given beside it
+    assert (args.steps, args.warm_start, args.warm_start_frac, args.compute_dtype) == (
+        10, True, 0.1, "bfloat16")  # fmt: skip
+    rc, out, err = _run_main(["--synthetic", "2", "--synthetic-seconds", "0.3", "--mode", "fast",
+                              "--max-frames", "5"], capsys)  # fmt: skip
+    assert rc == 0, err
+    assert len(out.splitlines()) == 5 and "steps 10, warm start 0.1 (mode fast)" in err
+
+
 def test_help_and_usage_errors(capsys):
     with pytest.raises(SystemExit) as e:
         stream.main(["--help"])

@@ -75,7 +75,13 @@ def _parser() -> argparse.ArgumentParser:
     src.add_argument("--random-tiny", action="store_true",
                      help="a tiny DiT with random weights (demo and tests; poses are noise)")
     m.add_argument("--no-ema", action="store_true", help="use the raw params, not the EMA")
+    m.add_argument("--mode", choices=("paper", "fast", "fast-bf16"), default=None,
+                   help="a Streamer preset (inference.STREAMER_MODES); it sets --steps, "
+                        "--warm-start, --warm-start-frac and --compute-dtype. fast: one network "
+                        "call a frame (60 fps for the official model on 2 CPU cores)")
     m.add_argument("--steps", type=int, default=50, help="respaced diffusion steps (default 50)")
+    m.add_argument("--compute-dtype", default="float32", choices=("float32", "bfloat16"),
+                   help="GEMM operand dtype (bfloat16: faster, ~0.1 degree from float32)")
     m.add_argument("--sampler", default="official", choices=("official", "ddim", "ddpm"))
     m.add_argument("--eta", type=float, default=0.0, help="DDIM eta")
     m.add_argument("--warm-start", action="store_true",
@@ -199,12 +205,27 @@ def make_streamer(args, params, model_config, diffusion_config):
 
     return Streamer(params, model_config, steps=args.steps, sampler=args.sampler, eta=args.eta,
                     warm_start=args.warm_start, warm_start_frac=args.warm_start_frac,
-                    key=jax.random.key(args.seed), diffusion_config=diffusion_config)
+                    compute_dtype=args.compute_dtype, key=jax.random.key(args.seed),
+                    diffusion_config=diffusion_config)  # fmt: skip
+
+
+def apply_mode(args) -> None:
+    """--mode: replace the step settings by the preset's (inference.STREAMER_MODES)."""
+    if args.mode is None:
+        return
+    from bodiff_jax.inference import STREAMER_MODES
+
+    preset = STREAMER_MODES[args.mode]
+    args.steps = preset["steps"]
+    args.warm_start = preset["warm_start"]
+    args.warm_start_frac = preset.get("warm_start_frac", args.warm_start_frac)
+    args.compute_dtype = preset["compute_dtype"]
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = _parser()
     args = parser.parse_args(argv)
+    apply_mode(args)
     if args.steps < 1:
         parser.error(f"--steps must be >= 1, got {args.steps}")
     if args.convention == "generic" and (args.up is None or args.forward is None):
@@ -231,7 +252,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     streamer = make_streamer(args, params, model_config, diffusion_config)
     say(f"model: {desc}; sampler {args.sampler}, steps {args.steps}"
-        + (f", warm start {args.warm_start_frac:g}" if args.warm_start else ""))
+        + (f", warm start {args.warm_start_frac:g}" if args.warm_start else "")
+        + (f", {args.compute_dtype}" if args.compute_dtype != "float32" else "")
+        + (f" (mode {args.mode})" if args.mode else ""))
     if not args.no_warmup:
         say(f"compiled in {warm_up(streamer, 2 if args.warm_start else 1):.1f} s")
 
