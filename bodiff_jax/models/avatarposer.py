@@ -40,7 +40,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import math
 from typing import Any, Literal
 
 import jax
@@ -51,6 +50,7 @@ from flax import nnx
 
 from bodiff_jax import kinematics, rotations, skeleton
 from bodiff_jax.config import register_model_config
+from bodiff_jax.models import boundary
 from bodiff_jax.models.layers import Attention, linear
 
 __all__ = [
@@ -216,49 +216,22 @@ class AvatarPoser(nnx.Module):
 def init_avatarposer(key: jax.Array, model_config: AvatarPoserConfig) -> dict[str, Any]:
     """Fresh parameters (a plain nested dict of float32 arrays) for `model_config`."""
     _check_config(model_config)
-    model = AvatarPoser(model_config, rngs=nnx.Rngs(params=key))
-    return nnx.to_pure_dict(nnx.split(model)[1])
-
-
-@functools.cache
-def _graph(config: AvatarPoserConfig):
-    abstract = nnx.eval_shape(lambda: AvatarPoser(config, rngs=nnx.Rngs(0)))
-    graphdef, state = nnx.split(abstract)
-    return graphdef, jax.tree.map(lambda v: tuple(v.shape), nnx.to_pure_dict(state))
+    return boundary.init(AvatarPoser, model_config, key)
 
 
 def param_shapes(config: AvatarPoserConfig) -> dict[str, Any]:
     """Nested dict of parameter shapes as tuples (no allocation)."""
-    return _graph(config)[1]
+    return boundary.param_shapes(AvatarPoser, config)
 
 
 def num_params(config: AvatarPoserConfig) -> int:
     """Number of parameters of `config` (single_frame: 4,124,804; large: 22,391,428)."""
-    return sum(math.prod(s) for s in jax.tree.leaves(param_shapes(config),
-                                                       is_leaf=lambda x: isinstance(x, tuple)))
+    return boundary.num_params(AvatarPoser, config)
 
 
 def _check_config(config) -> None:
     if not isinstance(config, AvatarPoserConfig):
         raise TypeError(f"expected an AvatarPoserConfig, got {type(config).__name__}")
-
-
-def _check_params(params, config: AvatarPoserConfig) -> None:
-    expected = param_shapes(config)
-    is_shape = lambda x: isinstance(x, tuple)
-    try:
-        got = jax.tree.map(lambda v: tuple(jnp.shape(v)), params)
-    except (TypeError, ValueError) as err:
-        raise ValueError(f"params must be a nested dict of arrays: {err}") from None
-    if jax.tree.structure(got, is_leaf=is_shape) != jax.tree.structure(expected, is_leaf=is_shape):
-        raise ValueError(f"params do not have the structure of {config}")
-    bad = [(p, g, e) for (p, g), e in zip(
-        jax.tree_util.tree_flatten_with_path(got, is_leaf=is_shape)[0],
-        jax.tree.leaves(expected, is_leaf=is_shape)) if g != e]
-    if bad:
-        path, g, e = bad[0]
-        raise ValueError(f"params[{jax.tree_util.keystr(path)}] has shape {g}, expected {e} "
-                         f"for {config}")
 
 
 def avatarposer_apply(params, config: AvatarPoserConfig,
@@ -270,8 +243,7 @@ def avatarposer_apply(params, config: AvatarPoserConfig,
     if sparse.ndim != 3 or sparse.shape[-1] != config.cond_dim or sparse.shape[1] < 1:
         raise ValueError(
             f"sparse must have shape (B, W, {config.cond_dim}), got {sparse.shape}")
-    _check_params(params, config)
-    model = nnx.merge(_graph(config)[0], params)
+    model = boundary.merge(AvatarPoser, config, params)
     return model(sparse)
 
 

@@ -40,13 +40,13 @@ table, so the official model has exactly 21,942,270 parameters.
 from __future__ import annotations
 
 import dataclasses
-import functools
 from typing import Any, Literal
 
 import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from bodiff_jax.models import boundary
 from bodiff_jax.models.layers import (
     Attention,
     Init,
@@ -289,50 +289,12 @@ class DiT(nnx.Module):
 # ------------------------------------------------------------------------------------------
 def init_dit(key: jax.Array, config: DiTConfig) -> dict[str, Any]:
     """Fresh parameters as a plain nested dict of float32 arrays (no NNX objects inside)."""
-    model = DiT(config, rngs=nnx.Rngs(params=key))
-    _, state = nnx.split(model)
-    return nnx.to_pure_dict(state)
-
-
-@functools.cache
-def _graph(config: DiTConfig):
-    """(graphdef, abstract params) for a config, built once without allocating arrays."""
-    abstract = nnx.eval_shape(lambda: DiT(config, rngs=nnx.Rngs(0)))
-    graphdef, state = nnx.split(abstract)
-    shapes = jax.tree.map(lambda v: tuple(v.shape), nnx.to_pure_dict(state))
-    return graphdef, shapes
+    return boundary.init(DiT, config, key)
 
 
 def param_shapes(config: DiTConfig) -> dict[str, Any]:
     """The nested dict of parameter shapes for `config` (no allocation)."""
-    return _graph(config)[1]
-
-
-def _check_params(params, config: DiTConfig) -> None:
-    expected = param_shapes(config)
-    flat_expected = dict(_flatten(expected))
-    try:
-        flat_got = dict(_flatten(params, leaf=lambda v: tuple(jnp.shape(v))))
-    except (AttributeError, TypeError) as err:
-        raise ValueError(f"params must be a nested dict of arrays: {err}") from None
-    missing = sorted(set(flat_expected) - set(flat_got))
-    extra = sorted(set(flat_got) - set(flat_expected))
-    if missing or extra:
-        raise ValueError(
-            f"params do not match {config}: missing {missing[:5]}, unexpected {extra[:5]}"
-        )
-    for path, shape in flat_expected.items():
-        if flat_got[path] != shape:
-            raise ValueError(f"params[{path!r}] has shape {flat_got[path]}, expected {shape}")
-
-
-def _flatten(tree, prefix: str = "", leaf=lambda v: v):
-    for k, v in tree.items():
-        path = f"{prefix}/{k}" if prefix else str(k)
-        if isinstance(v, dict):
-            yield from _flatten(v, path, leaf)
-        else:
-            yield path, leaf(v)
+    return boundary.param_shapes(DiT, config)
 
 
 def check_inputs(config: DiTConfig, x_t, t, sparse) -> None:
@@ -355,7 +317,5 @@ def apply_dit(params, config: DiTConfig, x_t, t, sparse) -> jax.Array:
         raise ValueError(
             f"pos_embed='sincos' was built for W = {config.window} frames, got x_t {x_t.shape}"
         )
-    _check_params(params, config)
-    graphdef, _ = _graph(config)
-    model = nnx.merge(graphdef, params)
+    model = boundary.merge(DiT, config, params)
     return model(jnp.asarray(x_t), jnp.asarray(t), jnp.asarray(sparse))

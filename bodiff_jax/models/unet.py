@@ -33,8 +33,6 @@ sampling pad alike.
 from __future__ import annotations
 
 import dataclasses
-import functools
-import math
 from typing import Any, Literal
 
 import jax
@@ -42,7 +40,7 @@ import jax.numpy as jnp
 from flax import nnx
 
 from bodiff_jax.config import register_model_config
-from bodiff_jax.models import register_backbone
+from bodiff_jax.models import boundary, register_backbone
 from bodiff_jax.models.dit import COND_GROUPS, ConditionProjection, check_inputs
 from bodiff_jax.models.layers import (
     linear,
@@ -328,41 +326,17 @@ class UNet(nnx.Module):
 # ------------------------------------------------------------------------------------------
 def init_unet(key: jax.Array, config: UNetConfig) -> dict[str, Any]:
     """Fresh parameters as a plain nested dict of float32 arrays."""
-    model = UNet(config, rngs=nnx.Rngs(params=key))
-    return nnx.to_pure_dict(nnx.split(model)[1])
-
-
-@functools.cache
-def _graph(config: UNetConfig):
-    abstract = nnx.eval_shape(lambda: UNet(config, rngs=nnx.Rngs(0)))
-    graphdef, state = nnx.split(abstract)
-    return graphdef, jax.tree.map(lambda v: tuple(v.shape), nnx.to_pure_dict(state))
+    return boundary.init(UNet, config, key)
 
 
 def param_shapes(config: UNetConfig) -> dict[str, Any]:
     """Nested dict of parameter shapes (no allocation)."""
-    return _graph(config)[1]
+    return boundary.param_shapes(UNet, config)
 
 
 def num_params(config: UNetConfig) -> int:
     """Number of parameters of `config` (default: 21,734,862)."""
-    return sum(math.prod(s) for s in jax.tree.leaves(param_shapes(config),
-                                                       is_leaf=lambda x: isinstance(x, tuple)))
-
-
-def _check_params(params, config: UNetConfig) -> None:
-    is_shape = lambda x: isinstance(x, tuple)
-    expected = param_shapes(config)
-    try:
-        got = jax.tree.map(lambda v: tuple(jnp.shape(v)), params)
-    except (TypeError, ValueError) as err:
-        raise ValueError(f"params must be a nested dict of arrays: {err}") from None
-    if jax.tree.structure(got, is_leaf=is_shape) != jax.tree.structure(expected, is_leaf=is_shape):
-        raise ValueError(f"params do not have the structure of {config}")
-    for (path, g), e in zip(jax.tree_util.tree_flatten_with_path(got, is_leaf=is_shape)[0],
-                            jax.tree.leaves(expected, is_leaf=is_shape)):
-        if g != e:
-            raise ValueError(f"params[{jax.tree_util.keystr(path)}] has shape {g}, expected {e}")
+    return boundary.num_params(UNet, config)
 
 
 def apply_unet(params, config: UNetConfig, x_t, t, sparse) -> jax.Array:
@@ -370,8 +344,7 @@ def apply_unet(params, config: UNetConfig, x_t, t, sparse) -> jax.Array:
     if not isinstance(config, UNetConfig):
         raise TypeError(f"expected a UNetConfig, got {type(config).__name__}")
     check_inputs(config, x_t, t, sparse)
-    _check_params(params, config)
-    model = nnx.merge(_graph(config)[0], params)
+    model = boundary.merge(UNet, config, params)
     return model(jnp.asarray(x_t), jnp.asarray(t), jnp.asarray(sparse))
 
 
