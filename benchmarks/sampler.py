@@ -51,34 +51,19 @@ import sys
 import time
 from pathlib import Path
 
-from bodiff_jax.machine import describe, gemm_peak_gflops, load_average, peak_rss_mib
+from bodiff_jax.machine import (
+    current_rss_mib,
+    describe,
+    gemm_peak_gflops,
+    load_average,
+    peak_rss_mib,
+    reset_peak_rss,
+)
 
 HERE = Path(__file__).resolve().parent
 JAX_IMPLS = ("fast", "fast-bf16", "reference")
 TORCH_IMPLS = ("torch", "torch-index_add", "torch-1thr")
 HOUR_FRAMES = 216_000
-
-
-def current_rss_mib() -> float:
-    try:
-        with open("/proc/self/status") as f:
-            for line in f:
-                if line.startswith("VmRSS:"):
-                    return int(line.split()[1]) / 1024.0
-    except OSError:
-        pass
-    return float("nan")
-
-
-def reset_peak_rss() -> bool:
-    """Reset VmHWM to the current RSS (Linux clear_refs "5"), so that the peak measured
-    afterwards is the sampler's and not the model initialisation's."""
-    try:
-        with open("/proc/self/clear_refs", "w") as f:
-            f.write("5")
-        return True
-    except OSError:
-        return False
 
 
 def _inputs(T: int, cond_dim: int = 54, joints: int = 22, feats: int = 6):

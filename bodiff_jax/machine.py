@@ -7,11 +7,15 @@ machine.
 
 from __future__ import annotations
 
+import math
 import os
 import platform
 import time
 
-__all__ = ["cpu_model", "describe", "gemm_peak_gflops", "load_average", "peak_rss_mib"]
+__all__ = [
+    "cpu_model", "current_rss_mib", "describe", "gemm_peak_gflops", "load_average",
+    "peak_rss_mib", "reset_peak_rss",
+]
 
 
 def cpu_model() -> str:
@@ -63,15 +67,39 @@ def gemm_peak_gflops(n: int = 1536, repeats: int = 5, dtype: str = "float32") ->
     return 2 * n**3 / best / 1e9
 
 
-def peak_rss_mib() -> float:
-    """This process's peak resident memory in MiB (VmHWM, else ``ru_maxrss``)."""
+def _status_mib(field: str) -> float:
+    """A memory field of /proc/self/status ("VmRSS", "VmHWM") in MiB; NaN where absent."""
     try:
         with open("/proc/self/status") as f:
             for line in f:
-                if line.startswith("VmHWM:"):
+                if line.startswith(field + ":"):
                     return int(line.split()[1]) / 1024.0
     except OSError:
         pass
+    return float("nan")
+
+
+def current_rss_mib() -> float:
+    """This process's resident memory now, in MiB (VmRSS; NaN off Linux)."""
+    return _status_mib("VmRSS")
+
+
+def peak_rss_mib() -> float:
+    """This process's peak resident memory in MiB (VmHWM, else ``ru_maxrss``)."""
+    peak = _status_mib("VmHWM")
+    if not math.isnan(peak):
+        return peak
     import resource
 
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def reset_peak_rss() -> bool:
+    """Reset VmHWM to the current RSS (Linux clear_refs "5"), so that a peak read afterwards
+    is that of what ran since; False where the OS does not allow it."""
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+        return True
+    except OSError:
+        return False
