@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import shutil
 import tempfile
 from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
@@ -23,6 +24,7 @@ __all__ = [
     "atomic_write",
     "dir_mode",
     "file_mode",
+    "replace_dir",
     "write_bytes",
     "write_json",
     "write_npz",
@@ -115,3 +117,22 @@ def write_npz(path: str | os.PathLike, arrays: Mapping[str, np.ndarray], *,
     """``np.savez`` (or ``savez_compressed``) of ``arrays``, written atomically."""
     save = np.savez_compressed if compressed else np.savez
     return atomic_write(path, lambda f: save(f, **{k: np.asarray(v) for k, v in arrays.items()}))
+
+
+def replace_dir(tmp: str | os.PathLike, final: str | os.PathLike) -> Path:
+    """Move the finished folder ``tmp`` to ``final`` (same file system), replacing what is
+    there: the old folder is moved aside first and put back if the move fails, then removed."""
+    tmp, final = Path(tmp), Path(final)
+    if not final.exists():
+        os.replace(tmp, final)
+        return final
+    trash = Path(tempfile.mkdtemp(prefix=f".{final.name}.old-", dir=final.parent))
+    os.replace(final, trash / final.name)
+    try:
+        os.replace(tmp, final)
+    except BaseException:
+        os.replace(trash / final.name, final)  # the previous folder stays in place
+        raise
+    finally:
+        shutil.rmtree(trash, ignore_errors=True)
+    return final

@@ -147,3 +147,26 @@ def test_write_npz_round_trips(tmp_path, compressed):
     with zipfile.ZipFile(path) as zf:
         kinds = {info.compress_type for info in zf.infolist()}
     assert kinds == {zipfile.ZIP_DEFLATED if compressed else zipfile.ZIP_STORED}
+
+
+def test_replace_dir_swaps_a_folder_and_leaves_nothing_aside(tmp_path):
+    final, tmp = tmp_path / "set", tmp_path / "set.tmp"
+    tmp.mkdir()
+    (tmp / "a").write_text("first")
+    fileio.replace_dir(tmp, final)  # no previous folder
+    assert (final / "a").read_text() == "first" and not tmp.exists()
+    tmp.mkdir()
+    (tmp / "b").write_text("second")
+    fileio.replace_dir(tmp, final)
+    assert sorted(p.name for p in final.iterdir()) == ["b"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["set"]  # old copy removed
+
+
+def test_replace_dir_puts_the_old_folder_back_when_the_move_fails(tmp_path):
+    final = tmp_path / "set"
+    final.mkdir()
+    (final / "a").write_text("old")
+    with pytest.raises(FileNotFoundError):
+        fileio.replace_dir(tmp_path / "missing", final)
+    assert (final / "a").read_text() == "old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["set"]

@@ -530,13 +530,7 @@ def _consolidate(
     for p in tmp.iterdir():  # make the data durable before it becomes visible
         with open(p, "rb") as f:
             os.fsync(f.fileno())
-    if final.exists():
-        old = out_dir / f".{split}.old-{os.getpid()}"
-        os.replace(final, old)
-        os.replace(tmp, final)
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        os.replace(tmp, final)
+    fileio.replace_dir(tmp, final)
     return "written"
 
 

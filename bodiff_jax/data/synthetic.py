@@ -386,7 +386,7 @@ def write_synthetic_set(
         manifest["seconds"] = round(time.perf_counter() - start, 2)
         manifest["workers"] = int(workers)
         (tmp / MANIFEST).write_text(json.dumps(manifest, indent=1) + "\n", encoding="utf-8")
-        _install(tmp, root)
+        fileio.replace_dir(tmp, root)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -408,22 +408,6 @@ def _replaceable(root: Path) -> bool:
         return True
     manifest = read_manifest(root)
     return isinstance(manifest, dict) and manifest.get("generator") == "bodiff_jax.data.synthetic"
-
-
-def _install(tmp: Path, root: Path) -> None:
-    """Move the finished folder tmp to root, replacing what is there."""
-    if root.exists():
-        trash = Path(tempfile.mkdtemp(prefix=f".{root.name}.old-", dir=root.parent))
-        os.replace(root, trash / root.name)
-        try:
-            os.replace(tmp, root)
-        except BaseException:
-            os.replace(trash / root.name, root)  # the previous set stays in place
-            shutil.rmtree(trash, ignore_errors=True)
-            raise
-        shutil.rmtree(trash, ignore_errors=True)
-    else:
-        os.replace(tmp, root)
 
 
 def default_synthetic_root() -> Path:
