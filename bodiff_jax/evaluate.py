@@ -44,10 +44,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bodiff_jax import kinematics, rotations, tracking
 from bodiff_jax import metrics as metrics_lib
+from bodiff_jax.eval_report import (  # re-exported: the public names stay in evaluate
+    ALL_COLUMNS,
+    results_markdown,
+    write_results,
+)
 from bodiff_jax.fileio import write_bytes, write_json, write_text  # re-exported for callers
-from bodiff_jax.metrics import METRIC_KEYS, TABLE1_COLUMNS
+from bodiff_jax.metrics import METRIC_KEYS
+from bodiff_jax.placement import place_prediction
 
 __all__ = [
     "ALL_COLUMNS",
@@ -107,14 +112,6 @@ PUBLISHED_NOTE = ("published: protocol 1 on real AMASS (REFERENCE §11); ours: t
                   "different extractors and are not comparable.")
 
 # Every metric column, in display order, for the long tables.
-ALL_COLUMNS: tuple[str, ...] = TABLE1_COLUMNS + (
-    "geodesic_deg", "hand_pe_cm", "upper_pe_cm", "lower_pe_cm", "root_pe_cm",
-    "gt_jitter_km_s3", "num_sequences")
-SEQUENCE_COLUMNS: tuple[str, ...] = ("frames", "mpjpe_cm", "mpjre_deg", "mpjve_cm_s",
-                                     "jitter_km_s3", "hand_pe_cm", "geodesic_deg")
-_PLACE_CHUNK = 256  # frames per FK call: one compiled shape for every sequence length
-
-
 # ---------------------------------------------------------------------------------------------
 # Options and results
 
@@ -294,58 +291,6 @@ def load_model(checkpoint: str | os.PathLike, *, use_ema: bool = True):
     step_dir = ckpt_lib.find_checkpoint_dir(checkpoint)
     ema, raw, cfg = ckpt_lib.load_for_inference(checkpoint)
     return (ema if use_ema else raw), cfg, step_dir
-
-
-# ---------------------------------------------------------------------------------------------
-# Placement: FK + head alignment
-
-
-@jax.jit
-def _place_chunk(rot6d, head, offsets):
-    """(C, 22, 6) local 6D, (C, 3) tracked head, (22, 3) offsets -> rotmats, positions, aa."""
-    rotm = rotations.sixd_to_matrix(rot6d)  # (C, 22, 3, 3), Gram-Schmidt: always a rotation
-    _, pos = kinematics.forward_kinematics(rotm, offsets)  # (C, 22, 3), pelvis at rest
-    pos = tracking.head_align(pos, head)  # (C, 22, 3) head joint on the tracked head
-    return rotm, pos, rotations.matrix_to_axis_angle(rotm)  # aa (C, 22, 3)
-
-
-def place_prediction(rot6d, sparse, rest_offsets=None) -> dict[str, np.ndarray]:
-    """FK of predicted local rotations and head alignment to the tracked head.
-
-    Args:
-      rot6d: (T, 22, 6) predicted local 6D (root first = global orientation).
-      sparse: (T, 54) the sparse signal it was predicted from (head position: columns 36:39).
-      rest_offsets: (22, 3) body model rest offsets (row 0 = rest pelvis); None = default
-        skeleton.
-    Returns:
-      dict of float32 numpy arrays: positions (T, 22, 3) head-aligned world joints,
-      pose_aa (T, 22, 3) local axis-angle, local_rotmats (T, 22, 3, 3), trans (T, 3) the root
-      translation that puts FK(rotations, offsets, trans) there, rot6d (T, 22, 6).
-    """
-    from bodiff_jax import skeleton
-
-    rot6d = np.asarray(rot6d, np.float32)
-    sparse = np.asarray(sparse, np.float32)
-    if rot6d.ndim != 3 or rot6d.shape[1:] != (22, 6):
-        raise ValueError(f"rot6d must have shape (T, 22, 6), got {rot6d.shape}")
-    if sparse.shape != (rot6d.shape[0], 54):
-        raise ValueError(f"sparse must have shape ({rot6d.shape[0]}, 54), got {sparse.shape}")
-    offsets = np.asarray(skeleton.default_rest_offsets() if rest_offsets is None
-                         else rest_offsets, np.float32)
-    if offsets.shape != (22, 3):
-        raise ValueError(f"rest_offsets must have shape (22, 3), got {offsets.shape}")
-    head = sparse[:, tracking.SPARSE_HEAD_POS]  # (T, 3)
-    num = rot6d.shape[0]
-    parts: list[list[np.ndarray]] = [[], [], []]
-    for start in range(0, num, _PLACE_CHUNK):
-        idx = np.minimum(np.arange(start, start + _PLACE_CHUNK), num - 1)  # pad: last frame
-        outs = _place_chunk(rot6d[idx], head[idx], offsets)
-        keep = min(_PLACE_CHUNK, num - start)
-        for p, o in zip(parts, outs):
-            p.append(np.asarray(o)[:keep])
-    rotm, pos, aa = (np.concatenate(p) for p in parts)
-    return {"positions": pos, "pose_aa": aa, "local_rotmats": rotm,
-            "trans": pos[:, 0] - offsets[0], "rot6d": rot6d}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -556,68 +501,6 @@ def evaluate_split(
             _say(f"[eval] no sequence has {options.fid_window} frames: FID skipped", progress)
     return EvalResult(method=method, per_sequence=per_seq, overall=overall,
                       predictions=kept, info=info)
-
-
-# ---------------------------------------------------------------------------------------------
-# Writing results
-
-
-def results_markdown(results: Sequence[EvalResult], *, title: str | None = None,
-                     notes: Sequence[str] = (), per_sequence: bool = True) -> str:
-    """Markdown: the Table-1 columns, every metric, then each method's per-sequence rows."""
-    from bodiff_jax.fid import FID_NAME
-
-    rows = {r.method: r.overall for r in results}
-    parts = []
-    if title:
-        parts.append(f"# {title}\n")
-    parts += [*(f"{n}\n" for n in notes)]
-    parts.append("## Table 1 columns\n")
-    parts.append(metrics_lib.metrics_markdown(rows, TABLE1_COLUMNS))
-    parts.append("## All metrics\n")
-    parts.append(metrics_lib.metrics_markdown(rows, ALL_COLUMNS))
-    if any("fid" in r.overall for r in results):
-        parts.append(f"FID column: {FID_NAME}, a project-trained extractor; not comparable "
-                     "with the paper's FID.\n")
-    if per_sequence:
-        for r in results:
-            parts.append(f"## Per sequence: {r.method}\n")
-            parts.append(_sequence_table(r.per_sequence))
-    return "\n\n".join(p.strip("\n") for p in parts) + "\n"
-
-
-def _sequence_table(rows: Sequence[Mapping[str, Any]]) -> str:
-    """Per-sequence Markdown rows: name, frames (an integer), then SEQUENCE_COLUMNS[1:]."""
-    info = metrics_lib.COLUMN_INFO
-    cols = SEQUENCE_COLUMNS[1:]
-    lines = ["| Sequence | frames | " + " | ".join(info[c][0] for c in cols) + " |",
-             "|---|---:|" + "---:|" * len(cols)]
-    for r in rows:
-        cells = [str(r["name"]), str(int(r["frames"]))]
-        cells += [f"{float(r[c]):.{info[c][1]}f}" for c in cols]
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
-
-
-def write_results(out_dir: str | os.PathLike, results: Sequence[EvalResult], *,
-                  meta: Mapping[str, Any] | None = None, title: str | None = None,
-                  notes: Sequence[str] = ()) -> tuple[Path, Path]:
-    """Writes out_dir/metrics.json (meta, then per method overall + per sequence) and
-    out_dir/metrics.md, both atomically -> their paths."""
-    from bodiff_jax.fid import FID_NAME
-
-    out = Path(out_dir)
-    payload = {
-        **(dict(meta) if meta else {}),
-        "fid_name": FID_NAME,
-        "methods": {r.method: {"overall": r.overall, "per_sequence": r.per_sequence,
-                               "info": r.info} for r in results},
-    }
-    if len(results) == 1:  # the common single-model case, flat for easy reading
-        payload["overall"] = results[0].overall
-    json_path = write_json(out / "metrics.json", payload)
-    md_path = write_text(out / "metrics.md", results_markdown(results, title=title, notes=notes))
-    return json_path, md_path
 
 
 # ---------------------------------------------------------------------------------------------
