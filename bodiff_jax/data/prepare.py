@@ -31,7 +31,6 @@ its source file (size, mtime), the body model and the preprocessing version are 
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 import os
@@ -58,18 +57,16 @@ from bodiff_jax.data.amass import (
     read_split_file,
     resolve_amass_path,
 )
+from bodiff_jax.data.prepare_summary import PrepareSummary, SplitSummary
+from bodiff_jax.data.splits import (  # noqa: F401  (re-exported: the prepared layout)
+    FIELD_SHAPES,
+    FIELDS,
+    PREP_VERSION,
+    PreparedSplit,
+    open_split,
+)
 
-PREP_VERSION = 1
 MIN_FRAMES = 42  # official: sequences shorter than 42 frames (41 prepared) are skipped
-FIELDS = ("x0", "sparse", "positions", "pose_aa", "head_global", "trans")
-FIELD_SHAPES = {
-    "x0": (22, 6),
-    "sparse": (54,),
-    "positions": (22, 3),
-    "pose_aa": (22, 3),
-    "head_global": (4, 4),
-    "trans": (3,),
-}
 HEAD = 15
 CHUNK = 256  # frames per device call: one compiled shape for every sequence length
 # FK of the body model's rest offsets and BodyModel.joints are the same computation; allow
@@ -275,67 +272,6 @@ def resolve_splits(
             "train_split.txt and test_split.txt"
         )
     return {s: read_split_file(folder / f"{s}_split.txt") for s in SPLITS}
-
-
-# ----------------------------------------------------------------------------- summary
-
-
-@dataclasses.dataclass(kw_only=True)
-class SplitSummary:
-    split: str
-    listed: int = 0
-    prepared: int = 0  # newly prepared this run
-    reused: int = 0  # taken from the cache
-    num_frames: int = 0
-    skipped: list[tuple[str, str]] = dataclasses.field(default_factory=list)
-    missing: list[str] = dataclasses.field(default_factory=list)
-    consolidated: str = "none"  # "written", "up to date" or "none"
-
-    @property
-    def num_sequences(self) -> int:
-        return self.prepared + self.reused
-
-
-@dataclasses.dataclass(kw_only=True)
-class PrepareSummary:
-    out_dir: str
-    amass_root: str
-    splits: dict[str, SplitSummary]
-    seconds: float = 0.0
-
-    @property
-    def num_sequences(self) -> int:
-        return sum(s.num_sequences for s in self.splits.values())
-
-    def format(self, max_items: int = 15) -> str:
-        lines = [f"prepared {self.amass_root} -> {self.out_dir} in {self.seconds:.1f} s"]
-        for s in self.splits.values():
-            lines.append(
-                f"  {s.split}: {s.num_sequences} sequences ({s.prepared} new, {s.reused} cached),"
-                f" {s.num_frames} frames ({s.num_frames / 60.0 / 60.0:.1f} min at 60 fps);"
-                f" {len(s.skipped)} skipped, {len(s.missing)} missing of {s.listed} listed;"
-                f" arrays {s.consolidated}"
-            )
-            for rel, reason in s.skipped[:max_items]:
-                lines.append(f"    skipped {rel}: {reason}")
-            if len(s.skipped) > max_items:
-                lines.append(f"    ... and {len(s.skipped) - max_items} more skipped")
-            if s.missing:
-                by_folder: dict[str, int] = {}
-                for rel in s.missing:
-                    top = rel.split("/", 1)[0]
-                    by_folder[top] = by_folder.get(top, 0) + 1
-                counts = ", ".join(f"{k} {v}" for k, v in by_folder.items())
-                lines.append(f"    missing by folder: {counts}")
-            for rel in s.missing[: min(max_items, 3)]:
-                lines.append(f"    missing {rel}")
-            if len(s.missing) > min(max_items, 3):
-                lines.append(f"    ... and {len(s.missing) - min(max_items, 3)} more missing")
-        lines.append(f"  full list: {Path(self.out_dir) / 'summary.json'}")
-        return "\n".join(lines)
-
-    def to_json(self) -> dict:
-        return dataclasses.asdict(self)
 
 
 # ----------------------------------------------------------------------------- dataset
@@ -594,85 +530,6 @@ def prepare_dataset(
     summary.seconds = time.perf_counter() - t0
     fileio.write_json(out / "summary.json", summary.to_json())
     return summary
-
-
-# ----------------------------------------------------------------------------- reading
-
-
-class PreparedSplit:
-    """A prepared split, arrays memory-mapped read-only.
-
-    x0 (sumT, 22, 6), sparse (sumT, 54), positions (sumT, 22, 3), pose_aa (sumT, 22, 3),
-    head_global (sumT, 4, 4), trans (sumT, 3) float32; offsets (S + 1,) int64; names [S].
-    """
-
-    def __init__(self, folder: str | os.PathLike):
-        self.folder = Path(folder)
-        meta_file = self.folder / "meta.json"
-        if not meta_file.is_file():
-            raise ValueError(
-                f"{self.folder}: no prepared split here (meta.json missing); run `bodiff prepare`"
-            )
-        try:
-            self.meta = json.loads(meta_file.read_text())
-            self.names: list[str] = json.loads((self.folder / "names.json").read_text())
-            self.offsets = np.load(self.folder / "offsets.npy")
-            for f in FIELDS:
-                setattr(self, f, np.load(self.folder / f"{f}.npy", mmap_mode="r"))
-        except (OSError, ValueError) as err:
-            raise ValueError(
-                f"{self.folder}: damaged prepared split ({err}); run `bodiff prepare` again"
-            ) from None
-        if self.meta.get("version") != PREP_VERSION:
-            raise ValueError(
-                f"{self.folder}: prepared with version {self.meta.get('version')}, "
-                f"this code reads version {PREP_VERSION}; run `bodiff prepare`"
-            )
-        total = int(self.offsets[-1])
-        for f in FIELDS:
-            arr = getattr(self, f)
-            if arr.shape != (total,) + FIELD_SHAPES[f]:
-                raise ValueError(
-                    f"{self.folder / (f + '.npy')}: shape {arr.shape}, expected "
-                    f"{(total,) + FIELD_SHAPES[f]}"
-                )
-        if len(self.names) != len(self.offsets) - 1:
-            raise ValueError(
-                f"{self.folder}: {len(self.names)} names for {len(self.offsets) - 1} sequences"
-            )
-
-    def __len__(self) -> int:
-        return len(self.names)
-
-    @property
-    def num_frames(self) -> int:
-        return int(self.offsets[-1])
-
-    @property
-    def lengths(self) -> np.ndarray:
-        """(S,) frames per sequence."""
-        return np.diff(self.offsets)
-
-    def sequence(self, i: int) -> dict[str, Any]:
-        """Sequence i: dict of (T, ...) array slices (memory-mapped) plus its name."""
-        n = len(self)
-        if not -n <= i < n:
-            raise IndexError(f"sequence {i} out of range for {n} sequences")
-        i %= n
-        a, b = int(self.offsets[i]), int(self.offsets[i + 1])
-        out: dict[str, Any] = {f: getattr(self, f)[a:b] for f in FIELDS}
-        out["name"] = self.names[i]
-        return out
-
-    def __repr__(self) -> str:
-        return (
-            f"PreparedSplit({str(self.folder)!r}, {len(self)} sequences, {self.num_frames} frames)"
-        )
-
-
-def open_split(out_dir: str | os.PathLike, split: str) -> PreparedSplit:
-    """The prepared split ``out_dir/<split>`` (memory-mapped)."""
-    return PreparedSplit(Path(out_dir).expanduser() / split)
 
 
 # ----------------------------------------------------------------------------- synthetic

@@ -47,7 +47,7 @@ def sequence_window_counts(offsets: np.ndarray, window: int) -> np.ndarray:
 
 
 class WindowSampler:
-    """Random windows of a :class:`~bodiff_jax.data.prepare.PreparedSplit`.
+    """Random windows of a :class:`~bodiff_jax.data.splits.PreparedSplit`.
 
     ``next()`` returns (x0 (B, W, 22, 6), sparse (B, W, 54)) float32 numpy arrays, plus the
     other ``fields`` asked for, in that order (e.g. ``fields=("x0", "sparse", "positions")``).
