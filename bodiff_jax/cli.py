@@ -9,6 +9,8 @@ from __future__ import annotations
 import importlib
 import sys
 
+from bodiff_jax.errors import EXIT_USER, UserError
+
 # name -> one-line description (kept here so `bodiff --help` needs no imports)
 COMMANDS: dict[str, str] = {
     "demo": "build the synthetic set, train BoDiffusion and AvatarPoser briefly, evaluate, animate",
@@ -27,7 +29,8 @@ def _usage() -> str:
     width = max(len(n) for n in COMMANDS)
     for name, desc in COMMANDS.items():
         lines.append(f"  {name:<{width}}  {desc}")
-    lines += ["", "`bodiff <command> --help` shows a command's options."]
+    lines += ["", "`bodiff <command> --help` shows a command's options; "
+              "`--debug` shows the traceback of an error."]
     return "\n".join(lines)
 
 
@@ -41,6 +44,9 @@ def main(argv: list[str] | None = None) -> int:
 
         print(__version__)
         return 0
+    debug = "--debug" in argv
+    if debug:
+        argv.remove("--debug")
     name, rest = argv[0], argv[1:]
     if name not in COMMANDS:
         print(f"bodiff: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
@@ -52,7 +58,16 @@ def main(argv: list[str] | None = None) -> int:
             print(f"bodiff: command {name!r} is not available in this build", file=sys.stderr)
             return 2
         raise
-    result = module.main(rest)
+    try:
+        result = module.main(rest)
+    except KeyboardInterrupt:
+        print(f"bodiff {name}: interrupted", file=sys.stderr)
+        return 130
+    except UserError as err:
+        if debug:
+            raise
+        print(f"bodiff {name}: error: {err}", file=sys.stderr)
+        return EXIT_USER
     return int(result or 0)
 
 
