@@ -72,6 +72,35 @@ def predict_eps_from_x0(sched: Schedule, x_t: jax.Array, t: jax.Array, x0: jax.A
     )
 
 
+def predict_x0_from_v(sched: Schedule, x_t: jax.Array, t: jax.Array, v: jax.Array) -> jax.Array:
+    """x0_hat = sqrt(abar_t) x_t - sqrt(1 - abar_t) v, for v = sqrt(abar_t) eps - sqrt(1 - abar_t) x0
+    (the "velocity" target of progressive distillation)."""
+    n = x_t.ndim
+    return (
+        _at(sched.sqrt_alphas_cumprod, t, n) * x_t
+        - _at(sched.sqrt_one_minus_alphas_cumprod, t, n) * v
+    )
+
+
+def v_target(sched: Schedule, x0: jax.Array, t: jax.Array, noise: jax.Array) -> jax.Array:
+    """v = sqrt(abar_t) noise - sqrt(1 - abar_t) x0 (the target of predict="v")."""
+    n = x0.ndim
+    return (
+        _at(sched.sqrt_alphas_cumprod, t, n) * noise
+        - _at(sched.sqrt_one_minus_alphas_cumprod, t, n) * x0
+    )
+
+
+def pred_to_x0(sched: Schedule, x_t: jax.Array, t: jax.Array, pred: jax.Array,
+               predict: str) -> jax.Array:
+    """The x0 estimate of channels 0..C-1 of the network under each prediction target."""
+    if predict == "x0":
+        return pred
+    if predict == "v":
+        return predict_x0_from_v(sched, x_t, t, pred)
+    return predict_x0_from_eps(sched, x_t, t, pred)
+
+
 def model_log_variance(sched: Schedule, t: jax.Array, v: jax.Array | None, shape) -> jax.Array:
     """log Sigma_theta (B, ...): learned range frac * log beta_t + (1 - frac) * log beta_tilde_t
     with frac = (v + 1) / 2; v None -> the fixed posterior log variance (clipped)."""
@@ -108,11 +137,12 @@ def p_mean_variance(
     predict: str = "eps",
 ):
     """p(x_{t-1} | x_t) from the network's (eps_hat, v): dict(mean, variance, log_variance,
-    pred_x0), each (B, ...). x0 is predicted from eps (predict="eps") or is the network's
-    output itself (predict="x0", then `eps` holds x0_hat), optionally clipped to [-1, 1]
-    before the posterior mean is formed."""
+    pred_x0), each (B, ...). x0 is predicted from eps (predict="eps"), is the network's
+    output itself (predict="x0", then `eps` holds x0_hat), or comes from the velocity
+    (predict="v", then `eps` holds v_hat), optionally clipped to [-1, 1] before the posterior
+    mean is formed."""
     log_var = model_log_variance(sched, t, v, x_t.shape)
-    x0 = eps if predict == "x0" else predict_x0_from_eps(sched, x_t, t, eps)
+    x0 = pred_to_x0(sched, x_t, t, eps, predict)
     if clip_x0:
         x0 = jnp.clip(x0, -1.0, 1.0)
     mean, _, _ = q_posterior_mean_variance(sched, x0, x_t, t)
@@ -187,8 +217,13 @@ def training_losses(
     """
     x_t = q_sample(sched, x0, t, noise)
     out = model_fn(x_t, jnp.take(sched.timestep_map, t), sparse)
-    eps, v = split_model_output(out, x0.shape[-1], learn_sigma)  # eps: x0_hat if predict="x0"
-    target = x0 if predict == "x0" else noise
+    eps, v = split_model_output(out, x0.shape[-1], learn_sigma)  # eps: x0_hat / v_hat if asked
+    if predict == "x0":
+        target = x0
+    elif predict == "v":
+        target = v_target(sched, x0, t, noise)
+    else:
+        target = noise
     mse = mean_flat((target - eps) ** 2)
     if learn_sigma:
         steps = sched.num_steps if num_timesteps is None else num_timesteps
