@@ -156,7 +156,7 @@ def child_jax(args) -> dict:
         "window_chunk": args.window_chunk,
         **impl_kw,
     }
-    plan = SM.plan_windows(T, config.window, args.stride, window_chunk=args.window_chunk)
+    plan = inference.plan_windows(T, config.window, args.stride, window_chunk=args.window_chunk)
     holder = {}
     _install_compile_clock()
 
@@ -173,7 +173,7 @@ def child_jax(args) -> dict:
     peak = peak_rss_mib()
     out = np.asarray(holder["first"])
     assert np.all(np.isfinite(out)), "non-finite sample"
-    traces = inference.TRACE_COUNTS["sample"]
+    traces = inference.compiled_count()
     n_rev = SM.num_reverse_steps(args.sampler, args.steps)
     best, med = min(times), statistics.median(times)
     res = {
@@ -203,7 +203,7 @@ def child_jax(args) -> dict:
     same_bucket = [
         t2
         for t2 in range(T - 1, max(T - 20, 0), -1)
-        if SM.plan_windows(t2, config.window, args.stride).padded_windows == plan.padded_windows
+        if inference.plan_windows(t2, config.window, args.stride).padded_windows == plan.padded_windows
     ]
     if same_bucket and not args.no_bucket_check:
         t2 = same_bucket[0]  # with the same kind of init as the first call (given noise)
@@ -211,7 +211,7 @@ def child_jax(args) -> dict:
             params, config, sparse[:t2], jax.random.key(9), init_noise=noise[:t2], **kw
         ).block_until_ready()
         res["bucket_check_T"] = same_bucket[0]
-        res["recompiled_in_bucket"] = inference.TRACE_COUNTS["sample"] != traces
+        res["recompiled_in_bucket"] = inference.compiled_count() != traces
     if args.child == "fast-bf16" and T <= args.accuracy_max_T:
         f32 = inference.sample_sequence(
             params, config, sparse, jax.random.key(1), init_noise=noise,
@@ -307,13 +307,13 @@ def compile_check(args) -> None:
                 f"(trace + lower + XLA), first call {first:5.1f} s; load {load_average():.1f}",
                 flush=True,
             )
-    before = inference.TRACE_COUNTS["sample"]
+    before = inference.compiled_count()
     lengths = (381, 390, 400)  # 19 windows each: one 20-window bucket
     for T in lengths:
         inference.sample_sequence(
             params, config, sparse[:T], jax.random.key(2), steps=10
         ).block_until_ready()
-    print(f"  lengths {lengths} (one bucket): {inference.TRACE_COUNTS['sample'] - before} trace(s)")
+    print(f"  lengths {lengths} (one bucket): {inference.compiled_count() - before} compile(s)")
 
 
 def _merge(rows: list[dict]) -> dict:

@@ -118,9 +118,9 @@ def bench_latency(frames: int, modes) -> None:
 
 
 def _placed(rot6d, sparse, offsets):
-    from bodiff_jax import evaluate as E
+    from bodiff_jax.placement import place_prediction
 
-    return E.place_prediction(rot6d, sparse, offsets)
+    return place_prediction(rot6d, sparse, offsets)
 
 
 def bench_accuracy(args) -> None:

@@ -39,7 +39,7 @@ import orbax.checkpoint as ocp
 from etils import epath
 
 from bodiff_jax import config as config_lib
-from bodiff_jax import fileio
+from bodiff_jax import fileio, models
 
 __all__ = [
     "CheckpointMismatchError",
@@ -366,8 +366,6 @@ def load_for_inference(path: str | os.PathLike):
     """(ema_params, params, ExperimentConfig) from a workdir, its checkpoints/ dir, or one step
     dir; nothing but the checkpoint is read (the model is rebuilt from the stored config).
     Damaged steps are reported and skipped (not moved); arrays land on the default device."""
-    from bodiff_jax import models
-
     path = Path(path).absolute()  # Orbax refuses relative paths
     find_checkpoint_dir(path)  # clear errors for a wrong path
     candidates = _candidate_step_dirs(path)

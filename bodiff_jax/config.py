@@ -8,9 +8,8 @@ type name, so a checkpoint that stores it can rebuild the model with no other fi
     cfg = ExperimentConfig(name="tiny", model=DiTConfig.tiny())
     assert from_dict(json.loads(json.dumps(to_dict(cfg)))) == cfg
 
-The model config may be any frozen dataclass registered as a model config: the classes whose
-name ends in `Config` exported by `bodiff_jax.models` are found automatically (DiTConfig now;
-UNet / AvatarPoser configs when they land), others can call `register_model_config`.
+The model config is any config type of the model table `bodiff_jax.models.MODELS` (DiTConfig,
+UNetConfig, AvatarPoserConfig).
 """
 
 from __future__ import annotations
@@ -19,6 +18,9 @@ import dataclasses
 import types
 import typing
 from typing import Any, Literal
+
+from bodiff_jax import models
+from bodiff_jax.diffusion.schedule import DiffusionConfig
 
 __all__ = [
     "DataConfig",
@@ -30,41 +32,12 @@ __all__ = [
     "from_dict",
     "model_config_types",
     "parse_value",
-    "register_model_config",
     "to_dict",
 ]
 
-_EXTRA_MODEL_CONFIGS: dict[str, type] = {}
-
-
-def register_model_config(cls: type) -> type:
-    """Registers a frozen dataclass as a model config type (usable as a decorator)."""
-    if not dataclasses.is_dataclass(cls):
-        raise ValueError(f"model config {cls!r} must be a dataclass")
-    _EXTRA_MODEL_CONFIGS[cls.__name__] = cls
-    return cls
-
-
 def model_config_types() -> dict[str, type]:
-    """Type name -> class of every known model config (bodiff_jax.models exports + registered)."""
-    found: dict[str, type] = {}
-    try:
-        from bodiff_jax import models
-    except ImportError:  # the models package is optional for pure config handling
-        models = None
-    if models is not None:
-        for name in dir(models):
-            obj = getattr(models, name)
-            if isinstance(obj, type) and name.endswith("Config") and dataclasses.is_dataclass(obj):
-                found[name] = obj
-    found.update(_EXTRA_MODEL_CONFIGS)
-    return found
-
-
-def _default_diffusion():
-    from bodiff_jax.diffusion.schedule import DiffusionConfig
-
-    return DiffusionConfig()
+    """Type name -> class of every model config (the rows of bodiff_jax.models.MODELS)."""
+    return {cls.__name__: cls for cls in models.MODELS}
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -149,17 +122,19 @@ class TrainConfig:
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class ExperimentConfig:
-    """A whole run: `model` is any registered model config (DiTConfig, later UNet/AvatarPoser)."""
+    """A whole run: `model` is a config of the model table (DiTConfig, UNetConfig,
+    AvatarPoserConfig)."""
 
     name: str = "experiment"
     model: Any
-    diffusion: Any = dataclasses.field(default_factory=_default_diffusion)
+    diffusion: DiffusionConfig = dataclasses.field(default_factory=DiffusionConfig)
     data: DataConfig = dataclasses.field(default_factory=DataConfig)
     train: TrainConfig = dataclasses.field(default_factory=TrainConfig)
 
     def __post_init__(self):
-        if not dataclasses.is_dataclass(self.model):
-            raise ValueError(f"model must be a model config dataclass, got {self.model!r}")
+        if type(self.model) not in models.MODELS:
+            known = ", ".join(sorted(model_config_types()))
+            raise ValueError(f"model must be a model config ({known}), got {self.model!r}")
         model_window = getattr(self.model, "window", None)
         if model_window is not None and model_window != self.data.window:
             raise ValueError(
@@ -227,12 +202,12 @@ def from_dict(d: dict) -> ExperimentConfig:
     if type_name not in types_:
         raise ValueError(
             f"config model.type {type_name!r} is not a known model config "
-            f"(known: {', '.join(sorted(types_)) or 'none: bodiff_jax.models failed to import'})")
+            f"(known: {', '.join(sorted(types_))})")
     kwargs: dict[str, Any] = {"model": _build(types_[type_name], model, "model")}
     if "diffusion" in d:
         diffusion = dict(d.pop("diffusion"))
         diffusion.pop("type", None)
-        kwargs["diffusion"] = _build(type(_default_diffusion()), diffusion, "diffusion")
+        kwargs["diffusion"] = _build(DiffusionConfig, diffusion, "diffusion")
     if "data" in d:
         kwargs["data"] = _build(DataConfig, d.pop("data"), "data")
     if "train" in d:

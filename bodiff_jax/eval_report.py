@@ -1,21 +1,40 @@
-"""Evaluation results as files: the Table-1 columns, every metric and the per-sequence rows
-as Markdown (`results_markdown`), plus metrics.json (`write_results`, atomic)."""
+"""Evaluation results (`EvalResult`) and their files: the Table-1 columns, every metric and
+the per-sequence rows as Markdown (`results_markdown`), plus metrics.json (`write_results`,
+atomic)."""
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
+
+import numpy as np
 
 from bodiff_jax import metrics as metrics_lib
+from bodiff_jax.fid import FID_NAME
 from bodiff_jax.fileio import write_json, write_text
 from bodiff_jax.metrics import TABLE1_COLUMNS
 
-if TYPE_CHECKING:
-    from bodiff_jax.evaluate import EvalResult
+__all__ = ["ALL_COLUMNS", "SEQUENCE_COLUMNS", "EvalResult", "results_markdown", "write_results"]
 
-__all__ = ["ALL_COLUMNS", "SEQUENCE_COLUMNS", "results_markdown", "write_results"]
+
+@dataclasses.dataclass
+class EvalResult:
+    """What `evaluate_split` measured.
+
+    per_sequence: one dict a sequence (name, frames, the METRIC_KEYS).
+    overall: aggregate_metrics over sequences (+ "fid" when computed, + num_sequences).
+    predictions: name -> dict(positions (T, 22, 3), pose_aa (T, 22, 3), rot6d (T, 22, 6)) when
+      keep_predictions was set, else empty.
+    """
+
+    method: str
+    per_sequence: list[dict[str, Any]]
+    overall: dict[str, float]
+    predictions: dict[str, dict[str, np.ndarray]] = dataclasses.field(default_factory=dict)
+    info: dict[str, Any] = dataclasses.field(default_factory=dict)
 
 ALL_COLUMNS: tuple[str, ...] = TABLE1_COLUMNS + (
     "geodesic_deg", "hand_pe_cm", "upper_pe_cm", "lower_pe_cm", "root_pe_cm",
@@ -27,8 +46,6 @@ SEQUENCE_COLUMNS: tuple[str, ...] = ("frames", "mpjpe_cm", "mpjre_deg", "mpjve_c
 def results_markdown(results: Sequence[EvalResult], *, title: str | None = None,
                      notes: Sequence[str] = (), per_sequence: bool = True) -> str:
     """Markdown: the Table-1 columns, every metric, then each method's per-sequence rows."""
-    from bodiff_jax.fid import FID_NAME
-
     rows = {r.method: r.overall for r in results}
     parts = []
     if title:
@@ -66,8 +83,6 @@ def write_results(out_dir: str | os.PathLike, results: Sequence[EvalResult], *,
                   notes: Sequence[str] = ()) -> tuple[Path, Path]:
     """Writes out_dir/metrics.json (meta, then per method overall + per sequence) and
     out_dir/metrics.md, both atomically -> their paths."""
-    from bodiff_jax.fid import FID_NAME
-
     out = Path(out_dir)
     payload = {
         **(dict(meta) if meta else {}),

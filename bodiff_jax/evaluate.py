@@ -2,12 +2,13 @@
 
     sparse (T, 54) --predict_sequence--> local 6D (T, 22, 6)
         --FK (body model rest offsets)--> positions (T, 22, 3)
-        --head alignment (REFERENCE §9)--> the head joint on the tracked head, every frame
+        --head alignment (docs/REFERENCE.md §6)--> the head joint on the tracked head, every frame
         --motion_metrics vs ground truth--> per-sequence dict --aggregate_metrics--> overall
     (+ optional FID with a project-trained extractor, "FID (bodiff extractor)")
 
-`predict_sequence` dispatches on the model config: BoDiffusion (DiT / UNet denoisers) samples
-with `inference.sample_sequence`; AvatarPoser (a regressor) runs `avatarposer_sequence`.
+`inference.predict_sequence` dispatches on the model table's kind: BoDiffusion (DiT / UNet
+denoisers) samples with `inference.sample_sequence`; AvatarPoser (a regressor) runs
+`inference.regress_sequence`.
 
     result = evaluate_checkpoint("runs/tiny", data_dir=None, split="test")  # synthetic set
     print(result.overall["mpjpe_cm"])
@@ -41,77 +42,31 @@ from pathlib import Path
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
+from bodiff_jax import checkpoint as ckpt_lib
+from bodiff_jax import config as config_lib
+from bodiff_jax import fid, models, skeleton
 from bodiff_jax import metrics as metrics_lib
-from bodiff_jax.eval_report import (  # re-exported: the public names stay in evaluate
-    ALL_COLUMNS,
-    results_markdown,
-    write_results,
-)
-from bodiff_jax.fileio import write_bytes, write_json, write_text  # re-exported for callers
+from bodiff_jax.body_model import load_body_model
+from bodiff_jax.data.prepare import body_model_fingerprint, open_split, prepare_synthetic_default
+from bodiff_jax.eval_report import EvalResult, write_results
+from bodiff_jax.inference import predict_sequence
 from bodiff_jax.metrics import METRIC_KEYS
 from bodiff_jax.placement import place_prediction
 
 __all__ = [
-    "ALL_COLUMNS",
-    "PUBLISHED_NOTE",
-    "PUBLISHED_SIZE",
-    "PUBLISHED_SPEED",
-    "PUBLISHED_TABLE1",
-    "PUBLISHED_TABLE2",
     "EvalOptions",
-    "EvalResult",
     "cache_dir",
     "check_body_model",
-    "default_stride",
     "evaluate_checkpoint",
     "evaluate_split",
     "fid_extractor_for",
-    "is_regressor",
     "load_model",
     "make_predictor",
-    "method_name",
-    "place_prediction",
-    "predict_sequence",
     "resolve_data_dir",
-    "results_markdown",
-    "write_bytes",
-    "write_json",
-    "write_results",
-    "write_text",
 ]
 
-# ---------------------------------------------------------------------------------------------
-# Published numbers (REFERENCE §11), printed beside ours for reference.
-
-PUBLISHED_TABLE1: dict[str, dict[str, float]] = {
-    "BoDiffusion": {"jitter_km_s3": 0.49, "mpjve_cm_s": 14.39, "mpjpe_cm": 3.63,
-                    "mpjre_deg": 2.70, "fid": 0.056},
-    "AvatarPoser, single frames": {"jitter_km_s3": 1.53, "mpjve_cm_s": 28.23, "mpjpe_cm": 4.20,
-                                   "mpjre_deg": 3.08, "fid": 0.075},
-    "AvatarPoser, predicting sequences": {"jitter_km_s3": 2.02, "mpjve_cm_s": 65.22,
-                                          "mpjpe_cm": 12.07, "mpjre_deg": 4.37, "fid": 0.107},
-}
-PUBLISHED_TABLE2: dict[int, dict[str, float]] = {  # window W -> metrics
-    1: {"jitter_km_s3": 19.71, "mpjve_cm_s": 174.9, "mpjpe_cm": 4.77, "mpjre_deg": 3.13},
-    21: {"jitter_km_s3": 0.53, "mpjve_cm_s": 16.09, "mpjpe_cm": 3.96, "mpjre_deg": 2.86},
-    41: {"jitter_km_s3": 0.49, "mpjve_cm_s": 14.39, "mpjpe_cm": 3.63, "mpjre_deg": 2.70},
-    81: {"jitter_km_s3": 0.46, "mpjve_cm_s": 13.69, "mpjpe_cm": 3.77, "mpjre_deg": 2.86},
-}
-PUBLISHED_SPEED = {"bodiffusion_forward_s": 0.021, "avatarposer_forward_s": 0.003,
-                   "bodiffusion_50_steps_s": 1.046}  # paper A.3 (a GPU)
-PUBLISHED_SIZE = {  # paper A.4 ("GFLOPs" there are multiply-accumulates per forward)
-    "BoDiffusion (official DiT)": {"params_m": 21.94, "gmacs": 0.48},
-    "AvatarPoser": {"params_m": 4.0, "gmacs": 0.16},
-    "AvatarPoser-Large": {"params_m": 22.0, "gmacs": 0.91},
-}
-PUBLISHED_NOTE = ("published: protocol 1 on real AMASS (REFERENCE §11); ours: the data named "
-                  "above, CPU-sized models trained for minutes unless stated. FID values use "
-                  "different extractors and are not comparable.")
-
-# Every metric column, in display order, for the long tables.
 # ---------------------------------------------------------------------------------------------
 # Options and results
 
@@ -167,104 +122,8 @@ class EvalOptions:
                              "fid_max_train_windows >= 2 are needed")
 
 
-@dataclasses.dataclass
-class EvalResult:
-    """What `evaluate_split` measured.
-
-    per_sequence: one dict a sequence (name, frames, the METRIC_KEYS).
-    overall: aggregate_metrics over sequences (+ "fid" when computed, + num_sequences).
-    predictions: name -> dict(positions (T, 22, 3), pose_aa (T, 22, 3), rot6d (T, 22, 6)) when
-      keep_predictions was set, else empty.
-    """
-
-    method: str
-    per_sequence: list[dict[str, Any]]
-    overall: dict[str, float]
-    predictions: dict[str, dict[str, np.ndarray]] = dataclasses.field(default_factory=dict)
-    info: dict[str, Any] = dataclasses.field(default_factory=dict)
-
-
 # ---------------------------------------------------------------------------------------------
 # Models
-
-
-def _import_model_modules() -> None:
-    """Registers the baseline configs (AvatarPoser, UNet) so stored configs can be rebuilt."""
-    import importlib
-
-    for name in ("avatarposer", "unet"):
-        try:
-            importlib.import_module(f"bodiff_jax.models.{name}")
-        except ModuleNotFoundError as err:
-            if err.name != f"bodiff_jax.models.{name}":
-                raise
-
-
-def _model_config(config):
-    """(model config, diffusion config or None) from an ExperimentConfig or a model config."""
-    if hasattr(config, "model") and hasattr(config, "train"):
-        return config.model, getattr(config, "diffusion", None)
-    return config, None
-
-
-def is_regressor(config) -> bool:
-    """True for models that map sparse -> pose directly (AvatarPoser), False for denoisers."""
-    model, _ = _model_config(config)
-    return getattr(model, "backbone", None) == "avatarposer"
-
-
-def method_name(config) -> str:
-    """A display name: "BoDiffusion", "BoDiffusion-UNet", "AvatarPoser (single frame)", ..."""
-    model, _ = _model_config(config)
-    backbone = getattr(model, "backbone", None)
-    if backbone == "avatarposer":
-        kind = "sequence" if getattr(model, "predict", "last") == "sequence" else "single frame"
-        return f"AvatarPoser ({kind})"
-    if backbone == "unet":
-        return "BoDiffusion-UNet"
-    return "BoDiffusion"
-
-
-def default_stride(window: int) -> int:
-    """Frames between window starts: 20 at W = 41 (the paper), else half a window."""
-    return 20 if window == 41 else max(1, window // 2)
-
-
-def predict_sequence(
-    params,
-    config,
-    sparse,
-    key: jax.Array,
-    *,
-    steps: int = 50,
-    stride: int | None = None,
-    sampler: str = "official",
-    ik_steps: int = 0,
-    rest_offsets=None,
-) -> jax.Array:
-    """Local 6D rotations (T, 22, 6) for a sparse signal (T, 54), whatever the model.
-
-    config: an ExperimentConfig (its diffusion config is used) or a bare model config.
-    BoDiffusion: `sample_sequence(..., steps, stride, sampler)` (key drives the noise).
-    AvatarPoser: `avatarposer_sequence` (deterministic; key unused), then `ik_steps` steps of
-    hand IK refinement when > 0 (with `rest_offsets`, default skeleton if None).
-    """
-    model, diffusion = _model_config(config)
-    sparse = jnp.asarray(sparse, jnp.float32)
-    if is_regressor(model):
-        from bodiff_jax.models.avatarposer import avatarposer_sequence, ik_refine
-
-        out = avatarposer_sequence(params, model, sparse)
-        if ik_steps:
-            out = ik_refine(out, sparse, rest_offsets, steps=ik_steps)
-        return out
-    from bodiff_jax.inference import sample_sequence
-
-    window = getattr(model, "window", 41)
-    return sample_sequence(
-        params, model, sparse, key, steps=steps,
-        stride=default_stride(window) if stride is None else stride,
-        sampler=sampler, diffusion_config=diffusion)
 
 
 Predictor = Callable[[Mapping[str, Any], jax.Array], Any]  # (sequence dict, key) -> (T, 22, 6)
@@ -285,9 +144,6 @@ def make_predictor(params, config, options: EvalOptions = EvalOptions(), *,
 
 def load_model(checkpoint: str | os.PathLike, *, use_ema: bool = True):
     """(params, ExperimentConfig, step dir) of a training workdir / checkpoints dir / step dir."""
-    from bodiff_jax import checkpoint as ckpt_lib
-
-    _import_model_modules()
     step_dir = ckpt_lib.find_checkpoint_dir(checkpoint)
     ema, raw, cfg = ckpt_lib.load_for_inference(checkpoint)
     return (ema if use_ema else raw), cfg, step_dir
@@ -300,8 +156,6 @@ def load_model(checkpoint: str | os.PathLike, *, use_ema: bool = True):
 def resolve_data_dir(data_dir: str | os.PathLike | None, *, progress: bool = True) -> Path:
     """A prepared data directory; None = the bundled synthetic set (built on first use)."""
     if data_dir is None:
-        from bodiff_jax.data.prepare import prepare_synthetic_default
-
         return Path(prepare_synthetic_default(progress=progress))
     path = Path(data_dir).expanduser()
     if not path.is_dir():
@@ -341,9 +195,6 @@ def fid_extractor_for(
     stored at `<cache>/fid/extractor_<digest>.npz` (+ .json), the digest covering the split's
     identity and these settings; a later call with the same inputs loads it.
     """
-    from bodiff_jax import fid
-    from bodiff_jax.data.prepare import open_split
-
     if isinstance(train_split, (str, os.PathLike)):
         train_split = open_split(train_split, "train")
     settings = {"steps": steps, "window": window, "stride": stride, "max_windows": max_windows,
@@ -389,21 +240,14 @@ def _say(msg: str, enabled: bool = True) -> None:
 
 def _rest_offsets(body_model) -> np.ndarray:
     if body_model is None:
-        from bodiff_jax import skeleton
-
         return np.asarray(skeleton.default_rest_offsets(), np.float32)
     if isinstance(body_model, (str, os.PathLike)):
-        from bodiff_jax.body_model import load_body_model
-
         body_model = load_body_model(body_model)
     return np.asarray(body_model.rest_offsets(None), np.float32)
 
 
 def check_body_model(split, body_model) -> str | None:
     """A warning when `body_model` is not the one the split was prepared with, else None."""
-    from bodiff_jax.body_model import load_body_model
-    from bodiff_jax.data.prepare import body_model_fingerprint
-
     meta = getattr(split, "meta", None) or {}
     stored = meta.get("fingerprint")
     if stored is None:
@@ -490,8 +334,6 @@ def evaluate_split(
     info: dict[str, Any] = {"seconds": round(time.monotonic() - t0, 2),
                             "frames": int(sum(r["frames"] for r in per_seq))}
     if fid_extractor is not None:
-        from bodiff_jax import fid
-
         if fid_real:
             real = fid.windows_from_sequences(fid_real, options.fid_window, options.fid_stride)
             fake = fid.windows_from_sequences(fid_fake, options.fid_window, options.fid_stride)
@@ -532,8 +374,6 @@ def evaluate_checkpoint(
       prediction (use the one the data was prepared with).
     fid_extractor_path: a saved extractor to use instead of the cached/trained one.
     """
-    from bodiff_jax.data.prepare import open_split
-
     t0 = time.monotonic()
     params, cfg, step_dir = load_model(checkpoint, use_ema=use_ema)
     data = resolve_data_dir(data_dir, progress=progress)
@@ -541,15 +381,11 @@ def evaluate_checkpoint(
     warning = check_body_model(test, body_model)
     if warning:
         _say(f"[eval] warning: {warning}", progress)
-    from bodiff_jax.body_model import load_body_model
-
     model = load_body_model(body_model)
     offsets = _rest_offsets(model)
     extractor, extractor_path = None, None
     if options.fid:
         if fid_extractor_path is not None:
-            from bodiff_jax import fid
-
             extractor, _ = fid.load_extractor(fid_extractor_path)
             extractor_path = Path(fid_extractor_path)
         else:
@@ -561,7 +397,7 @@ def evaluate_checkpoint(
                     progress=progress)
             except ValueError as err:  # no training split / no sequence as long as a window
                 _say(f"[eval] cannot train the FID extractor ({err}); FID skipped", progress)
-    method = method_name(cfg)
+    method = models.display_name(cfg.model)
     _say(f"[eval] {method} ({cfg.name}) from {step_dir} on {data}/{split}: "
          f"{len(test)} sequences", progress)
     result = evaluate_split(make_predictor(params, cfg, options, rest_offsets=offsets), test,
@@ -572,8 +408,6 @@ def evaluate_checkpoint(
                         "fid_extractor": str(extractor_path) if extractor_path else None,
                         "params": "ema" if use_ema else "raw",
                         "total_seconds": round(time.monotonic() - t0, 2)})
-    from bodiff_jax import config as config_lib
-
     meta = {"checkpoint": str(step_dir), "data": str(data), "split": split,
             "options": dataclasses.asdict(options), "body_model": str(body_model),
             "config": config_lib.to_dict(cfg), "params": "ema" if use_ema else "raw",
@@ -582,7 +416,7 @@ def evaluate_checkpoint(
         out, [result], meta=meta, title=f"{method} on {split}",
         notes=[f"checkpoint `{step_dir}`, data `{data}`, split `{split}`, "
                f"{result.overall['num_sequences']} sequences, sampler {options.sampler} "
-               f"{options.steps} steps" if not is_regressor(cfg) else
+               f"{options.steps} steps" if models.is_denoiser(cfg.model) else
                f"checkpoint `{step_dir}`, data `{data}`, split `{split}`, "
                f"{result.overall['num_sequences']} sequences"])
     result.info.update({"metrics_json": str(json_path), "metrics_md": str(md_path)})

@@ -5,7 +5,8 @@ signal (T, 54) so that every frame is covered (the last window aligned to the en
 shorter than W padded at the front with copies of its first frame), and runs one jitted
 program: a `lax.scan` over the reverse diffusion steps with per-step fusion of the windows
 (diffusion/sampler.py). With sampler="official" and steps=N it reproduces the official test
-script's "ddimN" run (REFERENCE §9; 49 reverse steps for N = 50); where the official script
+script's "ddimN" run (docs/REFERENCE.md, "Sampling"; 49 reverse steps for N = 50); where the
+official script
 drops up to 19 tail frames, this covers them with one extra end-aligned window, so for
 T = 41 + 20 k both agree exactly.
 
@@ -17,115 +18,164 @@ pure `apply_fn(params, x_t (B, W, J, C), t (B,), sparse (B, W, S)) -> (B, W, J, 
 (tests use fake denoisers there). An apply_fn with a `bind(params, sparse (T, S),
 timesteps (N,)) -> (model_fn, features (T, F))` method gets a whole run at once: the sampler
 then gathers `features` per window instead of the sparse signal and calls model_fn(x_w, t,
-features_w). `FastDiTApply` (the default for a DiT, see models/dit_fast.py) binds that way:
-folded weights, the condition term once per sequence frame, the adaLN modulations once per
-respaced timestep; `fast=False` selects `DenoiseApply` (models.denoise on every call).
+features_w). `models.sampler_apply(config)` gives the model's fast path where it has one
+(the DiT's `dit_fast.FastDiTApply` binds that way: folded weights, the condition term once per
+sequence frame, the adaLN modulations once per respaced timestep); `fast=False` selects
+`models.DenoiseApply` (models.denoise on every call).
+
+Regressors (AvatarPoser) predict a whole sequence with `regress_sequence` (one causal window a
+frame, or stride-W windows), optionally refined by `ik_refine`; `predict_sequence` serves
+both kinds. The window plans of both live here.
 """
 
 from __future__ import annotations
 
-import collections
 import dataclasses
 import functools
+import math
 from collections.abc import Callable
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 
+from bodiff_jax import kinematics, models, rotations, skeleton, tracking
 from bodiff_jax.diffusion import sampler as sampler_lib
-from bodiff_jax.diffusion.losses import q_sample
+from bodiff_jax.diffusion.gaussian import q_sample
 from bodiff_jax.diffusion.schedule import DiffusionConfig, Schedule, sampling_schedule
 
-# Number of times each jitted core was traced (compiled), keyed by its name; for tests.
-TRACE_COUNTS: collections.Counter = collections.Counter()
+DEFAULT_WINDOW_CHUNK = 256  # windows per network call on CPU (10k-row GEMMs; ~0.5 GB live)
+DEFAULT_WINDOW_CHUNK_ACCELERATOR = 2048  # GPU / TPU: bigger batches fill the device
 
 
-@dataclasses.dataclass(frozen=True)
-class DenoiseApply:
-    """Hashable `apply_fn` for `models.denoise` with a fixed (hashable) model config (the
-    reference path: every call runs the whole network from the raw sparse signal)."""
-
-    config: Any
-
-    def __call__(self, params, x_t, t, sparse):
-        from bodiff_jax import models
-
-        return models.denoise(params, self.config, x_t, t, sparse)
+def default_window_chunk() -> int:
+    """Windows per network call when the caller does not say: by the default backend."""
+    return (
+        DEFAULT_WINDOW_CHUNK if jax.default_backend() == "cpu" else DEFAULT_WINDOW_CHUNK_ACCELERATOR
+    )
 
 
-COMPUTE_DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
-# Above this, FastDiTApply computes the condition term per window chunk instead of once per
-# sequence (64 MiB: T ~ 43,000 frames at width 384; a one-hour sequence would need 330 MiB).
-COND_TABLE_MAX_BYTES = 64 * 2**20
+# --------------------------------------------------------------------------- window plans
 
 
-@dataclasses.dataclass(frozen=True)
-class FastDiTApply:
-    """The DiT on inference-prepared weights (models/dit_fast.py), the samplers' default.
+def bucket_windows(n: int) -> int:
+    """The window count n rounded up to a bucket: the next integer with at most 4 significant
+    bits (1..16, 18, 20, .., 32, 36, 40, ..): at most 12.5% padded windows, 8 buckets an octave.
+    (Powers of two would waste up to half the compute, e.g. 19 windows at T = 400 -> 32.)"""
+    if n <= 16:
+        return max(int(n), 1)
+    shift = n.bit_length() - 4
+    return -(-n >> shift) << shift
 
-    Besides being an `apply_fn`, it can `bind` a whole sampling run: the weights are folded
-    once (`prepare`), the condition term is computed once per sequence frame, and the adaLN
-    modulations once per respaced timestep; each step then runs only the x_t-dependent
-    part of the network on all windows. compute_dtype "bfloat16" runs the GEMMs with
-    bfloat16 operands (float32 accumulation; see dit_fast.prepare_inference).
+
+def _largest_divisor_at_most(n: int, cap: int) -> int:
+    best = 1
+    for d in range(1, math.isqrt(n) + 1):
+        if n % d == 0:
+            for q in (d, n // d):
+                if q <= cap and q > best:
+                    best = q
+    return best
+
+
+class WindowPlan(NamedTuple):
+    """Static placement of windows over a sequence (host-side NumPy / Python values)."""
+
+    num_frames: int  # T, frames of the input
+    front_pad: int  # frames prepended (copies of frame 0) when T < W
+    padded_frames: int  # T_pad = (n_pad - 1) * stride + W, the length of the state
+    window: int  # W
+    stride: int
+    num_windows: int  # n, real windows
+    chunk: int  # windows per network call; divides n_pad
+    starts: np.ndarray  # (n_pad,) int32 first frame of each window (padded ones start at 0)
+    weights: np.ndarray  # (n_pad,) float32: 1 for real windows, 0 for bucket padding
+    counts: np.ndarray  # (T_pad,) float32 real windows covering each frame
+
+    @property
+    def padded_windows(self) -> int:
+        return int(self.starts.shape[0])
+
+
+def window_starts(num_frames: int, window: int, stride: int) -> np.ndarray:
+    """(n,) window starts 0, s, 2s, .., with the last window aligned to the sequence end
+    (so every frame is covered); num_frames >= window."""
+    if num_frames < window:
+        raise ValueError(f"window_starts: {num_frames} frames < window {window}")
+    if stride < 1:
+        raise ValueError(f"stride must be >= 1, got {stride}")
+    n = 1 + -(-(num_frames - window) // stride)
+    starts = np.arange(n, dtype=np.int64) * stride
+    starts[-1] = num_frames - window
+    return starts.astype(np.int32)
+
+
+def plan_windows(
+    num_frames: int,
+    window: int,
+    stride: int,
+    *,
+    window_chunk: int | None = None,
+    bucket: bool = True,
+) -> WindowPlan:
+    """Windows covering every frame of a T-frame sequence, padded to a bucket.
+
+    T < W: the sequence is padded at the front with W - T copies of its first frame (the
+    caller drops them). The window count is rounded up by `bucket_windows` and the state
+    length T_pad depends on that bucket alone, so lengths of one bucket share a compile.
     """
-
-    config: Any
-    compute_dtype: str = "float32"
-
-    def __post_init__(self):
-        if self.compute_dtype not in COMPUTE_DTYPES:
-            raise ValueError(
-                f"compute_dtype must be one of {sorted(COMPUTE_DTYPES)}, got {self.compute_dtype!r}"
-            )
-
-    def prepare(self, params, timesteps):
-        """params (init_params layout) -> dit_fast.SamplerWeights (folded weights and the
-        modulations of `timesteps` (N,)); already prepared weights pass through."""
-        from bodiff_jax.models import dit_fast
-
-        if isinstance(params, dit_fast.SamplerWeights):
-            return params
-        dtype = COMPUTE_DTYPES[self.compute_dtype]
-        prepared = dit_fast.prepare_inference(params, self.config, dtype=dtype)
-        return dit_fast.prepare_sampler(prepared, self.config, timesteps)
-
-    def bind(self, params, sparse, timesteps):
-        """(model_fn(x_w, t, features_w), per-frame features) for one sequence: the
-        condition term (T, D) computed once, or for sequences whose term would exceed
-        COND_TABLE_MAX_BYTES, the sparse signal itself (the term then per window chunk)."""
-        from bodiff_jax.models import dit_fast
-
-        weights = self.prepare(params, timesteps)
-        small = sparse.shape[0] * self.config.width * 4 <= COND_TABLE_MAX_BYTES
-        return dit_fast.sampler_model(weights, self.config, sparse, precompute_cond=small)
-
-    def __call__(self, params, x_t, t, sparse):
-        from bodiff_jax.models import dit_fast
-
-        prepared = dit_fast.prepare_inference(
-            params, self.config, dtype=COMPUTE_DTYPES[self.compute_dtype]
-        )
-        mods = dit_fast.time_modulations(prepared, self.config, t)
-        cond = dit_fast.condition_term(prepared, self.config, sparse)
-        return dit_fast.denoise_prepared(prepared, self.config, x_t, mods, cond)
+    if num_frames < 1:
+        raise ValueError(f"a sequence needs >= 1 frame, got {num_frames}")
+    if window < 1 or stride < 1:
+        raise ValueError(f"window and stride must be >= 1, got window={window}, stride={stride}")
+    front_pad = max(window - num_frames, 0)
+    eff = num_frames + front_pad
+    starts = window_starts(eff, window, stride)
+    n = starts.shape[0]
+    n_pad = bucket_windows(n) if bucket else n
+    t_pad = (n_pad - 1) * stride + window if bucket else eff
+    cap = default_window_chunk() if window_chunk is None else int(window_chunk)
+    if cap < 1:
+        raise ValueError(f"window_chunk must be >= 1, got {window_chunk}")
+    chunk = n_pad if n_pad <= cap else _largest_divisor_at_most(n_pad, cap)
+    all_starts = np.zeros(n_pad, np.int32)
+    all_starts[:n] = starts
+    weights = np.zeros(n_pad, np.float32)
+    weights[:n] = 1.0
+    counts = np.zeros(t_pad, np.float32)
+    for s in starts:  # host side, once per call: O(n W)
+        counts[s : s + window] += 1.0
+    return WindowPlan(
+        num_frames=num_frames,
+        front_pad=front_pad,
+        padded_frames=t_pad,
+        window=window,
+        stride=stride,
+        num_windows=n,
+        chunk=chunk,
+        starts=all_starts,
+        weights=weights,
+        counts=counts,
+    )
 
 
-def default_apply(model_config, *, fast: bool = True, compute_dtype: str = "float32"):
-    """The apply_fn the samplers use for `model_config`: FastDiTApply for a DiT when `fast`,
-    else DenoiseApply (models.denoise; any backbone)."""
-    from bodiff_jax.models import DiTConfig
+def pad_sequence(x, plan: WindowPlan) -> np.ndarray:
+    """(T, ...) -> (T_pad, ...) float32 on the host (NumPy: no per-shape device compiles):
+    front copies of frame 0 (T < W), zeros after the end."""
+    x = np.asarray(x, np.float32)
+    out = np.zeros((plan.padded_frames,) + x.shape[1:], np.float32)
+    out[: plan.front_pad] = x[:1]
+    out[plan.front_pad : plan.front_pad + x.shape[0]] = x
+    return out
 
-    if fast and isinstance(model_config, DiTConfig):
-        return FastDiTApply(model_config, compute_dtype)
-    if compute_dtype != "float32":
-        raise ValueError(
-            f"compute_dtype={compute_dtype!r} needs the fast DiT path (fast=True and a "
-            f"DiTConfig), got fast={fast} with {type(model_config).__name__}"
-        )
-    return DenoiseApply(model_config)
+
+def unpad_sequence(x: jax.Array, plan: WindowPlan) -> jax.Array:
+    """(T_pad, ...) -> (T, ...)."""
+    return x[plan.front_pad : plan.front_pad + plan.num_frames]
+
+
 
 
 def _bind(apply_fn, params, sparse, timesteps):
@@ -140,8 +190,10 @@ def _schedule(config: DiffusionConfig, steps: int) -> Schedule:
     return sampling_schedule(config, steps)
 
 
-@functools.partial(jax.jit, static_argnames=("apply_fn", "opts", "fusion", "frame_shape"))
-def _sample_core(
+SAMPLE_STATIC = ("apply_fn", "opts", "fusion", "frame_shape")
+
+
+def _sample_body(
     apply_fn,
     params,
     sched,
@@ -159,7 +211,6 @@ def _sample_core(
     """The whole reverse process of one sequence. init (T_pad, J, C) or None (then drawn
     here from key, as are the step noises); sparse (T_pad, S); frame_shape (J, C); see
     sampler.sample_fused."""
-    TRACE_COUNTS["sample"] += 1  # runs at trace time only
     key_init, key_steps = jax.random.split(key)
     if init is None:
         init = jax.random.normal(key_init, (sparse.shape[0],) + frame_shape, jnp.float32)
@@ -169,12 +220,32 @@ def _sample_core(
     )
 
 
-def _pad_host(x: np.ndarray, plan: sampler_lib.WindowPlan) -> np.ndarray:
-    """sampler.pad_sequence on the host (NumPy: no per-shape device compiles)."""
-    out = np.zeros((plan.padded_frames,) + x.shape[1:], np.float32)
-    out[: plan.front_pad] = x[:1]
-    out[plan.front_pad : plan.front_pad + x.shape[0]] = x
-    return out
+# The jitted core, one compile per (window-count bucket, static options); tests wrap
+# _sample_body with chex.assert_max_traces to check that.
+_sample_core = jax.jit(_sample_body, static_argnames=SAMPLE_STATIC)
+
+
+def compiled_count() -> int:
+    """How many programs the whole-sequence sampler holds compiled (benchmarks report it)."""
+    return int(_sample_core._cache_size())
+
+
+def step_options(apply_fn, sampler: str, steps: int, *, eta: float, clip_x0: bool,
+                 diffusion_config: DiffusionConfig, window: int,
+                 chunk: int) -> sampler_lib.StepOptions:
+    """The sampler's static StepOptions for one run of `apply_fn` (shared_t when the apply_fn
+    says it takes one () timestep for the whole batch)."""
+    return sampler_lib.StepOptions(
+        rule=sampler,
+        num_reverse=sampler_lib.num_reverse_steps(sampler, steps),
+        eta=float(eta),
+        clip_x0=bool(clip_x0),
+        learn_sigma=diffusion_config.learn_sigma,
+        predict=diffusion_config.predict,
+        window=window,
+        chunk=chunk,
+        shared_t=bool(getattr(apply_fn, "shared_t", False)),
+    )
 
 
 def _check_sparse(sparse, cond_dim: int) -> np.ndarray:
@@ -213,30 +284,21 @@ def sample_with_apply(
         raise ValueError(f"fusion must be one of {sampler_lib.FUSIONS}, got {fusion!r}")
     sparse = _check_sparse(sparse, np.shape(sparse)[-1] if cond_dim is None else cond_dim)
     num_frames = sparse.shape[0]
-    plan = sampler_lib.plan_windows(num_frames, window, stride, window_chunk=window_chunk)
-    opts = sampler_lib.StepOptions(
-        rule=sampler,
-        num_reverse=sampler_lib.num_reverse_steps(sampler, steps),
-        eta=float(eta),
-        clip_x0=bool(clip_x0),
-        learn_sigma=dc.learn_sigma,
-        predict=dc.predict,
-        window=window,
-        chunk=plan.chunk,
-        shared_t=isinstance(apply_fn, (DenoiseApply, FastDiTApply)),
-    )
+    plan = plan_windows(num_frames, window, stride, window_chunk=window_chunk)
+    opts = step_options(apply_fn, sampler, steps, eta=eta, clip_x0=clip_x0,
+                        diffusion_config=dc, window=window, chunk=plan.chunk)
     shape = (num_frames, joints, feats)
     init = None
     if init_noise is not None:
         if np.shape(init_noise) != shape:
             raise ValueError(f"init_noise must have shape {shape}, got {np.shape(init_noise)}")
-        init = _pad_host(np.asarray(init_noise, np.float32), plan)  # front copies of frame 0
+        init = pad_sequence(init_noise, plan)  # front copies of frame 0
     out = _sample_core(
         apply_fn,
         params,
         _schedule(dc, steps),
         init,
-        _pad_host(sparse, plan),
+        pad_sequence(sparse, plan),
         plan.starts,
         plan.weights,
         plan.counts,
@@ -245,7 +307,7 @@ def sample_with_apply(
         fusion=fusion,
         frame_shape=(joints, feats),
     )
-    return sampler_lib.unpad_sequence(out, plan)
+    return unpad_sequence(out, plan)
 
 
 def sample_sequence(
@@ -277,12 +339,13 @@ def sample_sequence(
         call (default 256 on CPU, 2048 on an accelerator; lower it to save memory).
     fast: a DiT runs on folded weights with the condition term computed once per sequence
         and the adaLN modulations once per step (FastDiTApply; equal to the reference path
-        up to float32 rounding); False runs `models.denoise` per call (any backbone).
+        up to float32 rounding); False runs `models.denoise` per call (any denoiser).
     compute_dtype: "float32" or "bfloat16" GEMM operands on the fast path (bfloat16: about
         1.6x faster on AVX512-BF16 CPUs, ~1e-3 relative error per forward).
     """
+    sparse = _check_sparse(sparse, model_config.cond_dim)  # before the model lookup
     return sample_with_apply(
-        default_apply(model_config, fast=fast, compute_dtype=compute_dtype),
+        models.sampler_apply(model_config, fast=fast, compute_dtype=compute_dtype),
         params,
         sparse,
         key,
@@ -302,15 +365,204 @@ def sample_sequence(
     )
 
 
+# --------------------------------------------------------------------------- regressors
+
+
+def regressor_window_rows(num_frames: int, config):
+    """Static plan over a sequence of `num_frames`: rows (n, W) int64, the sparse frames of
+    each window, and for predict="sequence" (win (T,), off (T,)), the window and position in it
+    that give each frame (None for "last", whose window t gives frame t)."""
+    t, w = num_frames, config.window
+    if config.predict == "last":  # window t = frames t-W+1 .. t, frame 0 repeated before 0
+        return np.maximum(np.arange(t)[:, None] - (w - 1) + np.arange(w)[None, :], 0), None
+    padded = max(t, w)  # a sequence shorter than W is padded at the front with frame 0
+    n = -(-padded // w)
+    starts = np.minimum(np.arange(n) * w, padded - w)  # stride W, the last one ends at the end
+    frames = np.arange(padded - t, padded)  # the real frames, in padded coordinates
+    win = np.minimum(frames // w, n - 1)
+    rows = np.maximum(starts[:, None] + np.arange(w)[None, :] - (padded - t), 0)  # (n, W)
+    return rows, (win, frames - starts[win])
+
+
+def pow2_bucket(n: int, chunk: int) -> int:
+    """Batch size for n items: the power of two >= n, at most `chunk` (few distinct shapes)."""
+    return min(chunk, 1 << max(n - 1, 0).bit_length())
+
+
+def _traced(*trees) -> bool:
+    return any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(trees))
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def _regress_windows(params, config, windows: jax.Array) -> jax.Array:
+    return models.regress(params, config, windows)
+
+
+def regress_sequence(params, config, sparse: jax.typing.ArrayLike, *,
+                     chunk: int = 256) -> jax.Array:
+    """Poses of a whole sequence: sparse (T, 54) -> local 6D (T, 22, 6) float32.
+
+    "last": frame t is predicted from frames t-W+1 .. t (causal; frames before 0 repeat
+    frame 0). "sequence": stride-W windows, the final one shifted back to end at frame T-1 (a
+    sequence shorter than W is padded at the front with frame 0), each frame taken from the
+    first window that covers it.
+
+    The windows are gathered on the host and run in batches of up to `chunk` windows (powers
+    of two), so sequences of any length share a handful of compiled shapes. Under jit (traced
+    inputs) the same computation runs as one traced `lax.map` instead.
+    """
+    if np.ndim(sparse) != 2 or np.shape(sparse)[-1] != config.cond_dim or len(sparse) < 1:
+        raise ValueError(f"sparse must have shape (T, {config.cond_dim}), got "
+                         f"{np.shape(sparse)}")
+    if chunk < 1:
+        raise ValueError(f"chunk must be >= 1, got {chunk}")
+    rows, plan = regressor_window_rows(int(np.shape(sparse)[0]), config)
+    n, w = rows.shape
+    if _traced(params, sparse):
+        windows = jnp.take(jnp.asarray(sparse), jnp.asarray(rows), axis=0)  # (n, W, 54)
+        out = jax.lax.map(lambda s: models.regress(params, config, s[None])[0], windows,
+                          batch_size=min(chunk, n))
+        return out if plan is None else out[jnp.asarray(plan[0]), jnp.asarray(plan[1])]
+    host = np.asarray(sparse, np.float32)
+    size = pow2_bucket(n, chunk)
+    count = -(-n // size)
+    rows = np.concatenate([rows, np.zeros((count * size - n, w), rows.dtype)])  # whole batches
+    out = np.concatenate([
+        np.asarray(_regress_windows(params, config, host[rows[i * size:(i + 1) * size]]))
+        for i in range(count)])[:n]  # (n, 22, 6) | (n, W, 22, 6)
+    return jnp.asarray(out if plan is None else out[plan[0], plan[1]])  # (T, 22, 6)
+
+
+# --------------------------------------------------------------------------- hand IK
+
+
+ARM_JOINTS: tuple[int, ...] = (13, 14, 16, 17, 18, 19)  # collars, shoulders, elbows (L, R)
+
+
+@functools.partial(jax.jit, static_argnames=("method",))
+def _ik_jit(local_6d, sparse, rest_offsets, lr, steps, method: str):
+    rot = rotations.sixd_to_matrix(local_6d, method=method)  # (T, 22, 3, 3)
+    tracked = sparse[:, tracking.SPARSE_POS].reshape(sparse.shape[0], 3, 3)  # (T, 3, 3) head, lw, rw
+    arm = np.asarray(ARM_JOINTS)
+
+    def posed(delta):  # delta (T, 6, 3) axis-angle applied after each arm joint's rotation
+        return rot.at[:, arm].set(rot[:, arm] @ rotations.axis_angle_to_matrix(delta))
+
+    def loss(delta):
+        _, pos = kinematics.forward_kinematics(posed(delta), rest_offsets)  # (T, 22, 3)
+        pos = pos - pos[:, skeleton.HEAD, None] + tracked[:, 0, None]  # head on the tracked head
+        err = pos[:, list(skeleton.HAND_JOINTS)] - tracked[:, 1:]  # (T, 2, 3)
+        return jnp.sum(err * err)  # frames are independent: a sum keeps per-frame gradients
+
+    opt = optax.adam(lr)
+    delta = jnp.zeros((rot.shape[0], arm.size, 3), rot.dtype)
+
+    def step(_, carry):
+        delta, state = carry
+        grads = jax.grad(loss)(delta)
+        updates, state = opt.update(grads, state, delta)
+        return optax.apply_updates(delta, updates), state
+
+    # a traced step count: one compile serves every `steps`
+    delta, _ = jax.lax.fori_loop(0, steps, step, (delta, opt.init(delta)))
+    return rotations.matrix_to_sixd(posed(delta))
+
+
+def ik_refine(local_6d: jax.typing.ArrayLike, sparse: jax.typing.ArrayLike,
+              rest_offsets: jax.typing.ArrayLike | None = None, *, steps: int = 5,
+              lr: float = 0.02, method: str = "gram_schmidt", chunk: int = 1024) -> jax.Array:
+    """Moves the arm joints (collars, shoulders, elbows: 13, 14, 16, 17, 18, 19) so the
+    wrists approach the tracked controllers; returns refined local 6D (T, 22, 6).
+
+    local_6d (T, 22, 6) predicted local rotations; sparse (T, 54) whose columns 36:45 are the
+    tracked head, left-wrist and right-wrist world positions; rest_offsets (22, 3) (default:
+    the SMPL default skeleton). The body is placed with its head on the tracked head, then
+    `steps` Adam steps (learning rate `lr`, radians) on an axis-angle correction applied after
+    each arm joint's local rotation minimise the squared wrist error. Every joint is returned
+    as an orthonormal 6D (decoded with `method`); joints off the arm chain keep their rotation.
+    Frames run in chunks of up to `chunk` (one compile for any T); jit-able as well.
+    """
+    local_6d = jnp.asarray(local_6d)
+    sparse = jnp.asarray(sparse, local_6d.dtype)
+    if local_6d.ndim != 3 or local_6d.shape[1:] != (skeleton.NUM_JOINTS, 6):
+        raise ValueError(f"local_6d must have shape (T, 22, 6), got {local_6d.shape}")
+    if sparse.shape != (local_6d.shape[0], 54):
+        raise ValueError(f"sparse must have shape ({local_6d.shape[0]}, 54) for local_6d "
+                         f"{local_6d.shape}, got {sparse.shape}")
+    if isinstance(steps, int) and steps < 0:
+        raise ValueError(f"steps must be >= 0, got {steps}")
+    offsets = jnp.asarray(skeleton.default_rest_offsets() if rest_offsets is None
+                          else rest_offsets, local_6d.dtype)
+    if offsets.shape != (skeleton.NUM_JOINTS, 3):
+        raise ValueError(f"rest_offsets must have shape (22, 3), got {offsets.shape}")
+    if chunk < 1:
+        raise ValueError(f"chunk must be >= 1, got {chunk}")
+    lr = jnp.asarray(lr, local_6d.dtype)
+    steps = jnp.asarray(steps, jnp.int32)
+    if _traced(local_6d, sparse, offsets, lr, steps):
+        return _ik_jit(local_6d, sparse, offsets, lr, steps, method)
+    # Frames are independent (Adam is elementwise, the loss a sum over frames): run fixed-size
+    # chunks, the last one padded by repeating its final frame, so any T reuses one compile.
+    t = local_6d.shape[0]
+    size = pow2_bucket(t, chunk)
+    count = -(-t // size)
+    idx = np.minimum(np.arange(count * size), t - 1)
+    pose_h, sparse_h = np.asarray(local_6d)[idx], np.asarray(sparse)[idx]
+    out = np.concatenate([
+        np.asarray(_ik_jit(pose_h[i * size:(i + 1) * size], sparse_h[i * size:(i + 1) * size],
+                           offsets, lr, steps, method)) for i in range(count)])
+    return jnp.asarray(out[:t])
+
+
+# --------------------------------------------------------------------------- both kinds
+
+
+def default_stride(window: int) -> int:
+    """Frames between window starts: 20 at W = 41 (the paper), else half a window."""
+    return 20 if window == 41 else max(1, window // 2)
+
+
+def predict_sequence(
+    params,
+    config,
+    sparse,
+    key: jax.Array,
+    *,
+    steps: int = 50,
+    stride: int | None = None,
+    sampler: str = "official",
+    ik_steps: int = 0,
+    rest_offsets=None,
+) -> jax.Array:
+    """Local 6D rotations (T, 22, 6) for a sparse signal (T, 54), whatever the model.
+
+    config: an ExperimentConfig (its diffusion config is used) or a bare model config.
+    Denoisers: `sample_sequence(..., steps, stride, sampler)` (key drives the noise; stride
+    None = default_stride(W)). Regressors: `regress_sequence` (deterministic; key unused),
+    then `ik_steps` steps of hand IK refinement when > 0 (with `rest_offsets`, default
+    skeleton if None).
+    """
+    model = getattr(config, "model", config)
+    diffusion = getattr(config, "diffusion", None) if model is not config else None
+    sparse = jnp.asarray(sparse, jnp.float32)
+    if not models.is_denoiser(model):
+        out = regress_sequence(params, model, sparse)
+        if ik_steps:
+            out = ik_refine(out, sparse, rest_offsets, steps=ik_steps)
+        return out
+    return sample_sequence(
+        params, model, sparse, key, steps=steps,
+        stride=default_stride(model.window) if stride is None else stride,
+        sampler=sampler, diffusion_config=diffusion)
+
+
 # --------------------------------------------------------------------------- streaming
 
 
-@functools.partial(jax.jit, static_argnames=("apply_fn", "opts", "warm_index"))
-def _stream_core(apply_fn, params, sched, buffer, frame, prev, key, count, *, opts, warm_index):
+def _stream_body(apply_fn, params, sched, buffer, frame, prev, key, count, *, opts, warm_index):
     """One push: shift the sparse buffer (W, S) by the new frame (S,), sample the window
     (cold: from noise; warm: prev (W, J, C) shifted by one frame, noised to respaced index
     warm_index) and return (last pose (J, C), new buffer, window result (W, J, C))."""
-    TRACE_COUNTS["stream"] += 1
     buffer = jnp.concatenate([buffer[1:], frame[None]], axis=0)
     key_init, key_steps = jax.random.split(jax.random.fold_in(key, count))
     shape = prev.shape
@@ -334,6 +586,10 @@ def _stream_core(apply_fn, params, sched, buffer, frame, prev, key, count, *, op
         opts,
     )
     return out[-1], buffer, out
+
+
+STREAM_STATIC = ("apply_fn", "opts", "warm_index")
+_stream_core = jax.jit(_stream_body, static_argnames=STREAM_STATIC)
 
 
 # Documented Streamer presets (`Streamer.for_mode`, `bodiff stream --mode`), each measured by
@@ -382,7 +638,7 @@ class Streamer:
     ):
         dc = DiffusionConfig() if diffusion_config is None else diffusion_config
         if apply_fn is None:
-            apply_fn = default_apply(model_config, fast=fast, compute_dtype=compute_dtype)
+            apply_fn = models.sampler_apply(model_config, fast=fast, compute_dtype=compute_dtype)
         self._apply = apply_fn
         self._window = int(model_config.window)
         self._shape = (self._window, int(model_config.num_joints), int(model_config.feats))
@@ -391,18 +647,9 @@ class Streamer:
         if hasattr(apply_fn, "prepare"):  # fold the weights (and time tables) once, not per push
             params = jax.jit(apply_fn.prepare)(params, self._sched.timestep_map)
         self._params = params
-        num_reverse = sampler_lib.num_reverse_steps(sampler, steps)
-        self._opts = sampler_lib.StepOptions(
-            rule=sampler,
-            num_reverse=num_reverse,
-            eta=float(eta),
-            clip_x0=bool(clip_x0),
-            learn_sigma=dc.learn_sigma,
-            predict=dc.predict,
-            window=self._window,
-            chunk=1,
-            shared_t=isinstance(self._apply, (DenoiseApply, FastDiTApply)),
-        )
+        self._opts = step_options(apply_fn, sampler, steps, eta=eta, clip_x0=clip_x0,
+                                  diffusion_config=dc, window=self._window, chunk=1)
+        num_reverse = self._opts.num_reverse
         self._warm_opts = None
         self._warm_index = None
         if warm_start:

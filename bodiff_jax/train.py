@@ -1,6 +1,6 @@
 """The training loop: `train_and_evaluate(config, workdir) -> TrainState`.
 
-    from experiments.configs import get_config
+    from bodiff_jax.configs import get_config
     state = train_and_evaluate(get_config("tiny"), "runs/tiny")
 
 Pieces, each usable on its own:
@@ -8,9 +8,9 @@ Pieces, each usable on its own:
 - `make_optimizer(train_config, num_devices)`: AdamW (official: lr 1e-5 x devices, no weight
   decay) with optional linear warmup, cosine decay and global-norm clipping.
 - `make_train_step(loss_fn, optimizer, ...)`: one pure update over any
-  `loss_fn(params, key, batch) -> (scalar loss, metrics)`; the loss comes from a registry keyed
-  by the model config's type (`register_model`), so the AvatarPoser baselines train here too.
-  The default for every model is `bodiff_jax.diffusion.losses.diffusion_loss`.
+  `loss_fn(params, key, batch) -> (scalar loss, metrics)`; the loss of each model comes from
+  `bodiff_jax.losses.make_loss_fn` (the diffusion loss for denoisers, AvatarPoser's L1 loss),
+  the initial parameters from the model table (`bodiff_jax.models.init_params`).
 - Data parallel: a Mesh over all devices with one axis 'data'; the batch is sharded over it,
   params / optimizer state replicated; `jax.distributed.initialize()` runs first when
   BODIFF_MULTIHOST=1 or JAX_COORDINATOR_ADDRESS is set.
@@ -41,29 +41,29 @@ import optax
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from bodiff_jax import checkpoint as ckpt_lib
 from bodiff_jax import config as config_lib
-from bodiff_jax import fileio
+from bodiff_jax import fileio, kinematics, models, rotations, skeleton, tracking
 from bodiff_jax.config import ExperimentConfig, TrainConfig
+from bodiff_jax.data.prepare import open_split, prepare_synthetic_default
+from bodiff_jax.data.windows import WindowSampler
+from bodiff_jax.inference import sample_sequence
+from bodiff_jax.losses import LossFn, make_loss_fn
 
 __all__ = [
-    "LossFn",
     "TrainState",
     "init_train_state",
     "make_init_fn",
-    "make_loss_fn",
     "make_lr_schedule",
     "make_mesh",
     "make_optimizer",
     "make_train_step",
     "maybe_initialize_distributed",
-    "register_model",
     "shard_batch",
     "train_and_evaluate",
 ]
 
 PyTree = Any
-# loss_fn(params, key, batch) -> (scalar loss, dict of scalar metrics); batch = dict(x0, sparse)
-LossFn = Callable[[PyTree, jax.Array, dict], tuple[jax.Array, dict]]
 
 
 class TrainState(NamedTuple):
@@ -73,60 +73,8 @@ class TrainState(NamedTuple):
     step: jax.Array  # () int32, optimizer updates applied so far
 
 
-# ---------------------------------------------------------------------------------------------
-# Model registry: config type -> (init, loss). Unregistered types use the diffusion defaults.
-
-
-@dataclasses.dataclass(frozen=True)
-class _ModelEntry:
-    loss_factory: Callable[[ExperimentConfig], LossFn]
-    init_fn: Callable[[jax.Array, Any], PyTree] | None = None  # (key, model_config) -> params
-
-
-_MODELS: dict[type, _ModelEntry] = {}
-
-
-def register_model(config_type: type, *, loss_factory: Callable[[ExperimentConfig], LossFn],
-                   init_fn: Callable[[jax.Array, Any], PyTree] | None = None) -> None:
-    """Trains models whose config is a `config_type` with `loss_factory(experiment_config)`
-    (-> loss_fn(params, key, batch)) and `init_fn(key, model_config)` (default
-    bodiff_jax.models.init_params)."""
-    _MODELS[config_type] = _ModelEntry(loss_factory, init_fn)
-
-
-def _entry(model_config) -> _ModelEntry | None:
-    for cls in type(model_config).__mro__:
-        if cls in _MODELS:
-            return _MODELS[cls]
-    return None
-
-
-def _diffusion_loss_factory(config: ExperimentConfig) -> LossFn:
-    from bodiff_jax.diffusion.losses import diffusion_loss
-
-    def loss_fn(params, key, batch):
-        return diffusion_loss(params, config.model, config.diffusion, key, batch)
-
-    return loss_fn
-
-
-def uses_diffusion_loss(config: ExperimentConfig) -> bool:
-    entry = _entry(config.model)
-    return entry is None or entry.loss_factory is _diffusion_loss_factory
-
-
-def make_loss_fn(config: ExperimentConfig) -> LossFn:
-    entry = _entry(config.model)
-    return (entry.loss_factory if entry else _diffusion_loss_factory)(config)
-
-
 def make_init_fn(config: ExperimentConfig) -> Callable[[jax.Array], PyTree]:
-    entry = _entry(config.model)
-    if entry is not None and entry.init_fn is not None:
-        init_fn = entry.init_fn
-        return lambda key: init_fn(key, config.model)
-    from bodiff_jax import models
-
+    """key -> fresh parameters of config.model (from the model table)."""
     return lambda key: models.init_params(key, config.model)
 
 
@@ -273,14 +221,8 @@ def _mean_metrics(history: list[dict]) -> dict[str, float]:
 
 
 def _sample_mpjpe(config: ExperimentConfig, params, split, key, frames: int, steps: int):
-    """MPJPE [cm] of one sampled validation clip (head-aligned, default skeleton), or None
-    when bodiff_jax.inference is not available. A cheap progress signal, not the benchmark:
-    `bodiff evaluate` gives the real metrics."""
-    try:
-        from bodiff_jax import kinematics, rotations, skeleton
-        from bodiff_jax.inference import sample_sequence
-    except ImportError:
-        return None
+    """MPJPE [cm] of one sampled validation clip (head-aligned, default skeleton). A cheap
+    progress signal, not the benchmark: `bodiff evaluate` gives the real metrics."""
     seq = split.sequence(0)
     n = min(frames, len(seq["sparse"]))
     sparse = jnp.asarray(seq["sparse"][:n])
@@ -290,8 +232,7 @@ def _sample_mpjpe(config: ExperimentConfig, params, split, key, frames: int, ste
                               diffusion_config=config.diffusion)
     _, pos = kinematics.forward_kinematics(rotations.sixd_to_matrix(local6d),
                                            jnp.asarray(skeleton.default_rest_offsets()))
-    pos = np.asarray(pos)
-    pos = pos - pos[:, 15:16] + gt[:, 15:16]  # head at the tracked head (REFERENCE §9)
+    pos = np.asarray(tracking.head_align(pos, gt[:, skeleton.HEAD]))  # docs/REFERENCE.md §6
     return float(np.mean(np.linalg.norm(pos - gt, axis=-1)) * 100.0)
 
 
@@ -299,8 +240,6 @@ def _sample_mpjpe(config: ExperimentConfig, params, split, key, frames: int, ste
 
 
 def _open_splits(config: ExperimentConfig):
-    from bodiff_jax.data.prepare import open_split, prepare_synthetic_default
-
     root = config.data.root if config.data.root is not None else prepare_synthetic_default()
     train_split = open_split(root, config.data.train_split)
     try:
@@ -350,9 +289,6 @@ def train_and_evaluate(config: ExperimentConfig, workdir: str | os.PathLike, *,
 
     loss_fn / init_fn / splits ((train, val) PreparedSplit-like) override the registry and the
     data config, for tests and custom experiments. Returns the final TrainState."""
-    from bodiff_jax import checkpoint as ckpt_lib  # Orbax: imported only to train
-    from bodiff_jax.data.windows import WindowSampler
-
     maybe_initialize_distributed()
     t_start = time.monotonic()
     tc = config.train
@@ -420,7 +356,7 @@ def train_and_evaluate(config: ExperimentConfig, workdir: str | os.PathLike, *,
                         for i, batch in enumerate(val_batches)]
                 out.update({f"{name}/{k}": v for k, v in _mean_metrics(hist).items()})
         if (val_split is not None and tc.eval_sample_frames > 0 and lead
-                and uses_diffusion_loss(config) and not sample_failed):
+                and models.is_denoiser(config.model) and not sample_failed):
             # this process's copy of the replicated EMA params: a local computation
             local = jax.tree.map(lambda x: x.addressable_data(0), state.ema_params)
             try:

@@ -36,6 +36,7 @@ from typing import Any
 
 from bodiff_jax import evaluate as E
 from bodiff_jax import fileio, machine
+from bodiff_jax.eval_report import EvalResult
 
 DEFAULT_RUNS = Path("runs") / "experiments"
 DEFAULT_BUDGET_S = 180.0
@@ -344,7 +345,7 @@ def fid_extractor(data: Path, options: E.EvalOptions, *, progress: bool = True):
 
 def evaluate_model(params, config, data: Path, options: E.EvalOptions, *, method: str,
                    extractor=None, split: str = "test", keep_predictions=False,
-                   progress: bool = True) -> E.EvalResult:
+                   progress: bool = True) -> EvalResult:
     """evaluate.evaluate_split of one trained model on data/split (default skeleton FK)."""
     from bodiff_jax.data.prepare import open_split
 

@@ -27,6 +27,7 @@ import sys
 import time
 
 from bodiff_jax import evaluate as E
+from bodiff_jax import models
 from bodiff_jax.metrics import TABLE1_COLUMNS, metrics_markdown
 from experiments import common
 
@@ -72,7 +73,7 @@ def main(argv: list[str] | None = None) -> int:
 
     if args.checkpoint:
         params, cfg, step_dir = E.load_model(args.checkpoint)
-        if E.is_regressor(cfg):
+        if not models.is_denoiser(cfg.model):
             parser.error(f"--checkpoint {args.checkpoint}: an AvatarPoser has no sampler")
         train_info = {"checkpoint": str(step_dir)}
     else:
@@ -121,7 +122,8 @@ def main(argv: list[str] | None = None) -> int:
     sections = [
         f"Data: `{data}` (test split, {results[0].overall['num_sequences']} sequences"
         + (f", first {base.max_frames} frames each" if base.max_frames else "") + "); "
-        f"model: {E.method_name(cfg)} {type(cfg.model).__name__} (W = {cfg.model.window}); "
+        f"model: {models.display_name(cfg.model)} {type(cfg.model).__name__} "
+        f"(W = {cfg.model.window}); "
         f"sizes: {args.size}" + (" (TINY TEST: numbers mean nothing)" if args.tiny_test else "")
         + ".\n",
         "## Quality by sampler and steps\n",

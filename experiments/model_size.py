@@ -26,8 +26,8 @@ import sys
 import jax
 import jax.numpy as jnp
 
-from bodiff_jax import evaluate as E
 from bodiff_jax import models
+from bodiff_jax.published import PUBLISHED_SIZE
 from experiments import common
 
 NAME = "model_size"
@@ -127,10 +127,8 @@ def jaxpr_macs(jaxpr) -> int:
 def _forward(config, w: int):
     """(pure fn(params, *inputs), abstract inputs) of one forward on a (1, W) window."""
     sparse = jax.ShapeDtypeStruct((1, w, 54), jnp.float32)
-    if E.is_regressor(config):
-        from bodiff_jax.models.avatarposer import avatarposer_apply
-
-        return (lambda p, s: avatarposer_apply(p, config, s)), (sparse,)
+    if not models.is_denoiser(config):
+        return (lambda p, s: models.regress(p, config, s)), (sparse,)
     x_t = jax.ShapeDtypeStruct((1, w, 22, 6), jnp.float32)
     t = jax.ShapeDtypeStruct((1,), jnp.int32)
     return (lambda p, x, tt, s: models.denoise(p, config, x, tt, s)), (x_t, t, sparse)
@@ -198,7 +196,7 @@ def main(argv: list[str] | None = None) -> int:
          "GFLOPs (2 x MACs)"], rows)
     published = common.simple_table(
         ["Paper (A.4)", "parameters [M]", "\"GFLOPs\" (= G MACs)"],
-        [[k, f"{v['params_m']:.2f}", f"{v['gmacs']:.2f}"] for k, v in E.PUBLISHED_SIZE.items()])
+        [[k, f"{v['params_m']:.2f}", f"{v['gmacs']:.2f}"] for k, v in PUBLISHED_SIZE.items()])
     sections = [
         f"One forward on one {args.window}-frame window, batch 1."
         + (" (TINY TEST: tiny models)" if args.tiny_test else "") + "\n",
@@ -210,7 +208,7 @@ def main(argv: list[str] | None = None) -> int:
     ]
     common.write_table(out, title="Model size (paper A.4)", sections=sections,
                        results={"window": args.window, "models": info,
-                                "published": E.PUBLISHED_SIZE, "machine": common.machine_info(),
+                                "published": PUBLISHED_SIZE, "machine": common.machine_info(),
                                 "tiny_test": bool(args.tiny_test)})
     return 0
 

@@ -23,7 +23,11 @@ import numpy as np
 from bodiff_jax import evaluate as E
 from bodiff_jax import export, fileio, skeleton, viz
 from bodiff_jax.data.prepare import open_split
+from bodiff_jax.eval_report import write_results
+from bodiff_jax.inference import predict_sequence
 from bodiff_jax.metrics import TABLE1_COLUMNS, metrics_markdown
+from bodiff_jax.placement import place_prediction
+from bodiff_jax.published import PUBLISHED_TABLE1
 from experiments import common
 
 NAME = "quickstart"
@@ -53,16 +57,16 @@ def main(argv: list[str] | None = None) -> int:
     result = E.evaluate_split(E.make_predictor(params, config, options), test,
                               method="BoDiffusion", options=options, fid_extractor=extractor,
                               progress=not args.quiet)
-    E.write_results(out / "eval", [result], title="quickstart: BoDiffusion on test",
+    write_results(out / "eval", [result], title="quickstart: BoDiffusion on test",
                     meta={"data": str(data), "options": options})
 
     # 4. one sequence: predict, place, export
     seq = test.sequence(0)
     frames = options.max_frames or len(seq["sparse"])
     sparse = np.asarray(seq["sparse"][:frames])
-    rot6d = E.predict_sequence(params, config, sparse, jax.random.key(args.seed),
+    rot6d = predict_sequence(params, config, sparse, jax.random.key(args.seed),
                                steps=options.steps)
-    placed = E.place_prediction(np.asarray(rot6d), sparse)  # FK + head alignment
+    placed = place_prediction(np.asarray(rot6d), sparse)  # FK + head alignment
     offsets = skeleton.default_rest_offsets()
     files = {
         "npz": fileio.write_npz(out / "sample.npz", placed),
@@ -81,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
         + f"; trained {train_info['steps']} steps"
         + (" (TINY TEST: numbers mean nothing)" if args.tiny_test else "") + ".\n",
         metrics_markdown({"BoDiffusion (ours)": result.overall}, TABLE1_COLUMNS),
-        common.published_markdown({"BoDiffusion": E.PUBLISHED_TABLE1["BoDiffusion"]},
+        common.published_markdown({"BoDiffusion": PUBLISHED_TABLE1["BoDiffusion"]},
                                   TABLE1_COLUMNS),
         "Files: " + ", ".join(f"{k} `{v}`" for k, v in files.items()) + "\n",
     ]

@@ -29,8 +29,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bodiff_jax import evaluate as E
 from bodiff_jax import models
+from bodiff_jax.published import PUBLISHED_SPEED
 from experiments import common
 
 NAME = "speed"
@@ -59,10 +59,8 @@ def _models(args):
 def _forward_fn(config, params, window: int, batch: int):
     key_x, key_s = jax.random.split(jax.random.key(1))
     sparse = jax.random.normal(key_s, (batch, window, 54), jnp.float32)
-    if E.is_regressor(config):
-        from bodiff_jax.models.avatarposer import avatarposer_apply
-
-        fn = jax.jit(avatarposer_apply, static_argnums=1)
+    if not models.is_denoiser(config):
+        fn = jax.jit(models.regress, static_argnums=1)
         return lambda: fn(params, config, sparse)
     x_t = jax.random.normal(key_x, (batch, window, 22, 6), jnp.float32)
     t = jnp.full((batch,), 500, jnp.int32)
@@ -119,7 +117,7 @@ def main(argv: list[str] | None = None) -> int:
         entry = {"params": n_params,
                  "forward": _measure(_forward_fn(config, params, args.window, args.batch),
                                      args.repeats)}
-        if not E.is_regressor(config):
+        if models.is_denoiser(config):
             for sampler in ("official",) if args.tiny_test else ("official", "ddim"):
                 entry[f"sample_{sampler}"] = _measure(
                     _sample_fn(config, params, args.window, steps, sampler), args.sample_repeats)
@@ -135,9 +133,9 @@ def main(argv: list[str] | None = None) -> int:
          f"sampling {steps} steps DDIM [ms]"], rows)
     published = common.simple_table(
         ["Paper (A.3, a GPU)", "forward W=41 [ms]", "50-step sampling [ms]"],
-        [["BoDiffusion", f"{E.PUBLISHED_SPEED['bodiffusion_forward_s'] * 1e3:.0f}",
-          f"{E.PUBLISHED_SPEED['bodiffusion_50_steps_s'] * 1e3:.0f}"],
-         ["AvatarPoser", f"{E.PUBLISHED_SPEED['avatarposer_forward_s'] * 1e3:.0f}", "-"]])
+        [["BoDiffusion", f"{PUBLISHED_SPEED['bodiffusion_forward_s'] * 1e3:.0f}",
+          f"{PUBLISHED_SPEED['bodiffusion_50_steps_s'] * 1e3:.0f}"],
+         ["AvatarPoser", f"{PUBLISHED_SPEED['avatarposer_forward_s'] * 1e3:.0f}", "-"]])
     sections = [
         f"Machine: {machine}.\n",
         f"Min / median of {args.repeats} forwards and {args.sample_repeats} samplings after a "
@@ -149,7 +147,7 @@ def main(argv: list[str] | None = None) -> int:
     ]
     common.write_table(out, title="Speed (paper A.3)", sections=sections,
                        results={"machine": machine, "window": args.window, "batch": args.batch,
-                                "steps": steps, "models": info, "published": E.PUBLISHED_SPEED,
+                                "steps": steps, "models": info, "published": PUBLISHED_SPEED,
                                 "tiny_test": bool(args.tiny_test)})
     return 0
 

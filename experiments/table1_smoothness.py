@@ -28,7 +28,9 @@ from __future__ import annotations
 import sys
 
 from bodiff_jax import evaluate as E
+from bodiff_jax.eval_report import ALL_COLUMNS, write_results
 from bodiff_jax.metrics import TABLE1_COLUMNS, metrics_markdown
+from bodiff_jax.published import PUBLISHED_NOTE, PUBLISHED_TABLE1
 from experiments import common
 
 NAME = "table1_smoothness"
@@ -91,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
                                                            progress=not args.quiet)
         result = common.evaluate_model(params, cfg, data, options, method=label,
                                        extractor=extractor, progress=not args.quiet)
-        E.write_results(out / key / "eval", [result], title=f"{label} on test",
+        write_results(out / key / "eval", [result], title=f"{label} on test",
                         meta={"data": str(data), "options": options})
         train_info["params"] = models.count_params(params)
         results.append(result)
@@ -111,16 +113,16 @@ def main(argv: list[str] | None = None) -> int:
         f"BoDiffusion sampler {options.sampler}, {options.steps} steps; sizes: {args.size}"
         + (" (TINY TEST: numbers mean nothing)" if args.tiny_test else "") + ".\n",
         "## Ours\n", metrics_markdown(ours, TABLE1_COLUMNS),
-        "## Ours, every metric\n", metrics_markdown(ours, E.ALL_COLUMNS),
+        "## Ours, every metric\n", metrics_markdown(ours, ALL_COLUMNS),
         "## Training\n", training,
         "## Published (seed supplementary Table 1, protocol 1 on AMASS)\n",
-        common.published_markdown(E.PUBLISHED_TABLE1, TABLE1_COLUMNS),
-        E.PUBLISHED_NOTE + "\n",
+        common.published_markdown(PUBLISHED_TABLE1, TABLE1_COLUMNS),
+        PUBLISHED_NOTE + "\n",
     ]
     common.write_table(out, title="Table 1: smoothness, BoDiffusion vs AvatarPoser",
                        sections=sections,
                        results={"run": common.describe_run(args, data), "options": options,
-                                "methods": info, "published": E.PUBLISHED_TABLE1})
+                                "methods": info, "published": PUBLISHED_TABLE1})
     return 0
 
 

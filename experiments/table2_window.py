@@ -22,9 +22,11 @@ from __future__ import annotations
 
 import sys
 
-from bodiff_jax import evaluate as E
 from bodiff_jax import models
+from bodiff_jax.eval_report import write_results
+from bodiff_jax.inference import default_stride
 from bodiff_jax.metrics import TABLE1_COLUMNS, metrics_markdown
+from bodiff_jax.published import PUBLISHED_NOTE, PUBLISHED_TABLE2
 from experiments import common
 
 NAME = "table2_window"
@@ -62,15 +64,15 @@ def main(argv: list[str] | None = None) -> int:
                                                        progress=not args.quiet)
         result = common.evaluate_model(params, cfg, data, options, method=label,
                                        extractor=extractor, progress=not args.quiet)
-        E.write_results(out / f"w{w}" / "eval", [result], title=f"BoDiffusion {label}",
+        write_results(out / f"w{w}" / "eval", [result], title=f"BoDiffusion {label}",
                         meta={"data": str(data), "options": options, "window": w})
         train_info["params"] = models.count_params(params)
         results.append(result)
-        info[label] = {"window": w, "stride": E.default_stride(w), "overall": result.overall,
+        info[label] = {"window": w, "stride": default_stride(w), "overall": result.overall,
                        "train": train_info, "model_config": cfg.model}
 
     ours = {r.method: r.overall for r in results}
-    published = {f"W = {w}": v for w, v in E.PUBLISHED_TABLE2.items()}
+    published = {f"W = {w}": v for w, v in PUBLISHED_TABLE2.items()}
     training = common.simple_table(
         ["Window", "stride", "train steps", "train s", "final loss"],
         [[label, v["stride"], v["train"].get("steps", "-"), v["train"].get("seconds") or "-",
@@ -84,11 +86,11 @@ def main(argv: list[str] | None = None) -> int:
         "## Training\n", training,
         "## Published (seed supplementary Table 2, protocol 1 on AMASS)\n",
         common.published_markdown(published, COLUMNS, header="Window"),
-        E.PUBLISHED_NOTE + "\n",
+        PUBLISHED_NOTE + "\n",
     ]
     common.write_table(out, title="Table 2: window size W", sections=sections,
                        results={"run": common.describe_run(args, data), "options": options,
-                                "windows": info, "published": E.PUBLISHED_TABLE2})
+                                "windows": info, "published": PUBLISHED_TABLE2})
     return 0
 
 

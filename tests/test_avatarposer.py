@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from bodiff_jax import config as config_lib
-from bodiff_jax import kinematics, models, rotations, skeleton, tracking, train
+from bodiff_jax import inference, kinematics, losses, models, rotations, skeleton, tracking, train
 from bodiff_jax.config import DataConfig, ExperimentConfig, TrainConfig
 from bodiff_jax.models import avatarposer as ap
 from bodiff_jax.models.avatarposer import AvatarPoserConfig
@@ -25,7 +25,7 @@ W = 8  # a short window keeps every compile small
 TINY = AvatarPoserConfig.tiny(window=W)
 TINY_SEQ = AvatarPoserConfig.tiny(window=W, predict="sequence")
 apply = jax.jit(ap.avatarposer_apply, static_argnums=1)  # one compile per config and shape
-pose_terms = jax.jit(ap.pose_loss_terms)
+pose_terms = jax.jit(losses.pose_loss_terms)
 
 
 @jax.jit
@@ -141,7 +141,7 @@ def test_pose_terms_zero_for_a_perfect_prediction(split):
 def test_sequence_loss_targets_every_frame(params, split):
     # predict="sequence" has the same parameters as "last": only the read-out differs
     batch = windows(split, [0, 7])
-    loss, aux = jax.jit(ap.avatarposer_loss, static_argnums=1)(params, TINY_SEQ, batch)
+    loss, aux = jax.jit(losses.avatarposer_loss, static_argnums=1)(params, TINY_SEQ, batch)
     pred = apply(params, TINY_SEQ, batch["sparse"])
     expect = pose_terms(pred, batch["x0"])
     np.testing.assert_allclose(aux["rot_l1"], expect["rot_l1"], rtol=1e-6)  # same arithmetic
@@ -151,13 +151,13 @@ def test_sequence_loss_targets_every_frame(params, split):
 # --------------------------------------------------------------------------- whole sequences
 def test_last_sequence_is_causal(params, split):
     sparse = jnp.asarray(split.sparse[:30])
-    out = ap.avatarposer_sequence(params, TINY, sparse, chunk=7)  # chunking: 30 = 4*7 + 2
+    out = inference.regress_sequence(params, TINY, sparse, chunk=7)  # chunking: 30 = 4*7 + 2
     assert out.shape == (30, 22, 6)
-    traced = jax.jit(lambda p, s: ap.avatarposer_sequence(p, TINY, s, chunk=7))(params, sparse)
+    traced = jax.jit(lambda p, s: inference.regress_sequence(p, TINY, s, chunk=7))(params, sparse)
     np.testing.assert_allclose(traced, out, atol=1e-5)  # the jit path: same windows
     t = 17
     future = sparse.at[t + 1:].add(5.0)
-    out2 = ap.avatarposer_sequence(params, TINY, future, chunk=7)
+    out2 = inference.regress_sequence(params, TINY, future, chunk=7)
     np.testing.assert_array_equal(out[: t + 1], out2[: t + 1])  # no path from the future
     assert not np.allclose(out[t + 1:], out2[t + 1:])
     # frame t is the last token of the window t-W+1..t; early frames repeat frame 0
@@ -171,7 +171,7 @@ def test_last_sequence_is_causal(params, split):
 @pytest.mark.parametrize("frames", [3, 16, 21])
 def test_sequence_mode_covers_every_frame(params, split, frames):
     sparse = jnp.asarray(split.sparse[:frames])
-    out = ap.avatarposer_sequence(params, TINY_SEQ, sparse)
+    out = inference.regress_sequence(params, TINY_SEQ, sparse)
     assert out.shape == (frames, 22, 6)
     if frames < W:  # one window, padded at the front with frame 0
         padded = jnp.concatenate([jnp.repeat(sparse[:1], W - frames, 0), sparse])[None]
@@ -192,8 +192,8 @@ def test_ik_refine_pulls_the_wrists_to_the_trackers(split):
     sparse = jnp.asarray(split.sparse[:12])
     gt = jnp.asarray(split.x0[:12])
     rng = np.random.default_rng(3)
-    noise = jnp.asarray(rng.normal(0.0, 0.15, (12, len(ap.ARM_JOINTS), 3)), jnp.float32)
-    arm = np.asarray(ap.ARM_JOINTS)
+    noise = jnp.asarray(rng.normal(0.0, 0.15, (12, len(inference.ARM_JOINTS), 3)), jnp.float32)
+    arm = np.asarray(inference.ARM_JOINTS)
 
     @jax.jit
     def perturb(local_6d, noise):  # arm joints rotated by ~0.15 rad about random axes
@@ -216,17 +216,17 @@ def test_ik_refine_pulls_the_wrists_to_the_trackers(split):
 
     assert wrist_error(gt) < 1e-5  # the sparse signal was built from this pose (fp32)
     before = wrist_error(pred)
-    refined = ap.ik_refine(pred, sparse)
-    more = ap.ik_refine(pred, sparse, steps=40, lr=0.01)
+    refined = inference.ik_refine(pred, sparse)
+    more = inference.ik_refine(pred, sparse, steps=40, lr=0.01)
     assert refined.shape == (12, 22, 6)
     assert wrist_error(refined) < 0.6 * before, (before, wrist_error(refined))
     assert wrist_error(more) < 0.2 * before, (before, wrist_error(more))
-    others = [j for j in range(22) if j not in ap.ARM_JOINTS]
+    others = [j for j in range(22) if j not in inference.ARM_JOINTS]
     # untouched up to the Gram-Schmidt round trip of the output (float32 rounding)
     np.testing.assert_allclose(refined[:, others], pred[:, others], atol=1e-6)
     # frames are independent: chunks of 5 (12 = 5 + 5 + 2, the last padded) give the same
     # result as one chunk of 16 (fp32 rounding of different batch shapes only)
-    np.testing.assert_allclose(ap.ik_refine(pred, sparse, chunk=5), refined, atol=1e-5)
+    np.testing.assert_allclose(inference.ik_refine(pred, sparse, chunk=5), refined, atol=1e-5)
 
 
 # --------------------------------------------------------------------------- the trainer
@@ -236,13 +236,13 @@ def test_config_round_trip():
 
 
 def test_the_trainer_trains_it(split, tmp_path):
-    """30 AdamW steps of bodiff_jax.train on random windows: the registered AvatarPoser loss
+    """30 AdamW steps of bodiff_jax.train on random windows: AvatarPoser's loss
     (not the diffusion loss) is used, is finite, and falls; config.json round-trips."""
     cfg = ExperimentConfig(
         name="ap-tiny", model=TINY, data=DataConfig(window=W),
         train=TrainConfig(lr=3e-3, lr_scale_by_devices=False, batch_size=16, num_steps=30,
                           log_every=10, eval_every=0, ckpt_every=0, progress_bar=False))
-    assert not train.uses_diffusion_loss(cfg)
+    assert not models.is_denoiser(cfg.model)
     state = train.train_and_evaluate(cfg, tmp_path, splits=(split, None))
     assert int(state.step) == 30
     records = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]

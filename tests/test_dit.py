@@ -10,13 +10,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from bodiff_jax import models
 from bodiff_jax.models import (
     DiTConfig,
     count_params,
     denoise,
     init_params,
     layers,
-    register_backbone,
 )
 from bodiff_jax.models.dit import param_shapes
 
@@ -218,18 +218,43 @@ def test_config_is_hashable_frozen_and_validated():
         DiTConfig(final_layer="conv")  # type: ignore[arg-type]
 
 
-def test_dispatch_on_config_type():
+def test_dispatch_on_config_type(monkeypatch):
     @dataclasses.dataclass(frozen=True, kw_only=True)
     class Unknown:
         width: int = 1
 
-    with pytest.raises(ValueError, match="no denoiser registered for Unknown"):
+    with pytest.raises(ValueError, match="no model for config type Unknown"):
         init_params(jax.random.key(0), Unknown())
 
     @dataclasses.dataclass(frozen=True, kw_only=True)
     class Echo:
         pass
 
-    register_backbone(Echo, init=lambda key, c: {}, apply=lambda p, c, x, t, s: x * 2)
+    # a row added for this test only (monkeypatch restores the table afterwards)
+    monkeypatch.setitem(models.MODELS, Echo, models.ModelSpec(
+        init=lambda key, c: {}, apply=lambda p, c, x, t, s: x * 2, kind="denoiser",
+        name=lambda c: "Echo"))
     x_t, t, sparse = _inputs(1, 3)
     np.testing.assert_array_equal(denoise({}, Echo(), x_t, t, sparse), x_t * 2)
+    assert models.display_name(Echo()) == "Echo" and models.is_denoiser(Echo())
+    with pytest.raises(ValueError, match="is a denoiser, not a regressor"):
+        models.regress({}, Echo(), sparse)
+
+
+def test_model_table_kinds_and_names():
+    from bodiff_jax.models import AvatarPoserConfig, UNetConfig
+
+    assert set(models.MODELS) == {DiTConfig, UNetConfig, AvatarPoserConfig}
+    assert [models.display_name(c) for c in (
+        DiTConfig.tiny(), UNetConfig(), AvatarPoserConfig.tiny(),
+        AvatarPoserConfig.sequence())] == [
+        "BoDiffusion", "BoDiffusion-UNet", "AvatarPoser (single frame)", "AvatarPoser (sequence)"]
+    assert models.is_denoiser(UNetConfig()) and not models.is_denoiser(AvatarPoserConfig())
+    x_t, t, sparse = _inputs(1, 3)
+    with pytest.raises(ValueError, match="is a regressor, not a denoiser"):
+        denoise({}, AvatarPoserConfig.tiny(), x_t, t, sparse)
+    assert type(models.sampler_apply(TINY)).__name__ == "FastDiTApply"
+    assert isinstance(models.sampler_apply(TINY, fast=False), models.DenoiseApply)
+    assert isinstance(models.sampler_apply(UNetConfig()), models.DenoiseApply)
+    with pytest.raises(ValueError, match="compute_dtype"):
+        models.sampler_apply(UNetConfig(), compute_dtype="bfloat16")

@@ -16,6 +16,9 @@ from bodiff_jax import evaluate as E
 from bodiff_jax import fid, kinematics, skeleton
 from bodiff_jax.data import synthetic
 from bodiff_jax.data.prepare import open_split, prepare_dataset
+from bodiff_jax.eval_report import EvalResult, write_results
+from bodiff_jax.inference import default_stride, predict_sequence
+from bodiff_jax.placement import place_prediction
 
 TINY = E.EvalOptions(steps=2, max_sequences=1, max_frames=60, fid=False)
 
@@ -86,7 +89,7 @@ def test_place_prediction_is_fk_then_head_alignment(data):
     seq = open_split(data, "test").sequence(0)
     sparse = np.array(seq["sparse"][:50])
     sparse[:, 36:39] += np.array([1.0, -2.0, 0.5], np.float32)  # move the tracked head
-    placed = E.place_prediction(seq["x0"][:50], sparse)
+    placed = place_prediction(seq["x0"][:50], sparse)
     offsets = skeleton.default_rest_offsets()
     # head joint exactly on the tracked head (float32 subtraction then addition: ~1e-6 m)
     np.testing.assert_allclose(placed["positions"][:, 15], sparse[:, 36:39], atol=1e-5)
@@ -98,7 +101,7 @@ def test_place_prediction_is_fk_then_head_alignment(data):
                                            root_translation=placed["trans"])
     np.testing.assert_allclose(np.asarray(pos), placed["positions"], atol=1e-5)
     with pytest.raises(ValueError, match=r"\(50, 54\)"):
-        E.place_prediction(seq["x0"][:50], sparse[:40])
+        place_prediction(seq["x0"][:50], sparse[:40])
 
 
 def test_predict_sequence_dispatches_on_the_model():
@@ -107,15 +110,15 @@ def test_predict_sequence_dispatches_on_the_model():
 
     sparse = np.asarray(jax.random.normal(jax.random.key(1), (60, 54)), np.float32) * 0.1
     ap = common.avatarposer_model(tiny_test=True)
-    out = E.predict_sequence(models.init_params(jax.random.key(0), ap), ap, sparse,
+    out = predict_sequence(models.init_params(jax.random.key(0), ap), ap, sparse,
                              jax.random.key(2))
-    assert out.shape == (60, 22, 6) and E.is_regressor(ap)
-    assert E.method_name(ap) == "AvatarPoser (single frame)"
+    assert out.shape == (60, 22, 6) and not models.is_denoiser(ap)
+    assert models.display_name(ap) == "AvatarPoser (single frame)"
     dit = common.bodiffusion_model(tiny_test=True)
-    out = E.predict_sequence(models.init_params(jax.random.key(0), dit), dit, sparse,
+    out = predict_sequence(models.init_params(jax.random.key(0), dit), dit, sparse,
                              jax.random.key(2), steps=2)
-    assert out.shape == (60, 22, 6) and not E.is_regressor(dit)
-    assert E.default_stride(41) == 20 and E.default_stride(1) == 1
+    assert out.shape == (60, 22, 6) and models.is_denoiser(dit)
+    assert default_stride(41) == 20 and default_stride(1) == 1
 
 
 def test_evaluate_checkpoint_writes_metrics(checkpoint, data, tmp_path):
@@ -197,9 +200,9 @@ def test_bench_lists_and_rejects_unknown(capsys):
 
 def test_results_markdown_and_atomic_json(tmp_path):
     rows = [{"name": "a", "frames": 10, **{k: 1.0 for k in E.METRIC_KEYS}}]
-    result = E.EvalResult(method="m", per_sequence=rows,
+    result = EvalResult(method="m", per_sequence=rows,
                           overall={**{k: 1.0 for k in E.METRIC_KEYS}, "num_sequences": 1})
-    js, md = E.write_results(tmp_path, [result], meta={"x": np.float32(2.0)})
+    js, md = write_results(tmp_path, [result], meta={"x": np.float32(2.0)})
     assert json.loads(js.read_text())["x"] == 2.0
     text = md.read_text()
     assert "| a | 10 |" in text and "Jitter [km/s^3]" in text

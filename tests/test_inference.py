@@ -3,12 +3,13 @@
 
 import dataclasses
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from bodiff_jax import inference
+from bodiff_jax import inference, models
 from bodiff_jax.diffusion import schedule as S
 
 J, C = 22, 6
@@ -101,16 +102,28 @@ def test_one_chunk_equals_several():
     np.testing.assert_allclose(np.asarray(one), np.asarray(many), rtol=0, atol=1e-5)
 
 
-def test_lengths_in_one_bucket_compile_once():
-    # 360 frames -> 17 windows, 381 -> 18: both pad to the 18-window bucket.
-    before = inference.TRACE_COUNTS["sample"]
-    for num_frames in (360, 381, 370):
+def _count_traces(monkeypatch, name: str, body, static, n: int) -> None:
+    """Replace inference.<name> by the same jit of `body`, failing on its (n+1)-th trace."""
+    chex.clear_trace_counter()
+    monkeypatch.setattr(inference, name,
+                        jax.jit(chex.assert_max_traces(body, n=n), static_argnames=static))
+
+
+def test_lengths_in_one_bucket_compile_once(monkeypatch):
+    _count_traces(monkeypatch, "_sample_core", inference._sample_body, inference.SAMPLE_STATIC, 1)
+
+    def run(num_frames):
         sparse = (
             np.random.default_rng(num_frames).standard_normal((num_frames, 54)).astype(np.float32)
         )
-        out = inference.sample_with_apply(fake_apply, FAKE, sparse, jax.random.key(0), steps=7)
+        return inference.sample_with_apply(fake_apply, FAKE, sparse, jax.random.key(0), steps=7)
+
+    # 360 frames -> 17 windows, 381 -> 18: both pad to the 18-window bucket.
+    for num_frames in (360, 381, 370):
+        out = run(num_frames)
         assert out.shape == (num_frames, J, C) and np.all(np.isfinite(np.asarray(out)))
-    assert inference.TRACE_COUNTS["sample"] - before == 1
+    with pytest.raises(AssertionError, match="traced > 1 times"):
+        run(500)  # 24 windows: another bucket, a second trace
 
 
 def test_end_fusion_runs_through_the_api():
@@ -123,7 +136,10 @@ def test_end_fusion_runs_through_the_api():
 
 
 @pytest.mark.parametrize("warm", [False, True])
-def test_streamer_returns_each_frames_pose(warm):
+def test_streamer_returns_each_frames_pose(warm, monkeypatch):
+    # one compile for the cold push, one more for the warm pushes
+    _count_traces(monkeypatch, "_stream_core", inference._stream_body, inference.STREAM_STATIC,
+                  2 if warm else 1)
     x0 = clean(45, seed=6)
     streamer = inference.Streamer(
         {"x0": jnp.asarray(x0)},
@@ -134,13 +150,11 @@ def test_streamer_returns_each_frames_pose(warm):
         key=jax.random.key(0),
         apply_fn=true_noise_apply,
     )
-    before = inference.TRACE_COUNTS["stream"]
     sparse = index_sparse(45)
     poses = np.stack([np.asarray(streamer.push(frame)) for frame in sparse])
     # Each push returns the last frame of its window = the pushed frame's pose (exact-noise
     # denoiser; float32 rounding as in test_every_frame_is_sampled).
     np.testing.assert_allclose(poses, x0, rtol=0, atol=2e-5)
-    assert inference.TRACE_COUNTS["stream"] - before <= (2 if warm else 1)
     with pytest.raises(ValueError, match="shape"):
         streamer.push(np.zeros(53))
 
@@ -191,9 +205,6 @@ def test_bad_inputs_raise():
 
 
 def test_tiny_dit_smoke():
-    models = pytest.importorskip("bodiff_jax.models")
-    if not hasattr(models, "DiTConfig"):
-        pytest.skip("bodiff_jax.models is not complete yet")
     config = dataclasses.replace(models.DiTConfig.tiny(), width=32, depth=1, heads=2)
     # Random parameters of the right shapes: eval_shape is instant, eager init is slow here.
     shapes = jax.eval_shape(lambda k: models.init_params(k, config), jax.random.key(0))

@@ -9,7 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from bodiff_jax.diffusion import losses as L
+from bodiff_jax import losses as L
+from bodiff_jax.diffusion import gaussian as G
 from bodiff_jax.diffusion import schedule as S
 
 SHAPE = (4, 5, 3, 6)  # (B, W, J, C): small stand-in for (B, 41, 22, 6)
@@ -162,8 +163,8 @@ def test_lemma1_x0_error_is_scaled_eps_error(seed, t):
     with jax.enable_x64(True):
         sched = S.make_schedule(S.DiffusionConfig(), dtype=jnp.float64)
         tt = jnp.asarray([t])
-        x_t = L.q_sample(sched, x0, tt, eps)
-        x0_hat = np.asarray(L.predict_x0_from_eps(sched, x_t, tt, eps_hat))
+        x_t = G.q_sample(sched, x0, tt, eps)
+        x0_hat = np.asarray(G.predict_x0_from_eps(sched, x_t, tt, eps_hat))
         abar = float(sched.alphas_cumprod[t])
     lhs = np.sum((x0_hat - x0) ** 2)
     rhs = (1 - abar) / abar * np.sum((eps_hat - eps) ** 2)
@@ -173,10 +174,10 @@ def test_lemma1_x0_error_is_scaled_eps_error(seed, t):
 
 def test_normal_kl_and_nll_basic_values():
     # KL of identical Gaussians is 0; KL(N(0,1) || N(1,1)) = 1/2 (exact).
-    assert float(L.normal_kl(0.0, 0.0, 0.0, 0.0)) == 0.0
-    assert float(L.normal_kl(0.0, 0.0, 1.0, 0.0)) == 0.5
+    assert float(G.normal_kl(0.0, 0.0, 0.0, 0.0)) == 0.0
+    assert float(G.normal_kl(0.0, 0.0, 1.0, 0.0)) == 0.5
     # A narrow Gaussian centred on an interior x puts almost all mass in its bin.
-    logp = L.discretized_gaussian_log_likelihood(
+    logp = G.discretized_gaussian_log_likelihood(
         jnp.asarray(0.2), jnp.asarray(0.2), jnp.asarray(math.log(1e-4))
     )
     assert abs(float(logp)) < 1e-6  # tail mass beyond 40 sigma: far below float32 epsilon

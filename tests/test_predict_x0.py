@@ -5,7 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from bodiff_jax.diffusion import losses as L
+from bodiff_jax import losses as L
+from bodiff_jax.diffusion import gaussian as G
 from bodiff_jax.diffusion import schedule as S
 from bodiff_jax.inference import sample_with_apply
 
@@ -38,7 +39,7 @@ def test_x0_posterior_uses_the_output_as_x0():
     sched = S.make_schedule(S.DiffusionConfig())
     x_t = jnp.ones((1, 2, 22, 6))
     x0_hat = jnp.full((1, 2, 22, 6), 0.25)
-    out = L.p_mean_variance(sched, x_t, jnp.array([500]), x0_hat, None, predict="x0")
+    out = G.p_mean_variance(sched, x_t, jnp.array([500]), x0_hat, None, predict="x0")
     np.testing.assert_array_equal(out["pred_x0"], x0_hat)
 
 

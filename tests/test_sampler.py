@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from bodiff_jax import inference
 from bodiff_jax.diffusion import sampler as SM
 from bodiff_jax.diffusion import schedule as S
 
@@ -100,7 +101,7 @@ def run_core(
 ):
     """Plan windows, pad, and run the jitted scan sampler; returns (x (T, J, C), plan, key)."""
     rng = np.random.default_rng(seed)
-    plan = SM.plan_windows(num_frames, W, STRIDE, window_chunk=window_chunk)
+    plan = inference.plan_windows(num_frames, W, STRIDE, window_chunk=window_chunk)
     init = rng.standard_normal((num_frames, J, C)).astype(np.float32) if init is None else init
     sparse = rng.standard_normal((num_frames, 54)).astype(np.float32) if sparse is None else sparse
     n_rev = SM.num_reverse_steps(rule, steps)
@@ -111,14 +112,14 @@ def run_core(
     fn = jax.jit(functools.partial(SM.run_sampler, model_fn, opts=opts, fusion=fusion))
     out = fn(
         S.sampling_schedule(CONFIG, steps),
-        SM.pad_sequence(jnp.asarray(init), plan),
-        SM.pad_sequence(jnp.asarray(sparse), plan),
+        inference.pad_sequence(jnp.asarray(init), plan),
+        inference.pad_sequence(jnp.asarray(sparse), plan),
         jnp.asarray(plan.starts),
         jnp.asarray(plan.weights),
         jnp.asarray(plan.counts),
         key,
     )
-    return np.asarray(SM.unpad_sequence(out, plan)), plan, key, init, sparse
+    return np.asarray(inference.unpad_sequence(out, plan)), plan, key, init, sparse
 
 
 def true_noise_model(x0_seq):
@@ -146,17 +147,17 @@ def index_sparse(num_frames):
 
 def test_plan_covers_every_frame_and_aligns_the_last_window():
     for t in (41, 60, 61, 100, 30, 1000):
-        plan = SM.plan_windows(t, W, STRIDE)
+        plan = inference.plan_windows(t, W, STRIDE)
         real = plan.starts[: plan.num_windows]
         eff = t + plan.front_pad
         assert real[-1] == eff - W and np.all(np.diff(real) > 0)
         assert np.all(plan.counts[:eff] >= 1) and np.all(plan.counts[eff:] == 0)
-        assert plan.padded_windows == SM.bucket_windows(plan.num_windows) >= plan.num_windows
+        assert plan.padded_windows == inference.bucket_windows(plan.num_windows) >= plan.num_windows
         assert plan.padded_windows % plan.chunk == 0
-    assert SM.plan_windows(30, W, STRIDE).front_pad == 11
-    np.testing.assert_array_equal(SM.plan_windows(70, W, STRIDE).starts, [0, 20, 29])
+    assert inference.plan_windows(30, W, STRIDE).front_pad == 11
+    np.testing.assert_array_equal(inference.plan_windows(70, W, STRIDE).starts, [0, 20, 29])
     # T = 6400 at stride 20: 319 windows, padded to 320 (not 512) and chunked below 256.
-    big = SM.plan_windows(6400, W, STRIDE)
+    big = inference.plan_windows(6400, W, STRIDE)
     assert (big.num_windows, big.padded_windows, big.chunk) == (319, 320, 160)
 
 
@@ -187,7 +188,7 @@ def test_end_fusion_equals_independent_windows_averaged_once():
 def test_single_window_official_is_plain_ancestral_posterior_mean():
     got, _, _, init, sparse = run_core(fake_model, W, 10)
     sched = S.sampling_schedule(CONFIG, 10)
-    from bodiff_jax.diffusion.losses import p_mean_variance, split_model_output
+    from bodiff_jax.diffusion.gaussian import p_mean_variance, split_model_output
 
     x = jnp.asarray(init)[None]
     for i in range(8, -1, -1):  # 9 = floor(999 * 10 / 1000) steps, no noise
@@ -254,7 +255,7 @@ def test_chunked_windows_equal_one_chunk(num_frames, chunk):
 
 
 def test_bucket_windows():
-    assert [SM.bucket_windows(n) for n in (1, 16, 17, 19, 33, 319, 10_800)] == [
+    assert [inference.bucket_windows(n) for n in (1, 16, 17, 19, 33, 319, 10_800)] == [
         1,
         16,
         18,
@@ -264,7 +265,7 @@ def test_bucket_windows():
         11_264,
     ]
     for n in range(1, 5000, 7):
-        b = SM.bucket_windows(n)
+        b = inference.bucket_windows(n)
         assert n <= b <= 1.125 * n + 1
         assert b.bit_length() - ((b & -b).bit_length() - 1) <= 4  # at most 4 significant bits
 
@@ -275,7 +276,7 @@ def test_bad_options_raise():
     with pytest.raises(ValueError, match="no reverse step"):
         SM.num_reverse_steps("official", 1)
     with pytest.raises(ValueError, match="stride"):
-        SM.plan_windows(100, 41, 0)
+        inference.plan_windows(100, 41, 0)
 
 
 def test_ddpm_keeps_the_learned_variance_in_range_official_does_not():

@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 
 from bodiff_jax import config as config_lib
-from bodiff_jax import train
+from bodiff_jax import models, train
 from bodiff_jax.config import DataConfig, ExperimentConfig, TrainConfig
 from bodiff_jax.models import DiTConfig
 
@@ -104,7 +104,12 @@ def test_one_step_writes_config_metrics_events_and_checkpoint(tmp_path):
         assert np.isfinite(train_rec[key]), key
     assert train_rec["lr"] == 0.0  # warmup starts at 0 at step 0
     val = next(r for r in records if "val/loss" in r)
-    assert np.isfinite(val["val_ema/loss"]) and val["val_ema/sample_mpjpe_cm"] >= 0
+    assert np.isfinite(val["val_ema/loss"])
+    # The split's ground-truth positions are all 0, so the sampled clip's head-aligned MPJPE
+    # is the mean distance of its joints from the head joint: 68 cm in the default skeleton's
+    # rest pose, a few tens of cm either way for other poses (no joint is farther than the
+    # 158 cm of the feet); 0 or a value in metres / mm would be a placement or units bug.
+    assert 20.0 < val["val_ema/sample_mpjpe_cm"] < 120.0, val
     assert list((tmp_path / "tb").glob("events.out.tfevents.*"))
     assert (tmp_path / "checkpoints" / "1" / "params").is_dir()
 
@@ -147,7 +152,7 @@ def test_loss_falls_over_a_few_hundred_steps_on_the_synthetic_set(tmp_path, synt
     assert last < 0.7 * first, losses
 
 
-def test_registered_model_trains_with_its_own_loss_and_init(tmp_path):
+def test_a_model_table_row_trains_with_its_own_loss_and_init(tmp_path, monkeypatch):
     @dataclasses.dataclass(frozen=True, kw_only=True)
     class LinearConfig:  # a stand-in for a baseline (AvatarPoser) config
         window: int = WINDOW
@@ -155,19 +160,21 @@ def test_registered_model_trains_with_its_own_loss_and_init(tmp_path):
     def init_fn(key, model_config):
         return {"w": 0.01 * jax.random.normal(key, (54, 22 * 6))}
 
-    def loss_factory(config):
-        def loss_fn(params, key, batch):
-            del key
-            pred = batch["sparse"] @ params["w"]  # (B, W, 132)
-            err = jnp.mean((pred - batch["x0"].reshape(pred.shape)) ** 2)
-            return err, {"l2": err}
-        return loss_fn
+    def loss_fn(params, key, batch):
+        del key
+        pred = batch["sparse"] @ params["w"]  # (B, W, 132)
+        err = jnp.mean((pred - batch["x0"].reshape(pred.shape)) ** 2)
+        return err, {"l2": err}
 
-    train.register_model(LinearConfig, loss_factory=loss_factory, init_fn=init_fn)
-    config_lib.register_model_config(LinearConfig)
+    # a row of the model table for this test only: monkeypatch restores the table afterwards
+    monkeypatch.setitem(models.MODELS, LinearConfig, models.ModelSpec(
+        init=init_fn, apply=lambda p, c, s: s @ p["w"], kind="regressor",
+        name=lambda c: "Linear"))
     cfg = dataclasses.replace(tiny_config(num_steps=30, log_every=10, ckpt_every=0),
                               model=LinearConfig())
-    state = train.train_and_evaluate(cfg, tmp_path, splits=SPLITS)
+    with pytest.raises(ValueError, match="no training loss for the regressor LinearConfig"):
+        train.train_and_evaluate(cfg, tmp_path / "no_loss", splits=SPLITS)
+    state = train.train_and_evaluate(cfg, tmp_path, splits=SPLITS, loss_fn=loss_fn)
     assert set(state.params) == {"w"}
     records = read_jsonl(tmp_path / "metrics.jsonl")
     assert records[-1]["l2"] < records[0]["l2"]
@@ -336,8 +343,8 @@ def test_benchmark_torch_reference_is_the_same_network_and_loss():
     import torch_reference as ref
 
     from bodiff_jax.convert import export_official_state_dict
-    from bodiff_jax.diffusion.losses import training_losses
     from bodiff_jax.diffusion.schedule import DiffusionConfig, make_schedule
+    from bodiff_jax.losses import training_losses
     from bodiff_jax.models import denoise, init_params
 
     cfg = DiTConfig(width=48, depth=2, heads=4)

@@ -124,6 +124,8 @@ def main(argv: list[str] | None = None) -> int:
     from bodiff_jax import fileio, models
     from bodiff_jax import metrics as metrics_lib
     from bodiff_jax.data.prepare import open_split
+    from bodiff_jax.eval_report import write_results
+    from bodiff_jax.published import PUBLISHED_NOTE, PUBLISHED_TABLE1
     from experiments import common
 
     out = Path(args.out)
@@ -200,9 +202,9 @@ def main(argv: list[str] | None = None) -> int:
             f"sampler, {options.steps} steps; models trained {trained_for} each "
             f"(`bodiff demo`, {jax.devices()[0].platform}).")
     notes = [note]
-    json_path, md_path = E.write_results(out, results, title="bodiff demo", notes=notes,
-                                         meta={"data": str(data), "options": options,
-                                               "budget_s": args.budget_s})
+    json_path, md_path = write_results(out, results, title="bodiff demo", notes=notes,
+                                       meta={"data": str(data), "options": options,
+                                             "budget_s": args.budget_s})
 
     # 5. pictures ---------------------------------------------------------------------------
     files = {"table": out / "table.md", "results": out / "results.json",
@@ -231,8 +233,8 @@ def main(argv: list[str] | None = None) -> int:
         "## Ours (bodiff demo)\n", ours,
         "## Training\n", training,
         "## Published (seed Table 1, AMASS protocol 1, days of GPU training)\n",
-        common.published_markdown(E.PUBLISHED_TABLE1, metrics_lib.TABLE1_COLUMNS),
-        E.PUBLISHED_NOTE + "\n",
+        common.published_markdown(PUBLISHED_TABLE1, metrics_lib.TABLE1_COLUMNS),
+        PUBLISHED_NOTE + "\n",
     ]
     text = "# bodiff demo: BoDiffusion vs AvatarPoser\n\n" + "\n\n".join(
         s.strip("\n") for s in sections) + "\n"
@@ -241,7 +243,7 @@ def main(argv: list[str] | None = None) -> int:
         "data": str(data), "options": options, "budget_s": args.budget_s,
         "methods": {r.method: {"overall": r.overall, "train": trained[k][3]}
                     for k, r in zip(("bodiffusion", "avatarposer"), results)},
-        "published": E.PUBLISHED_TABLE1, "gif_sequence": gif_name,
+        "published": PUBLISHED_TABLE1, "gif_sequence": gif_name,
         "seconds": round(clock.elapsed(), 1), "machine": common.machine_info()})
     print()
     print(text, flush=True)

@@ -120,8 +120,10 @@ def main(argv: list[str] | None = None) -> int:
     import jax
 
     from bodiff_jax import evaluate as E
-    from bodiff_jax import fileio
+    from bodiff_jax import fileio, models
     from bodiff_jax.body_model import load_body_model
+    from bodiff_jax.inference import predict_sequence
+    from bodiff_jax.placement import place_prediction
 
     try:
         body_model = load_body_model(args.body_model)
@@ -140,13 +142,13 @@ def main(argv: list[str] | None = None) -> int:
         if gt is not None:
             gt = {k: v[: args.max_frames] for k, v in gt.items()}
     offsets = np.asarray(body_model.rest_offsets(None), np.float32)
-    method = E.method_name(cfg)
+    method = models.display_name(cfg.model)
     print(f"bodiff sample: {method} ({step_dir}) on {args.input}: {len(sparse)} frames",
           file=sys.stderr, flush=True)
-    pred6d = E.predict_sequence(params, cfg, sparse, jax.random.key(args.seed),
-                                steps=args.steps, stride=args.stride, sampler=args.sampler,
-                                ik_steps=args.ik_steps, rest_offsets=offsets)
-    placed = E.place_prediction(np.asarray(pred6d), sparse, offsets)
+    pred6d = predict_sequence(params, cfg, sparse, jax.random.key(args.seed),
+                              steps=args.steps, stride=args.stride, sampler=args.sampler,
+                              ik_steps=args.ik_steps, rest_offsets=offsets)
+    placed = place_prediction(np.asarray(pred6d), sparse, offsets)
 
     out = Path(args.out) if args.out else Path.cwd() / f"{Path(args.input).stem}_pred.npz"
     if out.suffix != ".npz":

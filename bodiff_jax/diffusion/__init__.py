@@ -1,7 +1,10 @@
-"""Gaussian diffusion for BoDiffusion: schedules, the training loss, and the samplers."""
+"""Gaussian diffusion for BoDiffusion: schedules, the Gaussian maths, and the samplers.
 
-from bodiff_jax.diffusion.losses import (
-    diffusion_loss,
+Nothing in this package knows a network: the samplers take a `model_fn`, and the training
+loss that calls a model lives in bodiff_jax.losses.
+"""
+
+from bodiff_jax.diffusion.gaussian import (
     discretized_gaussian_log_likelihood,
     normal_kl,
     p_mean_variance,
@@ -9,7 +12,7 @@ from bodiff_jax.diffusion.losses import (
     predict_x0_from_eps,
     q_posterior_mean_variance,
     q_sample,
-    training_losses,
+    vb_terms_bpd,
 )
 from bodiff_jax.diffusion.schedule import (
     DiffusionConfig,
@@ -23,7 +26,6 @@ from bodiff_jax.diffusion.schedule import (
 __all__ = [
     "DiffusionConfig",
     "Schedule",
-    "diffusion_loss",
     "discretized_gaussian_log_likelihood",
     "make_schedule",
     "normal_kl",
@@ -35,5 +37,5 @@ __all__ = [
     "respace",
     "sampling_schedule",
     "space_timesteps",
-    "training_losses",
+    "vb_terms_bpd",
 ]

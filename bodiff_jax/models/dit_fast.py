@@ -7,8 +7,8 @@ re-associated so that a sampler does the least work per step.
     out = denoise_prepared(prepared, config, x_w, mods, cond_w)  # per step, all windows
 
 Samplers use `prepare_sampler` (the modulations of every respaced timestep tabulated once)
-and `sampler_model` (cond once per sequence, a model_fn that looks t up); this is what
-`inference.FastDiTApply` does. `models.denoise` stays the reference path; tests/test_dit_fast.py
+and `sampler_model` (cond once per sequence, a model_fn that looks t up); `FastDiTApply`
+packs both as the sampler's apply_fn (what `models.sampler_apply` gives for a DiT). `models.denoise` stays the reference path; tests/test_dit_fast.py
 checks that this one equals it.
 
 What is folded (each an exact identity of real arithmetic; float32 rounding differs by ~1e-6):
@@ -38,6 +38,7 @@ programs, but the per-block weight slices are copies: slower on CPU).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import NamedTuple
 
@@ -315,3 +316,53 @@ def sampler_model(
     if not precompute_cond:
         return model_fn, sparse
     return model_fn, condition_term(prepared, config, sparse)  # (T, D)
+
+
+COMPUTE_DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
+# Above this, FastDiTApply computes the condition term per window chunk instead of once per
+# sequence (64 MiB: T ~ 43,000 frames at width 384; a one-hour sequence would need 330 MiB).
+COND_TABLE_MAX_BYTES = 64 * 2**20
+
+
+@dataclasses.dataclass(frozen=True)
+class FastDiTApply:
+    """The DiT on inference-prepared weights, the samplers' default for a DiTConfig.
+
+    Besides being an `apply_fn(params, x_t, t, sparse)`, it can `bind` a whole sampling run:
+    the weights are folded once (`prepare`), the condition term is computed once per sequence
+    frame, and the adaLN modulations once per respaced timestep; each step then runs only the
+    x_t-dependent part of the network on all windows. compute_dtype "bfloat16" runs the GEMMs
+    with bfloat16 operands (float32 accumulation; see prepare_inference).
+    """
+
+    config: DiTConfig
+    compute_dtype: str = "float32"
+    shared_t = True  # takes one () timestep for the whole batch
+
+    def __post_init__(self):
+        if self.compute_dtype not in COMPUTE_DTYPES:
+            raise ValueError(
+                f"compute_dtype must be one of {sorted(COMPUTE_DTYPES)}, got {self.compute_dtype!r}"
+            )
+
+    def prepare(self, params, timesteps):
+        """params (init_params layout) -> SamplerWeights (folded weights and the modulations
+        of `timesteps` (N,)); already prepared weights pass through."""
+        if isinstance(params, SamplerWeights):
+            return params
+        prepared = prepare_inference(params, self.config, dtype=COMPUTE_DTYPES[self.compute_dtype])
+        return prepare_sampler(prepared, self.config, timesteps)
+
+    def bind(self, params, sparse, timesteps):
+        """(model_fn(x_w, t, features_w), per-frame features) for one sequence: the
+        condition term (T, D) computed once, or for sequences whose term would exceed
+        COND_TABLE_MAX_BYTES, the sparse signal itself (the term then per window chunk)."""
+        weights = self.prepare(params, timesteps)
+        small = sparse.shape[0] * self.config.width * 4 <= COND_TABLE_MAX_BYTES
+        return sampler_model(weights, self.config, sparse, precompute_cond=small)
+
+    def __call__(self, params, x_t, t, sparse):
+        prepared = prepare_inference(params, self.config, dtype=COMPUTE_DTYPES[self.compute_dtype])
+        mods = time_modulations(prepared, self.config, t)
+        cond = condition_term(prepared, self.config, sparse)
+        return denoise_prepared(prepared, self.config, x_t, mods, cond)

@@ -39,8 +39,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from bodiff_jax.config import register_model_config
-from bodiff_jax.models import boundary, register_backbone
+from bodiff_jax.models import boundary
 from bodiff_jax.models.dit import COND_GROUPS, ConditionProjection, check_inputs
 from bodiff_jax.models.layers import (
     linear,
@@ -52,7 +51,6 @@ from bodiff_jax.models.layers import (
 __all__ = ["UNetConfig", "apply_unet", "init_unet", "num_params", "padded_size", "param_shapes"]
 
 
-@register_model_config
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class UNetConfig:
     """Hyper-parameters of the UNet denoiser (hashable: a static jit argument).
@@ -347,5 +345,3 @@ def apply_unet(params, config: UNetConfig, x_t, t, sparse) -> jax.Array:
     model = boundary.merge(UNet, config, params)
     return model(jnp.asarray(x_t), jnp.asarray(t), jnp.asarray(sparse))
 
-
-register_backbone(UNetConfig, init=init_unet, apply=apply_unet)

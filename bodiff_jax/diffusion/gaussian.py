@@ -1,10 +1,14 @@
-"""Gaussian diffusion maths and the training loss (REFERENCE §7), pure functions of a Schedule.
+"""Gaussian diffusion maths, pure functions of a Schedule: the forward process q, its
+posterior, the network's p(x_{t-1} | x_t) and the variational-bound terms. The training loss
+(bodiff_jax.losses) and the samplers (diffusion/sampler.py) are built from these; nothing
+here knows a network.
 
 Arrays: x0, x_t, eps (B, ..., C) with the batch first (for the DiT: (B, W, 22, 6)); t (B,)
 int indices into the schedule. The network output has 2C channels when the variance is
 learned: [..., :C] = eps_hat, [..., C:] = v, the learned-range interpolation in [-1, 1].
 
-The loss (improved-diffusion's "hybrid" objective as the official code trains it):
+The loss these terms make (improved-diffusion's "hybrid" objective as the official code
+trains it; see docs/REFERENCE.md, "Training objective"):
     mse = mean over non-batch dims of (eps - eps_hat)^2
     vb  = KL(q(x_{t-1} | x_t, x0) || p(x_{t-1} | x_t)) in bits per dimension, where p uses
           stop_gradient(eps_hat) (so vb trains only v); at t = 0 the discretized Gaussian
@@ -22,12 +26,12 @@ import math
 import jax
 import jax.numpy as jnp
 
-from bodiff_jax.diffusion.schedule import DiffusionConfig, Schedule, make_schedule
+from bodiff_jax.diffusion.schedule import Schedule
 
 LOG2 = math.log(2.0)
 
 
-def _at(table: jax.Array, t: jax.Array, ndim: int) -> jax.Array:
+def at_t(table: jax.Array, t: jax.Array, ndim: int) -> jax.Array:
     """table[t] reshaped to broadcast against a (B, ...) array of rank `ndim`; t (B,) or ()."""
     vals = jnp.take(table, t)
     return vals.reshape(vals.shape + (1,) * (ndim - vals.ndim))
@@ -41,17 +45,17 @@ def mean_flat(x: jax.Array) -> jax.Array:
 def q_sample(sched: Schedule, x0: jax.Array, t: jax.Array, noise: jax.Array) -> jax.Array:
     """x_t = sqrt(abar_t) x0 + sqrt(1 - abar_t) noise; x0, noise (B, ...), t (B,)."""
     return (
-        _at(sched.sqrt_alphas_cumprod, t, x0.ndim) * x0
-        + _at(sched.sqrt_one_minus_alphas_cumprod, t, x0.ndim) * noise
+        at_t(sched.sqrt_alphas_cumprod, t, x0.ndim) * x0
+        + at_t(sched.sqrt_one_minus_alphas_cumprod, t, x0.ndim) * noise
     )
 
 
 def q_posterior_mean_variance(sched: Schedule, x0: jax.Array, x_t: jax.Array, t: jax.Array):
     """Mean, variance and clipped log variance of q(x_{t-1} | x_t, x0), each (B, ...)."""
     n = x_t.ndim
-    mean = _at(sched.posterior_mean_coef1, t, n) * x0 + _at(sched.posterior_mean_coef2, t, n) * x_t
-    var = jnp.broadcast_to(_at(sched.posterior_variance, t, n), x_t.shape)
-    log_var = jnp.broadcast_to(_at(sched.posterior_log_variance_clipped, t, n), x_t.shape)
+    mean = at_t(sched.posterior_mean_coef1, t, n) * x0 + at_t(sched.posterior_mean_coef2, t, n) * x_t
+    var = jnp.broadcast_to(at_t(sched.posterior_variance, t, n), x_t.shape)
+    log_var = jnp.broadcast_to(at_t(sched.posterior_log_variance_clipped, t, n), x_t.shape)
     return mean, var, log_var
 
 
@@ -59,15 +63,15 @@ def predict_x0_from_eps(sched: Schedule, x_t: jax.Array, t: jax.Array, eps: jax.
     """x0_hat = x_t / sqrt(abar_t) - sqrt(1 / abar_t - 1) eps."""
     n = x_t.ndim
     return (
-        _at(sched.sqrt_recip_alphas_cumprod, t, n) * x_t
-        - _at(sched.sqrt_recipm1_alphas_cumprod, t, n) * eps
+        at_t(sched.sqrt_recip_alphas_cumprod, t, n) * x_t
+        - at_t(sched.sqrt_recipm1_alphas_cumprod, t, n) * eps
     )
 
 
 def predict_eps_from_x0(sched: Schedule, x_t: jax.Array, t: jax.Array, x0: jax.Array) -> jax.Array:
     """eps = (x_t / sqrt(abar_t) - x0) / sqrt(1 / abar_t - 1)."""
     n = x_t.ndim
-    return (_at(sched.sqrt_recip_alphas_cumprod, t, n) * x_t - x0) / _at(
+    return (at_t(sched.sqrt_recip_alphas_cumprod, t, n) * x_t - x0) / at_t(
         sched.sqrt_recipm1_alphas_cumprod, t, n
     )
 
@@ -76,10 +80,10 @@ def model_log_variance(sched: Schedule, t: jax.Array, v: jax.Array | None, shape
     """log Sigma_theta (B, ...): learned range frac * log beta_t + (1 - frac) * log beta_tilde_t
     with frac = (v + 1) / 2; v None -> the fixed posterior log variance (clipped)."""
     n = len(shape)
-    min_log = _at(sched.posterior_log_variance_clipped, t, n)
+    min_log = at_t(sched.posterior_log_variance_clipped, t, n)
     if v is None:
         return jnp.broadcast_to(min_log, shape)
-    max_log = _at(sched.log_betas, t, n)
+    max_log = at_t(sched.log_betas, t, n)
     frac = (v + 1.0) / 2.0
     return frac * max_log + (1.0 - frac) * min_log
 
@@ -162,71 +166,3 @@ def vb_terms_bpd(sched: Schedule, x0, x_t, t, eps, v, predict: str = "eps"):
         / LOG2
     )
     return jnp.where(t == 0, nll, kl)
-
-
-def training_losses(
-    model_fn,
-    sched: Schedule,
-    x0: jax.Array,
-    sparse: jax.Array,
-    t: jax.Array,
-    noise: jax.Array,
-    *,
-    mse_weight: float = 1.0,
-    vb_weight: float = 1.0,
-    learn_sigma: bool = True,
-    num_timesteps: int | None = None,
-    predict: str = "eps",
-) -> dict:
-    """Per-example losses dict(loss, mse, vb), each (B,).
-
-    model_fn(x_t (B, ...), t_orig (B,) int, sparse) -> (B, ..., 2C) sees the ORIGINAL
-    timestep `sched.timestep_map[t]`. vb is scaled by num_timesteps / 1000 (num_timesteps
-    defaults to the schedule's length; see the module docstring); vb = 0 when
-    learn_sigma is False (fixed variance, MSE only).
-    """
-    x_t = q_sample(sched, x0, t, noise)
-    out = model_fn(x_t, jnp.take(sched.timestep_map, t), sparse)
-    eps, v = split_model_output(out, x0.shape[-1], learn_sigma)  # eps: x0_hat if predict="x0"
-    target = x0 if predict == "x0" else noise
-    mse = mean_flat((target - eps) ** 2)
-    if learn_sigma:
-        steps = sched.num_steps if num_timesteps is None else num_timesteps
-        vb = vb_terms_bpd(sched, x0, x_t, t, jax.lax.stop_gradient(eps), v, predict)
-        vb = vb * (steps / 1000.0)
-    else:
-        vb = jnp.zeros_like(mse)
-    return {"loss": mse_weight * mse + vb_weight * vb, "mse": mse, "vb": vb}
-
-
-def diffusion_loss(params, model_config, diff_config: DiffusionConfig, key: jax.Array, batch: dict):
-    """The training objective on one batch: (scalar mean loss, dict of scalar metrics).
-
-    batch: dict(x0 (B, W, 22, 6), sparse (B, W, 54)); t ~ U{0..T-1} and the noise are drawn
-    from `key`. Jit with model_config and diff_config static (both hashable).
-    """
-    from bodiff_jax import models  # imported here: this module must import without the model
-
-    x0, sparse = batch["x0"], batch["sparse"]
-    sched = make_schedule(diff_config)
-    key_t, key_noise = jax.random.split(key)
-    t = jax.random.randint(key_t, (x0.shape[0],), 0, diff_config.num_timesteps)
-    noise = jax.random.normal(key_noise, x0.shape, x0.dtype)
-
-    def model_fn(x_t, t_orig, s):
-        return models.denoise(params, model_config, x_t, t_orig, s)
-
-    terms = training_losses(
-        model_fn,
-        sched,
-        x0,
-        sparse,
-        t,
-        noise,
-        mse_weight=diff_config.mse_weight,
-        vb_weight=diff_config.vb_weight,
-        learn_sigma=diff_config.learn_sigma,
-        predict=diff_config.predict,
-    )
-    metrics = {name: jnp.mean(val) for name, val in terms.items()}
-    return metrics["loss"], metrics
