@@ -8,7 +8,7 @@ from __future__ import annotations
 import jax
 import numpy as np
 
-from bodiff_jax import kinematics, rotations, tracking
+from bodiff_jax import kinematics, rotations, skeleton, tracking
 
 __all__ = ["place_prediction"]
 
@@ -37,8 +37,6 @@ def place_prediction(rot6d, sparse, rest_offsets=None) -> dict[str, np.ndarray]:
       pose_aa (T, 22, 3) local axis-angle, local_rotmats (T, 22, 3, 3), trans (T, 3) the root
       translation that puts FK(rotations, offsets, trans) there, rot6d (T, 22, 6).
     """
-    from bodiff_jax import skeleton
-
     rot6d = np.asarray(rot6d, np.float32)
     sparse = np.asarray(sparse, np.float32)
     if rot6d.ndim != 3 or rot6d.shape[1:] != (22, 6):

@@ -44,9 +44,12 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+import jax
 import numpy as np
 
-from bodiff_jax import fileio
+from bodiff_jax import fileio, kinematics, rotations, tracking
+from bodiff_jax.body_model import load_body_model
+from bodiff_jax.data import synthetic
 from bodiff_jax.data.amass import (
     SPLITS,
     AmassFormatError,
@@ -83,10 +86,6 @@ def _features_fn(body_model):
     6D (C,22,6), global rotmats (C,22,3,3), FK positions, model positions (C,22,3), sparse
     (C-1,54). One compile per body model (by fingerprint: reloading the same file reuses it),
     dtype and chunk size."""
-    import jax
-
-    from bodiff_jax import kinematics, rotations, tracking
-
     key = (type(body_model).__qualname__, body_model_fingerprint(body_model))
     hit = _FEATURE_FNS.get(key)
     if hit is not None:
@@ -242,8 +241,6 @@ def body_model_fingerprint(body_model) -> str:
 
 def _load_body_model(body_model):
     if isinstance(body_model, (str, os.PathLike)) or body_model is None:
-        from bodiff_jax.body_model import load_body_model
-
         return load_body_model(body_model), str(body_model)
     return body_model, type(body_model).__name__
 
@@ -566,9 +563,6 @@ def prepare_synthetic_default(
     *, progress: bool = True, out_dir: str | os.PathLike | None = None
 ) -> Path:
     """The prepared bundled synthetic set (train and test), built on first use -> out dir."""
-    from bodiff_jax.body_model import load_body_model
-    from bodiff_jax.data import synthetic
-
     root = Path(synthetic.ensure_default_set(progress=progress))
     out = Path(out_dir) if out_dir is not None else default_prepared_dir(root)
     model = load_body_model("default")

@@ -9,6 +9,7 @@ import math
 import numpy as np
 
 from bodiff_jax import skeleton as sk
+from bodiff_jax.data.synthetic import SyntheticConfig, generate_sequence
 from bodiff_jax.vr.adapter import DeviceAdapter
 from bodiff_jax.vr.calibration import reference_pose
 from bodiff_jax.vr.geometry import axis_angle_to_matrix_np, forward_kinematics_np
@@ -19,8 +20,6 @@ def synthetic_motion(seed: int = 0, seconds: float = 2.0) -> dict[str, np.ndarra
     """A synthetic motion (data.synthetic.generate_sequence, 60 fps) on the default skeleton:
     dict(times (T,), global_rotmats (T, 22, 3, 3), positions (T, 22, 3), pose_aa (T, 22, 3),
     trans (T, 3)) in the training frame (float64)."""
-    from bodiff_jax.data.synthetic import SyntheticConfig, generate_sequence
-
     seconds = max(float(seconds), 0.5)
     seq = generate_sequence(int(seed), SyntheticConfig(min_seconds=seconds, max_seconds=seconds))
     n = seq["poses"].shape[0]
