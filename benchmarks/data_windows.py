@@ -32,7 +32,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--window", type=int, default=41)
     args = p.parse_args(argv)
 
-    from bodiff_jax.data.prepare import open_split, prepare_synthetic_default
+    from bodiff_jax.data.prepare import prepare_synthetic_default
+    from bodiff_jax.data.splits import open_split
     from bodiff_jax.data.windows import WindowSampler
     from bodiff_jax.machine import describe
 

@@ -47,9 +47,9 @@ def _stats(ms: list[float]) -> str:
 
 def _sparse_frames(n: int) -> np.ndarray:
     from bodiff_jax import tracking
-    from bodiff_jax import vr_session as vs
+    from bodiff_jax.vr import synthetic as vsyn
 
-    motion = vs.synthetic_motion(seed=0, seconds=max(1.0, (n + 2) / 60))
+    motion = vsyn.synthetic_motion(seed=0, seconds=max(1.0, (n + 2) / 60))
     return np.asarray(tracking.sparse_signal(motion["global_rotmats"],
                                              motion["positions"]), np.float32)
 
@@ -85,12 +85,13 @@ def bench_compute(name: str, cfg, frames: int, settings) -> None:
 
 def bench_end_to_end(frames: int, steps: int, warm: bool) -> None:
     from bodiff_jax import vr
-    from bodiff_jax import vr_session as vs
+    from bodiff_jax.vr import session
+    from bodiff_jax.vr import synthetic as vsyn
 
-    motion = vs.synthetic_motion(seed=0, seconds=max(1.0, (frames + 2) / 60))
+    motion = vsyn.synthetic_motion(seed=0, seconds=max(1.0, (frames + 2) / 60))
     ad = vr.DeviceAdapter(vr.convention("openxr"))
-    p, q = vs.device_poses_from_motion(ad, motion["global_rotmats"], motion["positions"])
-    lines = vs.session_jsonl_lines(motion["times"], p, q, quat_order="xyzw", digits=6)
+    p, q = vsyn.device_poses_from_motion(ad, motion["global_rotmats"], motion["positions"])
+    lines = session.session_jsonl_lines(motion["times"], p, q, quat_order="xyzw", digits=6)
     cmd = [sys.executable, "-m", "bodiff_jax", "stream", "--random-tiny", "--steps", str(steps),
            "--latency-every", "0"] + (["--warm-start"] if warm else [])
     proc = subprocess.Popen(cmd, cwd=REPO, stdin=subprocess.PIPE, stdout=subprocess.PIPE,

@@ -128,7 +128,7 @@ def bench_accuracy(args) -> None:
 
     from bodiff_jax import evaluate as E
     from bodiff_jax import inference, metrics, rotations
-    from bodiff_jax.data.prepare import open_split
+    from bodiff_jax.data.splits import open_split
     from experiments import common
 
     data = E.resolve_data_dir(None)

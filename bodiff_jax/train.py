@@ -45,7 +45,8 @@ from bodiff_jax import checkpoint as ckpt_lib
 from bodiff_jax import config as config_lib
 from bodiff_jax import fileio, kinematics, models, rotations, skeleton, tracking
 from bodiff_jax.config import ExperimentConfig, TrainConfig
-from bodiff_jax.data.prepare import open_split, prepare_synthetic_default
+from bodiff_jax.data.prepare import prepare_synthetic_default
+from bodiff_jax.data.splits import open_split
 from bodiff_jax.data.windows import WindowSampler
 from bodiff_jax.inference import sample_sequence
 from bodiff_jax.losses import LossFn, make_loss_fn

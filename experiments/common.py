@@ -329,7 +329,7 @@ def fid_extractor(data: Path, options: E.EvalOptions, *, progress: bool = True):
     or there is no training split)."""
     if not options.fid:
         return None
-    from bodiff_jax.data.prepare import open_split
+    from bodiff_jax.data.splits import open_split
 
     try:
         train = open_split(data, "train")
@@ -347,7 +347,7 @@ def evaluate_model(params, config, data: Path, options: E.EvalOptions, *, method
                    extractor=None, split: str = "test", keep_predictions=False,
                    progress: bool = True) -> EvalResult:
     """evaluate.evaluate_split of one trained model on data/split (default skeleton FK)."""
-    from bodiff_jax.data.prepare import open_split
+    from bodiff_jax.data.splits import open_split
 
     test = open_split(data, split)
     return E.evaluate_split(E.make_predictor(params, config, options), test, method=method,

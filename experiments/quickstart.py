@@ -22,7 +22,7 @@ import numpy as np
 
 from bodiff_jax import evaluate as E
 from bodiff_jax import export, fileio, skeleton, viz
-from bodiff_jax.data.prepare import open_split
+from bodiff_jax.data.splits import open_split
 from bodiff_jax.eval_report import write_results
 from bodiff_jax.inference import predict_sequence
 from bodiff_jax.metrics import TABLE1_COLUMNS, metrics_markdown

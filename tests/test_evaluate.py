@@ -15,7 +15,8 @@ import pytest
 from bodiff_jax import evaluate as E
 from bodiff_jax import fid, kinematics, skeleton
 from bodiff_jax.data import synthetic
-from bodiff_jax.data.prepare import open_split, prepare_dataset
+from bodiff_jax.data.prepare import prepare_dataset
+from bodiff_jax.data.splits import open_split
 from bodiff_jax.eval_report import EvalResult, write_results
 from bodiff_jax.inference import default_stride, predict_sequence
 from bodiff_jax.placement import place_prediction

@@ -16,6 +16,7 @@ from scipy.spatial.transform import Rotation
 from bodiff_jax.body_model import load_body_model
 from bodiff_jax.commands import prepare as prepare_cmd
 from bodiff_jax.data import prepare
+from bodiff_jax.data import splits as splits_lib
 from bodiff_jax.data.amass import load_amass_sequence
 from bodiff_jax.skeleton import SMPL_PARENTS
 from tests.fixtures_body_model import make_fake_smplh
@@ -121,7 +122,7 @@ def test_protocol1_tree_end_to_end(prepared, model_path):
     assert len(train.missing) == train.listed - 7
     text = summary.format()
     assert "train: 3 sequences" in text and "skipped CMU/142/142_09_poses.npz" in text
-    split = prepare.open_split(out, "train")
+    split = splits_lib.open_split(out, "train")
     assert split.names == GOOD_TRAIN and len(split) == 3
     # HDM05 140 @ 120 -> 70, BMLrub 120 @ 100 -> 72, CMU 90 @ 60; minus frame 0 each
     np.testing.assert_array_equal(split.lengths, [69, 71, 89])
@@ -133,7 +134,7 @@ def test_protocol1_tree_end_to_end(prepared, model_path):
     assert got["name"] == GOOD_TRAIN[1]
     for k, v in want.items():
         np.testing.assert_array_equal(got[k], v)
-    test_split = prepare.open_split(out, "test")
+    test_split = splits_lib.open_split(out, "test")
     assert test_split.names == GOOD_TEST and test_split.num_frames == 64 + 50
     meta = json.loads((out / "train" / "meta.json").read_text())
     assert meta["num_frames"] == 229 and meta["body_model"] == str(model_path)
@@ -168,7 +169,7 @@ def test_interrupted_writes_leave_no_partial_output(tmp_path, model_path, monkey
     out = tmp_path / "out"
     splits = {"train": GOOD_TRAIN[:2], "test": GOOD_TEST[:1]}
     prepare.prepare_dataset(tree, model_path, out, splits=splits, progress=False)
-    old = prepare.open_split(out, "train")
+    old = splits_lib.open_split(out, "train")
     old_x0 = np.array(old.x0)
     # a source file changes: its sequence and the split arrays are redone ...
     src = tree / GOOD_TRAIN[0]
@@ -183,7 +184,7 @@ def test_interrupted_writes_leave_no_partial_output(tmp_path, model_path, monkey
         prepare.prepare_dataset(tree, model_path, out, splits=splits, progress=False)
     monkeypatch.setattr(np, "save", real_save)
     # the visible split is the previous, complete one; the half-written one is hidden
-    np.testing.assert_array_equal(prepare.open_split(out, "train").x0, old_x0)
+    np.testing.assert_array_equal(splits_lib.open_split(out, "train").x0, old_x0)
     assert [p.name for p in out.iterdir() if p.name.startswith(".train.tmp-")]
 
     real_savez = np.savez
@@ -206,7 +207,7 @@ def test_interrupted_writes_leave_no_partial_output(tmp_path, model_path, monkey
     assert summary.splits["train"].prepared == 1 and summary.splits["train"].reused == 1
     assert not any(p.name.endswith(".tmp") for p in cache.iterdir())
     assert not [p for p in out.iterdir() if p.name.startswith(".")]
-    np.testing.assert_array_equal(prepare.open_split(out, "train").x0, old_x0)
+    np.testing.assert_array_equal(splits_lib.open_split(out, "train").x0, old_x0)
 
 
 def test_another_body_model_redoes_the_cache(tmp_path, model_path):
@@ -229,7 +230,7 @@ def test_synthetic_set_end_to_end(tmp_path):
     for split in ("train", "test"):
         s = summary.splits[split]
         assert s.num_sequences + len(s.skipped) == s.listed and not s.missing
-    train = prepare.open_split(tmp_path / "out", "train")
+    train = splits_lib.open_split(tmp_path / "out", "train")
     assert np.isfinite(train.x0).all() and np.isfinite(train.sparse).all()
 
 
@@ -242,7 +243,7 @@ def test_prepare_synthetic_default_is_cached(tmp_path, monkeypatch):
     monkeypatch.setattr(synthetic, "ensure_default_set", lambda **kwargs: root)
     out = prepare.prepare_synthetic_default(progress=False)
     assert out == tmp_path / "cache" / "prepared" / "synth"
-    assert len(prepare.open_split(out, "train")) >= 1
+    assert len(splits_lib.open_split(out, "train")) >= 1
 
     def no_work(*args, **kwargs):
         raise AssertionError("prepared again")
@@ -265,7 +266,7 @@ def test_cli_prepares_the_tree(prepared, model_path, tmp_path, capsys):
     assert prepare_cmd.main(argv) == 0
     text = capsys.readouterr().out
     assert "train: 3 sequences" in text and "skipped CMU/22_23_Rory/shape.npz" in text
-    assert len(prepare.open_split(tmp_path / "o", "test")) == 2
+    assert len(splits_lib.open_split(tmp_path / "o", "test")) == 2
 
 
 def test_cli_synthetic(tmp_path, monkeypatch, capsys):
@@ -275,7 +276,7 @@ def test_cli_synthetic(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(synthetic, "ensure_default_set", lambda **kwargs: root)
     assert prepare_cmd.main(["--synthetic", "--no-progress"]) == 0
     assert "train: " in capsys.readouterr().out
-    assert len(prepare.open_split(tmp_path / "prepared" / "synth", "test")) >= 1
+    assert len(splits_lib.open_split(tmp_path / "prepared" / "synth", "test")) >= 1
     assert prepare_cmd.main(["--synthetic", "--amass-root", str(root)]) == 2
 
 
@@ -318,4 +319,4 @@ def test_cli_user_errors(prepared, tmp_path, capsys, argv, message):
 
 def test_open_split_errors(tmp_path):
     with pytest.raises(ValueError, match="run `bodiff prepare`"):
-        prepare.open_split(tmp_path, "train")
+        splits_lib.open_split(tmp_path, "train")

@@ -18,12 +18,14 @@ import jax
 import numpy as np
 import pytest
 
+from bodiff_jax import skeleton as sk
 from bodiff_jax import tracking, vr
-from bodiff_jax import vr_session as vs
 from bodiff_jax.commands import stream
+from bodiff_jax.vr import records, session
+from bodiff_jax.vr import synthetic as vsyn
 
 STEPS = 4
-TRACKED = list(vr.sk.TRACKED_JOINTS)
+TRACKED = list(sk.TRACKED_JOINTS)
 # The device poses are written with repr() (exact) and mapped in float64: the streamed signal
 # equals tracking.sparse_signal of the motion up to float64 round-off of a few 3x3 products.
 SIGNAL_TOL = 1e-9
@@ -55,7 +57,7 @@ def tiny():
 
 @pytest.fixture(scope="module")
 def motion():
-    return vs.synthetic_motion(seed=3, seconds=0.5)  # 30 frames at 60 fps
+    return vsyn.synthetic_motion(seed=3, seconds=0.5)  # 30 frames at 60 fps
 
 
 def _adapter(name, calibration=None):
@@ -64,17 +66,17 @@ def _adapter(name, calibration=None):
 
 
 def _session_lines(adapter, motion, digits=None):
-    p, q = vs.device_poses_from_motion(adapter, motion["global_rotmats"], motion["positions"])
-    return vs.session_jsonl_lines(motion["times"], p, q, quat_order=adapter.convention.quat_order,
+    p, q = vsyn.device_poses_from_motion(adapter, motion["global_rotmats"], motion["positions"])
+    return session.session_jsonl_lines(motion["times"], p, q, quat_order=adapter.convention.quat_order,
                                   digits=digits)
 
 
 def _stream_lines(lines, pipeline, *, lookahead=0.0):
-    parser = vs.RecordParser(quat_order=pipeline.adapter.convention.quat_order)
+    parser = records.RecordParser(quat_order=pipeline.adapter.convention.quat_order)
     rs = vr.Resampler(lookahead=lookahead)
     frames = []
     for n, line in enumerate(lines):
-        frames += vs.feed(rs, parser.parse_json(line, f"line {n + 1}"))
+        frames += session.feed(rs, parser.parse_json(line, f"line {n + 1}"))
     frames += rs.flush()
     return stream.run_frames(pipeline, frames)
 
@@ -114,8 +116,8 @@ def test_streamed_poses_equal_a_direct_streamer_run(tiny, motion):
     # computations): 3 reverse steps move the output by a few ulps; 1e-4 leaves a margin
     np.testing.assert_allclose(got, want, atol=1e-4)
     # positions: FK of the decoded pose, head joint on the tracked head
-    heads = np.stack([r.positions[vr.sk.HEAD] for r in recs])
-    np.testing.assert_allclose(heads, motion["positions"][1:, vr.sk.HEAD], atol=1e-9)
+    heads = np.stack([r.positions[sk.HEAD] for r in recs])
+    np.testing.assert_allclose(heads, motion["positions"][1:, sk.HEAD], atol=1e-9)
 
 
 def test_calibration_in_the_stream_recovers_the_user(motion):
@@ -126,10 +128,10 @@ def test_calibration_in_the_stream_recovers_the_user(motion):
     n0 = 60
     still = {"global_rotmats": np.broadcast_to(rot, (n0, 22, 3, 3)),
              "positions": np.broadcast_to(pos, (n0, 22, 3)), "times": np.arange(n0) / 60}
-    p0, q0 = vs.device_poses_from_motion(user, still["global_rotmats"], still["positions"])
-    p1, q1 = vs.device_poses_from_motion(user, motion["global_rotmats"], motion["positions"])
+    p0, q0 = vsyn.device_poses_from_motion(user, still["global_rotmats"], still["positions"])
+    p1, q1 = vsyn.device_poses_from_motion(user, motion["global_rotmats"], motion["positions"])
     times = np.concatenate([still["times"], (n0 + np.arange(len(p1))) / 60])
-    lines = vs.session_jsonl_lines(times, np.concatenate([p0, p1]), np.concatenate([q0, q1]),
+    lines = session.session_jsonl_lines(times, np.concatenate([p0, p1]), np.concatenate([q0, q1]),
                                    quat_order="xyzw")
     msgs = []
     pipe = stream.StreamPipeline(FakeStreamer(), _adapter("openxr"), calibrate_seconds=1.0,
@@ -198,8 +200,8 @@ def test_npy_stream_output_in_device_frame_and_axis_angle(motion, tmp_path, caps
     np.testing.assert_allclose(arr["t"], np.arange(7) / 60, atol=1e-6)  # t - t0, float32
     assert np.all(arr["status"] == 0)
     # smpl convention, no calibration: the head joint lands on the tracked head (float32)
-    np.testing.assert_allclose(arr["positions"][:, vr.sk.HEAD],
-                               motion["positions"][1:8, vr.sk.HEAD], atol=1e-5)
+    np.testing.assert_allclose(arr["positions"][:, sk.HEAD],
+                               motion["positions"][1:8, sk.HEAD], atol=1e-5)
 
 
 def test_bad_input_on_stdin_is_reported_and_the_stream_goes_on(motion, capsys, monkeypatch):

@@ -134,7 +134,8 @@ def synthetic_splits(tmp_path_factory):
     """A small real synthetic set (6 train / 2 test sequences), generated and prepared."""
     from bodiff_jax.body_model import load_body_model
     from bodiff_jax.data import synthetic
-    from bodiff_jax.data.prepare import open_split, prepare_dataset
+    from bodiff_jax.data.prepare import prepare_dataset
+    from bodiff_jax.data.splits import open_split
 
     base = tmp_path_factory.mktemp("synthetic")
     root = synthetic.write_synthetic_set(base / "raw", num_train=6, num_test=2, seed=0)

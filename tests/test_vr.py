@@ -12,7 +12,8 @@ import pytest
 
 from bodiff_jax import kinematics, rotations, tracking, vr
 from bodiff_jax import skeleton as sk
-from bodiff_jax import vr_session as vs
+from bodiff_jax.vr import records, session
+from bodiff_jax.vr import synthetic as vsyn
 
 TRACKED = list(sk.TRACKED_JOINTS)
 # float64 chains of a few 3x3 products and quaternion <-> matrix conversions: ~1e-15 each;
@@ -109,12 +110,12 @@ def test_openxr_unity_generic_map_to_the_same_training_signal():
 def test_quaternion_order_xyzw_and_wxyz_both_accepted():
     rng = np.random.default_rng(3)
     p, q = _random_poses(rng, 1)
-    a = vs.RecordParser(quat_order="xyzw").parse_record(
+    a = records.RecordParser(quat_order="xyzw").parse_record(
         {"t": 0, "head": {"p": p[0, 0].tolist(), "q": vr.quat_to_order(q[0, 0], "xyzw").tolist()}},
         "x")
-    b = vs.RecordParser(quat_order="wxyz").parse_record(
+    b = records.RecordParser(quat_order="wxyz").parse_record(
         {"t": 0, "head": {"p": p[0, 0].tolist(), "q": q[0, 0].tolist()}}, "x")
-    c = vs.RecordParser(quat_order="xyzw").parse_record(
+    c = records.RecordParser(quat_order="xyzw").parse_record(
         {"t": 0, "head": {"p": p[0, 0].tolist(), "q": dict(zip("wxyz", q[0, 0].tolist()))}}, "x")
     for s in (a, b, c):
         np.testing.assert_allclose(s[0].quat, q[0, 0], atol=TIGHT)
@@ -226,7 +227,7 @@ def test_calibration_refuses_a_moving_user_and_round_trips_as_json(tmp_path):
 
 
 def test_tracker_signal_matches_tracking_sparse_signal():
-    motion = vs.synthetic_motion(seed=1, seconds=0.5)
+    motion = vsyn.synthetic_motion(seed=1, seconds=0.5)
     with jax.enable_x64(True):
         ref = np.asarray(tracking.sparse_signal(motion["global_rotmats"], motion["positions"]))
     sig = vr.TrackerSignal()
@@ -338,14 +339,14 @@ def test_per_device_records_of_one_instant_make_one_frame():
 
 
 def test_session_files_round_trip_jsonl_csv_long_and_wide(tmp_path):
-    motion = vs.synthetic_motion(seed=2, seconds=0.5)
+    motion = vsyn.synthetic_motion(seed=2, seconds=0.5)
     ad = vr.DeviceAdapter(vr.convention("openxr"))
-    p, q = vs.device_poses_from_motion(ad, motion["global_rotmats"], motion["positions"])
+    p, q = vsyn.device_poses_from_motion(ad, motion["global_rotmats"], motion["positions"])
     for layout in ("jsonl", "csv-long", "csv-wide"):
         path = tmp_path / f"s.{'csv' if layout.startswith('csv') else 'jsonl'}"
-        vs.write_session(path, motion["times"], p, q, quat_order="xyzw", layout=layout)
-        frames = vs.read_session(path, quat_order="xyzw")
-        arr = vs.frames_to_arrays(frames)
+        session.write_session(path, motion["times"], p, q, quat_order="xyzw", layout=layout)
+        frames = session.read_session(path, quat_order="xyzw")
+        arr = session.frames_to_arrays(frames)
         np.testing.assert_allclose(arr["positions"], p, atol=TIGHT, err_msg=layout)
         np.testing.assert_allclose(np.abs(np.sum(arr["quats"] * q, -1)), 1.0, atol=TIGHT)
 
@@ -364,8 +365,8 @@ def test_malformed_lines_nan_poses_and_silent_devices_are_reported(tmp_path):
         lines[k] = rec(k / 60, left=None)  # the left controller goes silent
     path = tmp_path / "bad.jsonl"
     path.write_text("\n".join(lines) + "\nnot json at all\n")
-    msgs = vs.Messages()
-    frames = vs.read_session(path, messages=msgs)
+    msgs = records.Messages()
+    frames = session.read_session(path, messages=msgs)
     text = "\n".join(msgs.lines)
     assert f"{path}:4: malformed JSON" in text
     assert f"{path}:6: expected a JSON object" in text

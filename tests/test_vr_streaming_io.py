@@ -1,4 +1,4 @@
-"""The bodiff_jax.vr package layout and its streaming I/O parts: the re-exported names, the
+"""The bodiff_jax.vr package's streaming I/O parts: the
 lines -> frames loop, the record loop, real-time pacing, synthetic input, atomic writers.
 
 No model: a fake streamer answers the rest pose. Pure NumPy, a fraction of a second.
@@ -10,26 +10,9 @@ import os
 import numpy as np
 import pytest
 
-from bodiff_jax import vr, vr_session
+from bodiff_jax import skeleton as sk
+from bodiff_jax import vr
 from bodiff_jax.vr import pipeline, records, session, sinks, sources, synthetic
-
-# The public names of the single-module bodiff_jax/vr.py this package replaced.
-OLD_VR_NAMES = (
-    "DEVICES", "NUM_DEVICES", "STATUS_NAMES", "OK", "INTERPOLATED", "HELD", "LOST", "QUAT_ORDERS",
-    "CONVENTIONS", "M_XR_TO_TRAIN", "Y_UP_TO_Z_UP", "FOOT_JOINT_HEIGHT", "HEAD_JOINT_TO_CROWN",
-    "CalibrationError", "quat_normalize", "reorder_quat", "quat_to_order", "quat_to_matrix",
-    "matrix_to_quat", "quat_slerp", "rot_z", "rotation_mean", "sixd", "sixd_to_matrix_gs",
-    "matrix_to_axis_angle_np", "forward_kinematics_np", "parse_axis", "Convention", "convention",
-    "NOMINAL_DEVICE_TO_JOINT", "NOMINAL_OFFSETS", "DeviceToJoint", "Calibration",
-    "scale_for_height", "DeviceAdapter", "reference_pose", "reference_head_height", "calibrate",
-    "TrackerSignal", "DeviceFrame", "Resampler", "resample_arrays", "status_counts", "sk"
-)
-OLD_SESSION_NAMES = (
-    "DEVICE_ALIASES", "POS_KEYS", "QUAT_KEYS", "TIME_KEYS", "TIME_UNITS", "FORMATS", "Sample",
-    "Messages", "RecordParser", "sniff_format", "iter_samples", "feed", "read_session",
-    "frames_to_arrays", "session_jsonl_lines", "write_session", "synthetic_motion",
-    "device_poses_from_motion"
-)
 
 
 class FakeStreamer:
@@ -48,16 +31,6 @@ class FakeStreamer:
 @pytest.fixture(scope="module")
 def motion():
     return synthetic.synthetic_motion(seed=4, seconds=0.5)  # 30 frames at 60 fps
-
-
-def test_the_old_module_names_are_all_still_there():
-    assert [n for n in OLD_VR_NAMES if not hasattr(vr, n)] == []
-    assert [n for n in OLD_SESSION_NAMES if not hasattr(vr_session, n)] == []
-    assert vr.sk.HEAD == 15
-    # one object under each name, not copies
-    assert vr_session.read_session is session.read_session
-    assert vr_session.RecordParser is records.RecordParser
-    assert vr.DeviceFrame is vr.resample.DeviceFrame
 
 
 def test_device_frames_sniffs_the_format_and_matches_read_session(motion, tmp_path):
@@ -123,7 +96,7 @@ def test_synthetic_session_lines_start_with_the_calibration_pose():
     _, pos = vr.reference_pose("T")
     head = json.loads(lines[n0 - 1])["head"]["p"]
     # written with 7 decimals (digits=7): half a unit in the last place
-    np.testing.assert_allclose(head, pos[vr.sk.HEAD], atol=5e-8)
+    np.testing.assert_allclose(head, pos[sk.HEAD], atol=5e-8)
     assert json.loads(lines[n0])["t"] == pytest.approx(n0 / 60)
 
 

@@ -123,7 +123,7 @@ def main(argv: list[str] | None = None) -> int:
     from bodiff_jax import evaluate as E
     from bodiff_jax import fileio, models
     from bodiff_jax import metrics as metrics_lib
-    from bodiff_jax.data.prepare import open_split
+    from bodiff_jax.data.splits import open_split
     from bodiff_jax.eval_report import write_results
     from bodiff_jax.published import PUBLISHED_NOTE, PUBLISHED_TABLE1
     from experiments import common

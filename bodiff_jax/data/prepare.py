@@ -61,13 +61,7 @@ from bodiff_jax.data.amass import (
     resolve_amass_path,
 )
 from bodiff_jax.data.prepare_summary import PrepareSummary, SplitSummary
-from bodiff_jax.data.splits import (  # noqa: F401  (re-exported: the prepared layout)
-    FIELD_SHAPES,
-    FIELDS,
-    PREP_VERSION,
-    PreparedSplit,
-    open_split,
-)
+from bodiff_jax.data.splits import FIELD_SHAPES, FIELDS, PREP_VERSION
 
 MIN_FRAMES = 42  # official: sequences shorter than 42 frames (41 prepared) are skipped
 HEAD = 15

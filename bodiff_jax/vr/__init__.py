@@ -26,7 +26,6 @@ The I/O and streaming modules are imported by their own names
 `bodiff_jax.commands.stream`.
 """
 
-from bodiff_jax import skeleton as sk  # noqa: F401  (kept: callers use vr.sk.HEAD and the like)
 from bodiff_jax.vr.adapter import (
     NOMINAL_DEVICE_TO_JOINT,
     NOMINAL_OFFSETS,
