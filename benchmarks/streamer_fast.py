@@ -127,15 +127,15 @@ def bench_accuracy(args) -> None:
     import jax
 
     from bodiff_jax import evaluate as E
-    from bodiff_jax import inference, metrics, rotations
+    from bodiff_jax import inference, metrics, rotations, runs
+    from bodiff_jax.configs import recipes
     from bodiff_jax.data.splits import open_split
-    from experiments import common
 
     data = E.resolve_data_dir(None)
-    model = common.bodiffusion_model(size="cpu")
-    exp = common.experiment_config(model, name="streamer_fast", data_root=data,
+    model = recipes.bodiffusion_model(size="cpu")
+    exp = recipes.experiment_config(model, name="streamer_fast", data_root=data,
                                    budget_s=args.budget_s)  # fmt: skip
-    params, exp, info = common.train_or_load(exp, args.workdir)
+    params, exp, info = runs.train_or_load(exp, args.workdir)
     cfg, dc = exp.model, exp.diffusion
     split = open_split(data, "test")
     offsets = None

@@ -4,7 +4,7 @@
     params, config = load_official_weights("ema_0.9999_600000.pt")  # needs torch
     state_dict = export_official_state_dict(params, config)       # name -> np.ndarray
 
-Names and shapes of the official state dict: ../shared/data/official_dit_state_dict.txt.
+Names and shapes of the official state dict: `official_shapes(config)` (docs/REFERENCE.md §6).
 PyTorch `nn.Linear.weight` is (out, in); our kernels are (in, out), so every Linear weight is
 transposed. The per-block `blocks.{i}.adaLN_modulation.1.{weight,bias}` (6D, D) / (6D,) are
 stacked into our `adaln.kernel` (D, depth, 6, D) / `adaln.bias` (depth, 6, D) (see

@@ -9,7 +9,7 @@ samples the test split with every combination of --step-list (default 5, 10, 25,
 1000 respaced steps) and --samplers (default official, ddim, ddpm):
 
 - official: the released test script's "ddimN" run (floor(999 N / 1000) ancestral
-  posterior-mean steps, no noise; REFERENCE §9),
+  posterior-mean steps, no noise; docs/REFERENCE.md §9),
 - ddim: true DDIM with eta = 0 (deterministic),
 - ddpm: ancestral sampling with the respaced posterior variance (stochastic).
 
@@ -27,7 +27,8 @@ import sys
 import time
 
 from bodiff_jax import evaluate as E
-from bodiff_jax import models
+from bodiff_jax import models, runs
+from bodiff_jax.configs import recipes
 from bodiff_jax.metrics import TABLE1_COLUMNS, metrics_markdown
 from experiments import common
 
@@ -69,7 +70,7 @@ def main(argv: list[str] | None = None) -> int:
     out = common.run_dir(args, NAME)
     data = common.data_dir(args)
     base = common.eval_options(args)
-    extractor = common.fid_extractor(data, base, progress=not args.quiet)
+    extractor = runs.fid_extractor(data, base, progress=not args.quiet)
 
     if args.checkpoint:
         params, cfg, step_dir = E.load_model(args.checkpoint)
@@ -77,13 +78,13 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"--checkpoint {args.checkpoint}: an AvatarPoser has no sampler")
         train_info = {"checkpoint": str(step_dir)}
     else:
-        model = common.bodiffusion_model(size=args.size, tiny_test=args.tiny_test)
-        cfg = common.experiment_config(model, name="bodiffusion", data_root=args.data,
+        model = recipes.bodiffusion_model(size=args.size, tiny_test=args.tiny_test)
+        cfg = recipes.experiment_config(model, name="bodiffusion", data_root=args.data,
                                        budget_s=args.budget_s, size=args.size,
                                        tiny_test=args.tiny_test, batch_size=args.batch_size,
                                        lr=args.lr, seed=args.seed,
                                        train_steps=args.train_steps)
-        params, cfg, train_info = common.train_or_load(cfg, out / "bodiffusion",
+        params, cfg, train_info = runs.train_or_load(cfg, out / "bodiffusion",
                                                        retrain=args.retrain, label="BoDiffusion",
                                                        progress=not args.quiet)
 
@@ -94,11 +95,11 @@ def main(argv: list[str] | None = None) -> int:
             options = E.EvalOptions(**{**vars_of(base), "steps": steps, "sampler": sampler})
             t0 = time.monotonic()
             try:
-                result = common.evaluate_model(params, cfg, data, options, method=label,
+                result = runs.evaluate_model(params, cfg, data, options, method=label,
                                                extractor=extractor, progress=not args.quiet)
             except ValueError as err:  # e.g. a sampler that diverges (NaN) at this setting
                 seconds = time.monotonic() - t0
-                common.say(f"[ddim_steps] {label}: FAILED ({err})", args)
+                runs.say(f"[ddim_steps] {label}: FAILED ({err})", args)
                 info[label] = {"sampler": sampler, "steps": steps, "error": str(err),
                                "seconds": round(seconds, 2)}
                 continue
@@ -106,7 +107,7 @@ def main(argv: list[str] | None = None) -> int:
             results.append(result)
             info[label] = {"sampler": sampler, "steps": steps, "overall": result.overall,
                            "seconds": round(seconds, 2)}
-            common.say(f"[ddim_steps] {label}: MPJPE {result.overall['mpjpe_cm']:.2f} cm, "
+            runs.say(f"[ddim_steps] {label}: MPJPE {result.overall['mpjpe_cm']:.2f} cm, "
                        f"jitter {result.overall['jitter_km_s3']:.2f} km/s^3 "
                        f"({seconds:.1f} s)", args)
     if not results:
@@ -114,7 +115,7 @@ def main(argv: list[str] | None = None) -> int:
 
     ours = {r.method: r.overall for r in results}
     failed = {k: v["error"] for k, v in info.items() if "error" in v}
-    timing = common.simple_table(
+    timing = runs.simple_table(
         ["Sampler, steps", "reverse steps run", "sampling + metrics s"],
         [[label, _reverse_steps(v["sampler"], v["steps"]),
           f"{v['seconds']:.1f}" + (" (failed)" if "error" in v else "")]

@@ -26,7 +26,8 @@ import sys
 import jax
 import jax.numpy as jnp
 
-from bodiff_jax import models
+from bodiff_jax import models, runs
+from bodiff_jax.configs import recipes
 from bodiff_jax.published import PUBLISHED_SIZE
 from experiments import common
 
@@ -155,8 +156,8 @@ def _models(args):
     from bodiff_jax.models.avatarposer import AvatarPoserConfig
 
     if args.tiny_test:
-        return [("BoDiffusion (tiny)", common.bodiffusion_model(tiny_test=True)),
-                ("AvatarPoser (tiny)", common.avatarposer_model(tiny_test=True))]
+        return [("BoDiffusion (tiny)", recipes.bodiffusion_model(tiny_test=True)),
+                ("AvatarPoser (tiny)", recipes.avatarposer_model(tiny_test=True))]
     out = [("BoDiffusion (official DiT)", DiTConfig.official()),
            ("BoDiffusion (paper Fig. 2 DiT)", DiTConfig.paper())]
     try:
@@ -168,9 +169,9 @@ def _models(args):
     out += [("AvatarPoser", AvatarPoserConfig.single_frame()),
             ("AvatarPoser, predicting sequences", AvatarPoserConfig.sequence()),
             ("AvatarPoser-Large", AvatarPoserConfig.large()),
-            ("BoDiffusion (CPU size)", common.bodiffusion_model(size="cpu")),
-            ("AvatarPoser (CPU size)", common.avatarposer_model(size="cpu")),
-            ("AvatarPoser-Large (CPU size)", common.avatarposer_model("large", size="cpu"))]
+            ("BoDiffusion (CPU size)", recipes.bodiffusion_model(size="cpu")),
+            ("AvatarPoser (CPU size)", recipes.avatarposer_model(size="cpu")),
+            ("AvatarPoser-Large (CPU size)", recipes.avatarposer_model("large", size="cpu"))]
     return out
 
 
@@ -185,16 +186,16 @@ def main(argv: list[str] | None = None) -> int:
 
         if config.window != args.window:
             config = dataclasses.replace(config, window=args.window)
-        common.say(f"[model_size] {label} ...", args)
+        runs.say(f"[model_size] {label} ...", args)
         m = measure(config, args.window)
         info[label] = {**m, "config": config}
         rows.append([label, f"{m['params']:,}", f"{m['params'] / 1e6:.2f}",
                      f"{m['xla_gmacs']:.3f}", f"{m['jaxpr_gmacs']:.3f}",
-                     common.fmt(m["formula_gmacs"], 3), f"{2 * m['jaxpr_gmacs']:.3f}"])
-    table = common.simple_table(
+                     runs.fmt(m["formula_gmacs"], 3), f"{2 * m['jaxpr_gmacs']:.3f}"])
+    table = runs.simple_table(
         ["Model", "parameters", "M", "G MACs (XLA)", "G MACs (jaxpr)", "G MACs (formula)",
          "GFLOPs (2 x MACs)"], rows)
-    published = common.simple_table(
+    published = runs.simple_table(
         ["Paper (A.4)", "parameters [M]", "\"GFLOPs\" (= G MACs)"],
         [[k, f"{v['params_m']:.2f}", f"{v['gmacs']:.2f}"] for k, v in PUBLISHED_SIZE.items()])
     sections = [
@@ -208,7 +209,7 @@ def main(argv: list[str] | None = None) -> int:
     ]
     common.write_table(out, title="Model size (paper A.4)", sections=sections,
                        results={"window": args.window, "models": info,
-                                "published": PUBLISHED_SIZE, "machine": common.machine_info(),
+                                "published": PUBLISHED_SIZE, "machine": runs.machine_info(),
                                 "tiny_test": bool(args.tiny_test)})
     return 0
 

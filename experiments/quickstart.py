@@ -21,7 +21,8 @@ import jax
 import numpy as np
 
 from bodiff_jax import evaluate as E
-from bodiff_jax import export, fileio, skeleton, viz
+from bodiff_jax import export, fileio, runs, skeleton, viz
+from bodiff_jax.configs import recipes
 from bodiff_jax.data.splits import open_split
 from bodiff_jax.eval_report import write_results
 from bodiff_jax.inference import predict_sequence
@@ -41,18 +42,18 @@ def main(argv: list[str] | None = None) -> int:
     data = common.data_dir(args)  # 1. data
 
     # 2. train (or reuse the model of an earlier run in the run directory)
-    model = common.bodiffusion_model(size=args.size, tiny_test=args.tiny_test)
-    config = common.experiment_config(model, name="quickstart", data_root=args.data,
+    model = recipes.bodiffusion_model(size=args.size, tiny_test=args.tiny_test)
+    config = recipes.experiment_config(model, name="quickstart", data_root=args.data,
                                       budget_s=args.budget_s, size=args.size,
                                       tiny_test=args.tiny_test, seed=args.seed,
                                       train_steps=args.train_steps)
-    params, config, train_info = common.train_or_load(config, out / "bodiffusion",
+    params, config, train_info = runs.train_or_load(config, out / "bodiffusion",
                                                       retrain=args.retrain,
                                                       progress=not args.quiet)
 
     # 3. evaluate
     options = common.eval_options(args)
-    extractor = common.fid_extractor(data, options, progress=not args.quiet)
+    extractor = runs.fid_extractor(data, options, progress=not args.quiet)
     test = open_split(data, "test")
     result = E.evaluate_split(E.make_predictor(params, config, options), test,
                               method="BoDiffusion", options=options, fid_extractor=extractor,
@@ -85,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
         + f"; trained {train_info['steps']} steps"
         + (" (TINY TEST: numbers mean nothing)" if args.tiny_test else "") + ".\n",
         metrics_markdown({"BoDiffusion (ours)": result.overall}, TABLE1_COLUMNS),
-        common.published_markdown({"BoDiffusion": PUBLISHED_TABLE1["BoDiffusion"]},
+        runs.published_markdown({"BoDiffusion": PUBLISHED_TABLE1["BoDiffusion"]},
                                   TABLE1_COLUMNS),
         "Files: " + ", ".join(f"{k} `{v}`" for k, v in files.items()) + "\n",
     ]

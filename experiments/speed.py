@@ -29,7 +29,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bodiff_jax import models
+from bodiff_jax import models, runs
+from bodiff_jax.configs import recipes
 from bodiff_jax.published import PUBLISHED_SPEED
 from experiments import common
 
@@ -41,14 +42,14 @@ def _models(args):
     from bodiff_jax.models.avatarposer import AvatarPoserConfig
 
     if args.tiny_test:
-        out = [("BoDiffusion (tiny)", common.bodiffusion_model(tiny_test=True)),
-               ("AvatarPoser (tiny)", common.avatarposer_model(tiny_test=True))]
+        out = [("BoDiffusion (tiny)", recipes.bodiffusion_model(tiny_test=True)),
+               ("AvatarPoser (tiny)", recipes.avatarposer_model(tiny_test=True))]
     else:
         out = [("BoDiffusion (official DiT)", DiTConfig.official()),
-               ("BoDiffusion (CPU size)", common.bodiffusion_model(size="cpu")),
+               ("BoDiffusion (CPU size)", recipes.bodiffusion_model(size="cpu")),
                ("AvatarPoser", AvatarPoserConfig.single_frame()),
                ("AvatarPoser-Large", AvatarPoserConfig.large()),
-               ("AvatarPoser (CPU size)", common.avatarposer_model(size="cpu"))]
+               ("AvatarPoser (CPU size)", recipes.avatarposer_model(size="cpu"))]
     if args.unet:
         from bodiff_jax.models.unet import UNetConfig
 
@@ -102,8 +103,8 @@ def main(argv: list[str] | None = None) -> int:
         args.repeats, args.sample_repeats = min(args.repeats, 2), min(args.sample_repeats, 1)
     steps = 2 if args.tiny_test else 50
     out = common.run_dir(args, NAME)
-    machine = common.machine_info()
-    common.say(f"[speed] {machine}", args)
+    machine = runs.machine_info()
+    runs.say(f"[speed] {machine}", args)
 
     rows, info = [], {}
     for label, config in _models(args):
@@ -113,7 +114,7 @@ def main(argv: list[str] | None = None) -> int:
             config = dataclasses.replace(config, window=args.window)
         params = models.init_params(jax.random.key(0), config)
         n_params = models.count_params(params)
-        common.say(f"[speed] {label}: {n_params:,} parameters", args)
+        runs.say(f"[speed] {label}: {n_params:,} parameters", args)
         entry = {"params": n_params,
                  "forward": _measure(_forward_fn(config, params, args.window, args.batch),
                                      args.repeats)}
@@ -125,13 +126,13 @@ def main(argv: list[str] | None = None) -> int:
         rows.append([label, f"{n_params:,}", _ms(entry["forward"]),
                      f"{entry['forward']['first_s']:.2f}",
                      _ms(entry.get("sample_official")), _ms(entry.get("sample_ddim"))])
-        common.say(f"[speed] {label}: forward {_ms(entry['forward'])} ms (min / median)", args)
+        runs.say(f"[speed] {label}: forward {_ms(entry['forward'])} ms (min / median)", args)
 
-    table = common.simple_table(
+    table = runs.simple_table(
         ["Model", "parameters", f"forward W={args.window} B={args.batch} [ms] min / median",
          "first call (compile) [s]", f"sampling {steps} steps official [ms]",
          f"sampling {steps} steps DDIM [ms]"], rows)
-    published = common.simple_table(
+    published = runs.simple_table(
         ["Paper (A.3, a GPU)", "forward W=41 [ms]", "50-step sampling [ms]"],
         [["BoDiffusion", f"{PUBLISHED_SPEED['bodiffusion_forward_s'] * 1e3:.0f}",
           f"{PUBLISHED_SPEED['bodiffusion_50_steps_s'] * 1e3:.0f}"],

@@ -28,6 +28,8 @@ from __future__ import annotations
 import sys
 
 from bodiff_jax import evaluate as E
+from bodiff_jax import runs
+from bodiff_jax.configs import recipes
 from bodiff_jax.eval_report import ALL_COLUMNS, write_results
 from bodiff_jax.metrics import TABLE1_COLUMNS, metrics_markdown
 from bodiff_jax.published import PUBLISHED_NOTE, PUBLISHED_TABLE1
@@ -35,7 +37,7 @@ from experiments import common
 
 NAME = "table1_smoothness"
 METHODS = ("bodiffusion", "single_frame", "sequence", "large")
-LABELS = {"bodiffusion": "BoDiffusion", **common.AVATARPOSER_LABELS}
+LABELS = {"bodiffusion": "BoDiffusion", **recipes.AVATARPOSER_LABELS}
 
 
 def _parse_checkpoints(items: list[str]) -> dict[str, str]:
@@ -51,8 +53,8 @@ def _parse_checkpoints(items: list[str]) -> dict[str, str]:
 
 def model_for(key: str, args):
     if key == "bodiffusion":
-        return common.bodiffusion_model(size=args.size, tiny_test=args.tiny_test)
-    return common.avatarposer_model(key, size=args.size, tiny_test=args.tiny_test)
+        return recipes.bodiffusion_model(size=args.size, tiny_test=args.tiny_test)
+    return recipes.avatarposer_model(key, size=args.size, tiny_test=args.tiny_test)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -73,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
     out = common.run_dir(args, NAME)
     data = common.data_dir(args)
     options = common.eval_options(args)
-    extractor = common.fid_extractor(data, options, progress=not args.quiet)
+    extractor = runs.fid_extractor(data, options, progress=not args.quiet)
     from bodiff_jax import models
 
     results, info = [], {}
@@ -83,15 +85,15 @@ def main(argv: list[str] | None = None) -> int:
             params, cfg, step_dir = E.load_model(checkpoints[key])
             train_info = {"checkpoint": str(step_dir)}
         else:
-            cfg = common.experiment_config(
+            cfg = recipes.experiment_config(
                 model_for(key, args), name=key, data_root=args.data, budget_s=args.budget_s,
                 size=args.size, tiny_test=args.tiny_test, batch_size=args.batch_size,
                 lr=args.lr, seed=args.seed,
                 train_steps=args.train_steps)
-            params, cfg, train_info = common.train_or_load(cfg, out / key, retrain=args.retrain,
+            params, cfg, train_info = runs.train_or_load(cfg, out / key, retrain=args.retrain,
                                                            label=label,
                                                            progress=not args.quiet)
-        result = common.evaluate_model(params, cfg, data, options, method=label,
+        result = runs.evaluate_model(params, cfg, data, options, method=label,
                                        extractor=extractor, progress=not args.quiet)
         write_results(out / key / "eval", [result], title=f"{label} on test",
                         meta={"data": str(data), "options": options})
@@ -101,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
                        "model": type(cfg.model).__name__, "model_config": cfg.model}
 
     ours = {r.method: r.overall for r in results}
-    training = common.simple_table(
+    training = runs.simple_table(
         ["Method", "parameters", "train steps", "train s", "final loss"],
         [[label, f"{v['train']['params']:,}", v["train"].get("steps", "-"),
           v["train"].get("seconds") or "-",
@@ -116,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
         "## Ours, every metric\n", metrics_markdown(ours, ALL_COLUMNS),
         "## Training\n", training,
         "## Published (seed supplementary Table 1, protocol 1 on AMASS)\n",
-        common.published_markdown(PUBLISHED_TABLE1, TABLE1_COLUMNS),
+        runs.published_markdown(PUBLISHED_TABLE1, TABLE1_COLUMNS),
         PUBLISHED_NOTE + "\n",
     ]
     common.write_table(out, title="Table 1: smoothness, BoDiffusion vs AvatarPoser",

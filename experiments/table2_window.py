@@ -22,7 +22,8 @@ from __future__ import annotations
 
 import sys
 
-from bodiff_jax import models
+from bodiff_jax import models, runs
+from bodiff_jax.configs import recipes
 from bodiff_jax.eval_report import write_results
 from bodiff_jax.inference import default_stride
 from bodiff_jax.metrics import TABLE1_COLUMNS, metrics_markdown
@@ -48,21 +49,21 @@ def main(argv: list[str] | None = None) -> int:
     out = common.run_dir(args, NAME)
     data = common.data_dir(args)
     options = common.eval_options(args)
-    extractor = common.fid_extractor(data, options, progress=not args.quiet)
+    extractor = runs.fid_extractor(data, options, progress=not args.quiet)
 
     results, info = [], {}
     for w in windows:
         label = f"W = {w}"
-        model = common.bodiffusion_model(size=args.size, window=w, tiny_test=args.tiny_test)
-        cfg = common.experiment_config(model, name=f"bodiffusion_w{w}", data_root=args.data,
+        model = recipes.bodiffusion_model(size=args.size, window=w, tiny_test=args.tiny_test)
+        cfg = recipes.experiment_config(model, name=f"bodiffusion_w{w}", data_root=args.data,
                                        budget_s=args.budget_s, size=args.size,
                                        tiny_test=args.tiny_test, batch_size=args.batch_size,
                                        lr=args.lr, seed=args.seed,
                                        train_steps=args.train_steps)
-        params, cfg, train_info = common.train_or_load(cfg, out / f"w{w}", retrain=args.retrain,
+        params, cfg, train_info = runs.train_or_load(cfg, out / f"w{w}", retrain=args.retrain,
                                                        label=f"BoDiffusion {label}",
                                                        progress=not args.quiet)
-        result = common.evaluate_model(params, cfg, data, options, method=label,
+        result = runs.evaluate_model(params, cfg, data, options, method=label,
                                        extractor=extractor, progress=not args.quiet)
         write_results(out / f"w{w}" / "eval", [result], title=f"BoDiffusion {label}",
                         meta={"data": str(data), "options": options, "window": w})
@@ -73,10 +74,10 @@ def main(argv: list[str] | None = None) -> int:
 
     ours = {r.method: r.overall for r in results}
     published = {f"W = {w}": v for w, v in PUBLISHED_TABLE2.items()}
-    training = common.simple_table(
+    training = runs.simple_table(
         ["Window", "stride", "train steps", "train s", "final loss"],
         [[label, v["stride"], v["train"].get("steps", "-"), v["train"].get("seconds") or "-",
-          common.fmt(v["train"].get("final_loss"), 4)] for label, v in info.items()])
+          runs.fmt(v["train"].get("final_loss"), 4)] for label, v in info.items()])
     sections = [
         f"Data: `{data}` (test split, {results[0].overall['num_sequences']} sequences"
         + (f", first {options.max_frames} frames each" if options.max_frames else "") + "); "
@@ -85,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
         "## Ours\n", metrics_markdown(ours, TABLE1_COLUMNS, method_header="Window"),
         "## Training\n", training,
         "## Published (seed supplementary Table 2, protocol 1 on AMASS)\n",
-        common.published_markdown(published, COLUMNS, header="Window"),
+        runs.published_markdown(published, COLUMNS, header="Window"),
         PUBLISHED_NOTE + "\n",
     ]
     common.write_table(out, title="Table 2: window size W", sections=sections,

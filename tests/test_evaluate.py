@@ -46,14 +46,15 @@ def data(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def checkpoint(data, tmp_path_factory, cache):
-    from experiments import common
+    from bodiff_jax import runs
+    from bodiff_jax.configs import recipes
 
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("BODIFF_CACHE", str(cache))
-        cfg = common.experiment_config(common.bodiffusion_model(tiny_test=True), name="t",
+        cfg = recipes.experiment_config(recipes.bodiffusion_model(tiny_test=True), name="t",
                                        data_root=data, budget_s=None, tiny_test=True)
         workdir = tmp_path_factory.mktemp("run") / "bodiffusion"
-        common.train_or_load(cfg, workdir, progress=False)
+        runs.train_or_load(cfg, workdir, progress=False)
     return workdir
 
 
@@ -107,15 +108,15 @@ def test_place_prediction_is_fk_then_head_alignment(data):
 
 def test_predict_sequence_dispatches_on_the_model():
     from bodiff_jax import models
-    from experiments import common
+    from bodiff_jax.configs import recipes
 
     sparse = np.asarray(jax.random.normal(jax.random.key(1), (60, 54)), np.float32) * 0.1
-    ap = common.avatarposer_model(tiny_test=True)
+    ap = recipes.avatarposer_model(tiny_test=True)
     out = predict_sequence(models.init_params(jax.random.key(0), ap), ap, sparse,
                              jax.random.key(2))
     assert out.shape == (60, 22, 6) and not models.is_denoiser(ap)
     assert models.display_name(ap) == "AvatarPoser (single frame)"
-    dit = common.bodiffusion_model(tiny_test=True)
+    dit = recipes.bodiffusion_model(tiny_test=True)
     out = predict_sequence(models.init_params(jax.random.key(0), dit), dit, sparse,
                              jax.random.key(2), steps=2)
     assert out.shape == (60, 22, 6) and models.is_denoiser(dit)

@@ -154,3 +154,65 @@ def test_the_checker_sees_a_circle_and_a_local_import(tmp_path):
     modules = module_names(pkg)
     assert imports_of("bodiff_jax.sub.b", modules["bodiff_jax.sub.b"], modules) == [
         ("bodiff_jax.a", 2, True)]
+
+
+# The layers of docs/ARCHITECTURE.md: each module's group, and the groups each may import
+# (within a group anything, the circle test keeping it acyclic).
+GROUPS: dict[str, tuple[str, ...]] = {
+    "core": (
+        "bodiff_jax", "bodiff_jax.errors", "bodiff_jax.fileio", "bodiff_jax.machine",
+        "bodiff_jax.rotations", "bodiff_jax.geometry_np", "bodiff_jax.skeleton",
+        "bodiff_jax.kinematics", "bodiff_jax.tracking", "bodiff_jax.body_model",
+        "bodiff_jax.metrics", "bodiff_jax.published"),
+    "io": ("bodiff_jax.data", "bodiff_jax.vr", "bodiff_jax.viz", "bodiff_jax.export",
+           "bodiff_jax.fid"),
+    "models": ("bodiff_jax.models",),
+    "diffusion": ("bodiff_jax.diffusion",),
+    "config": ("bodiff_jax.config", "bodiff_jax.configs"),
+    "pipeline": ("bodiff_jax.inference", "bodiff_jax.losses", "bodiff_jax.placement",
+                 "bodiff_jax.eval_report", "bodiff_jax.convert", "bodiff_jax.checkpoint"),
+    "apps": ("bodiff_jax.train", "bodiff_jax.evaluate", "bodiff_jax.runs"),
+    "commands": ("bodiff_jax.cli", "bodiff_jax.__main__", "bodiff_jax.commands"),
+}
+MAY_IMPORT: dict[str, set[str]] = {
+    "core": set(),
+    "io": {"core"},
+    "models": {"core"},
+    "diffusion": {"core"},
+    "config": {"core", "models", "diffusion"},
+    "pipeline": {"core", "io", "models", "diffusion", "config"},
+    "apps": {"core", "io", "models", "diffusion", "config", "pipeline"},
+    "commands": {"core", "io", "models", "diffusion", "config", "pipeline", "apps"},
+}
+
+
+def group_of(module: str) -> str:
+    """The group whose longest prefix names `module`."""
+    best, found = -1, None
+    for group, prefixes in GROUPS.items():
+        for prefix in prefixes:
+            hit = module == prefix or (prefix != PACKAGE and module.startswith(prefix + "."))
+            if hit and len(prefix) > best:
+                best, found = len(prefix), group
+    assert found is not None, f"{module} belongs to no layer of docs/ARCHITECTURE.md"
+    return found
+
+
+def test_every_import_goes_to_its_own_or_a_lower_layer():
+    bad = []
+    for module, deps in import_graph().items():
+        group = group_of(module)
+        bad += [f"{module} ({group}) imports {dep} ({group_of(dep)})" for dep in sorted(deps)
+                if group_of(dep) != group and group_of(dep) not in MAY_IMPORT[group]]
+    assert not bad, "imports against the layers of docs/ARCHITECTURE.md:\n" + "\n".join(bad)
+
+
+def test_the_library_never_imports_the_experiment_scripts():
+    bad = []
+    for module, path in module_names().items():
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import) else
+                     [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
+            bad += [f"{module}:{node.lineno} imports {n}" for n in names
+                    if n == "experiments" or n.startswith("experiments.")]
+    assert not bad, bad

@@ -220,14 +220,14 @@ def test_grad_clip_bounds_the_update():
 
 @pytest.mark.parametrize("name", ["tiny", "official"])
 def test_presets_round_trip_through_json(name):
-    from experiments.configs import get_config
+    from bodiff_jax.configs import get_config
 
     cfg = get_config(name)
     assert config_lib.from_dict(json.loads(json.dumps(config_lib.to_dict(cfg)))) == cfg
 
 
 def test_official_preset_is_the_paper_run():
-    from experiments.configs import get_config
+    from bodiff_jax.configs import get_config
 
     cfg = get_config("official")
     assert cfg.model == DiTConfig.official()

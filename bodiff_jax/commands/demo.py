@@ -9,7 +9,7 @@ Steps (progress and elapsed time shown throughout):
    $BODIFF_CACHE or ~/.cache/bodiff_jax);
 2. trains a small BoDiffusion (DiT 2 x 160, 855k parameters) for --budget-s seconds; at this
    size the network predicts x0 instead of the official eps (DiffusionConfig(predict="x0"):
-   usable samples after minutes instead of hours; see experiments/common.py);
+   usable samples after minutes instead of hours; see bodiff_jax/configs/recipes.py);
 3. trains a small AvatarPoser (single frames, D 64, 2 layers, 120k parameters) as long;
 4. evaluates both on the synthetic test split: all 40 test sequences, each cropped to its first
    --eval-frames frames (default 240 = 4 s; every synthetic sequence has at least that many,
@@ -121,12 +121,12 @@ def main(argv: list[str] | None = None) -> int:
     import jax
 
     from bodiff_jax import evaluate as E
-    from bodiff_jax import fileio, models
+    from bodiff_jax import fileio, models, runs
     from bodiff_jax import metrics as metrics_lib
+    from bodiff_jax.configs import recipes
     from bodiff_jax.data.splits import open_split
     from bodiff_jax.eval_report import write_results
     from bodiff_jax.published import PUBLISHED_NOTE, PUBLISHED_TABLE1
-    from experiments import common
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -147,13 +147,13 @@ def main(argv: list[str] | None = None) -> int:
 
     # 2-3. training -------------------------------------------------------------------------
     trained = {}
-    specs = [("bodiffusion", "BoDiffusion", common.bodiffusion_model(tiny_test=tiny)),
-             ("avatarposer", "AvatarPoser", common.avatarposer_model("single_frame",
+    specs = [("bodiffusion", "BoDiffusion", recipes.bodiffusion_model(tiny_test=tiny)),
+             ("avatarposer", "AvatarPoser", recipes.avatarposer_model("single_frame",
                                                                      tiny_test=tiny))]
     for i, (key, label, model) in enumerate(specs):
         workdir = out / key
         _check_workdir(workdir, _DEMO_NAMES[key])
-        cfg = common.experiment_config(model, name=_DEMO_NAMES[key], data_root=args.data and
+        cfg = recipes.experiment_config(model, name=_DEMO_NAMES[key], data_root=args.data and
                                        str(data), budget_s=args.budget_s, tiny_test=tiny,
                                        seed=args.seed)
         if tiny:  # the tiny set lives in the cache, not at the default synthetic root
@@ -166,7 +166,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"parameters) for up to {args.budget_s:.0f} s "
                   + ("" if tiny else "(the bar counts steps toward a large cap; the time "
                      "budget stops it)"))
-        params, cfg, info = common.train_or_load(cfg, workdir, retrain=not args.reuse,
+        params, cfg, info = runs.train_or_load(cfg, workdir, retrain=not args.reuse,
                                                  label=label)
         info["params"] = n_params
         trained[key] = (label, params, cfg, info)
@@ -184,19 +184,19 @@ def main(argv: list[str] | None = None) -> int:
                                                                 options.max_sequences)
     crop = f", first {options.max_frames} frames each" if options.max_frames else ""
     clock.log(f"step 4/5: evaluating both on the test split ({count} sequences{crop})")
-    extractor = common.fid_extractor(data, options)
+    extractor = runs.fid_extractor(data, options)
     gif_name = test.names[0]
     results = []
     for key in ("bodiffusion", "avatarposer"):
         label, params, cfg, _ = trained[key]
         t0 = time.monotonic()
-        result = common.evaluate_model(params, cfg, data, options, method=label,
+        result = runs.evaluate_model(params, cfg, data, options, method=label,
                                        extractor=extractor, keep_predictions=True)
         results.append(result)
         clock.log(f"{label}: MPJPE {result.overall['mpjpe_cm']:.2f} cm, jitter "
                   f"{result.overall['jitter_km_s3']:.2f} km/s^3 "
                   f"({time.monotonic() - t0:.0f} s)")
-    trained_for = (f"{common.TINY_TEST_STEPS} steps" if tiny
+    trained_for = (f"{recipes.TINY_TEST_STEPS} steps" if tiny
                    else f"up to {args.budget_s:.0f} s")
     note = (f"Data `{data}`, test split, {count} sequence(s){crop}; BoDiffusion: official "
             f"sampler, {options.steps} steps; models trained {trained_for} each "
@@ -220,10 +220,10 @@ def main(argv: list[str] | None = None) -> int:
 
     # the table ------------------------------------------------------------------------------
     gt_jitter = results[0].overall["gt_jitter_km_s3"]
-    training = common.simple_table(
+    training = runs.simple_table(
         ["Method", "parameters", "train steps", "train s", "final loss"],
         [[label, f"{info['params']:,}", info["steps"], info.get("seconds") or "-",
-          common.fmt(info.get("final_loss"), 4)]
+          runs.fmt(info.get("final_loss"), 4)]
          for label, _, _, info in trained.values()])
     ours = metrics_lib.metrics_markdown({r.method: r.overall for r in results},
                                         metrics_lib.TABLE1_COLUMNS)
@@ -233,7 +233,7 @@ def main(argv: list[str] | None = None) -> int:
         "## Ours (bodiff demo)\n", ours,
         "## Training\n", training,
         "## Published (seed Table 1, AMASS protocol 1, days of GPU training)\n",
-        common.published_markdown(PUBLISHED_TABLE1, metrics_lib.TABLE1_COLUMNS),
+        runs.published_markdown(PUBLISHED_TABLE1, metrics_lib.TABLE1_COLUMNS),
         PUBLISHED_NOTE + "\n",
     ]
     text = "# bodiff demo: BoDiffusion vs AvatarPoser\n\n" + "\n\n".join(
@@ -244,7 +244,7 @@ def main(argv: list[str] | None = None) -> int:
         "methods": {r.method: {"overall": r.overall, "train": trained[k][3]}
                     for k, r in zip(("bodiffusion", "avatarposer"), results)},
         "published": PUBLISHED_TABLE1, "gif_sequence": gif_name,
-        "seconds": round(clock.elapsed(), 1), "machine": common.machine_info()})
+        "seconds": round(clock.elapsed(), 1), "machine": runs.machine_info()})
     print()
     print(text, flush=True)
     clock.log(f"done in {clock.elapsed():.0f} s. Files:")

@@ -1,7 +1,7 @@
 """`bodiff fk`: forward kinematics of a procedural motion on the default skeleton.
 
 A small real pipeline with no data and no model file: sinusoidal joint rotations -> FK on the
-default SMPL skeleton (REFERENCE §2) -> the 54-D sparse tracking signal (REFERENCE §4).
+default SMPL skeleton (docs/REFERENCE.md §2) -> the 54-D sparse tracking signal (docs/REFERENCE.md §4).
 Prints the shapes, the body's proportions and the first sparse frame.
 
     bodiff fk --frames 120 --seed 0

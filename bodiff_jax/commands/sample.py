@@ -6,7 +6,7 @@
         --amass-npz walk_pred.npz
 
 --input is either an AMASS .npz (a `poses` key: it is loaded at 60 fps, run through the body
-model and turned into the 54-D sparse signal of head and hands, REFERENCE §4; frame 0 only
+model and turned into the 54-D sparse signal of head and hands, docs/REFERENCE.md §4; frame 0 only
 feeds the first velocity, so the output has N - 1 frames) or a (T, 54) sparse signal as .npy,
 or .npz with a `sparse` key (or a single array). The model's local rotations go through FK and
 the body is placed with its head on the tracked head.

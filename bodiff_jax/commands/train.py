@@ -28,13 +28,13 @@ SECTIONS = ("model", "diffusion", "data", "train")
 def _base_parser(add_help: bool) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="bodiff train", add_help=add_help,
-        description="Train a model (BoDiffusion, baselines) from a config in experiments/configs; "
+        description="Train a model (BoDiffusion, baselines) from a config in bodiff_jax/configs; "
                     "resumes automatically from the checkpoints in --workdir.",
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="Every config field is an option --<section>.<field> VALUE (see above).",
     )
     parser.add_argument("--config", default="tiny",
-                        help="config name in experiments/configs (tiny, official, ...) or a "
+                        help="config name in bodiff_jax/configs (tiny, official, ...) or a "
                              "config.json path (default: tiny)")
     parser.add_argument("--workdir", help="output directory (checkpoints, logs); required to "
                                           "train")
@@ -76,7 +76,7 @@ def _add_field_options(parser: argparse.ArgumentParser, cfg) -> dict[str, object
 def resolve_config(argv: list[str]):
     """(ExperimentConfig with overrides applied, parsed namespace). Raises SystemExit on bad
     options (argparse) and ValueError on bad values."""
-    from experiments.configs import get_config
+    from bodiff_jax.configs import get_config
 
     known, _ = _base_parser(add_help=False).parse_known_args(argv)
     cfg = get_config(known.config)

@@ -1,0 +1,119 @@
+"""The CPU-sized recipe of the experiment scripts and `bodiff demo`: the model sizes, the
+diffusion target and the short, time-budgeted training run, at the CPU size, the paper size
+and the pipeline-check size (tiny-test). Every number of the recipe is a literal below.
+
+    model = bodiffusion_model(size="cpu")                  # DiT 2 x 160, 855k parameters
+    cfg = experiment_config(model, name="bodiffusion", data_root=None, budget_s=180.0)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+
+from bodiff_jax.config import DataConfig, ExperimentConfig, TrainConfig
+from bodiff_jax.diffusion.schedule import DiffusionConfig
+from bodiff_jax.models import AvatarPoserConfig, DiTConfig
+
+__all__ = [
+    "AVATARPOSER_LABELS",
+    "AVATARPOSER_VARIANTS",
+    "CPU_DIT_WIDTH",
+    "TINY_TEST_STEPS",
+    "avatarposer_model",
+    "bodiffusion_model",
+    "diffusion_config",
+    "experiment_config",
+]
+
+TINY_TEST_STEPS = 2  # optimizer steps a model in --tiny-test mode
+CPU_DIT_WIDTH = 160
+
+
+def bodiffusion_model(*, size: str = "cpu", window: int = 41, tiny_test: bool = False):
+    """DiT denoiser config: tiny-test 32 x 1, cpu 160 x 2 (4 heads, 855k parameters), paper
+    the official 12 x 384.
+
+    The CPU size is not DiTConfig.tiny() (width 64): each frame is one token, so the residual
+    stream must carry the frame's 22 x 6 = 132 noise values to predict them; at width 64 the
+    eps MSE floors near 1 - 64/132 = 0.52 at every t and sampling never improves (measured).
+    Width 160 trains to an MSE of 0.03 in 800 steps.
+    """
+    if tiny_test:
+        return DiTConfig(width=32, depth=1, heads=2, window=window)
+    if size == "paper":
+        return dataclasses.replace(DiTConfig.official(), window=window)
+    return DiTConfig(width=CPU_DIT_WIDTH, depth=2, heads=4, window=window)
+
+
+AVATARPOSER_VARIANTS = ("single_frame", "sequence", "large")
+AVATARPOSER_LABELS = {"single_frame": "AvatarPoser, single frames",
+                      "sequence": "AvatarPoser, predicting sequences",
+                      "large": "AvatarPoser-Large"}
+
+
+def avatarposer_model(variant: str = "single_frame", *, size: str = "cpu", window: int = 41,
+                      tiny_test: bool = False):
+    """AvatarPoser config of a variant (single_frame | sequence | large) at a size.
+
+    cpu: D 64, 2 layers, FFN 256 (Large: D 128, 4 layers, FFN 512, about 6x the parameters,
+    as the paper's Large is about 5.5x its base); paper: the published sizes; tiny-test:
+    AvatarPoserConfig.tiny() (Large: 2 layers).
+    """
+    if variant not in AVATARPOSER_VARIANTS:
+        raise ValueError(f"AvatarPoser variant must be one of {AVATARPOSER_VARIANTS}, got "
+                         f"{variant!r}")
+    predict = "sequence" if variant == "sequence" else "last"
+    if tiny_test:
+        return AvatarPoserConfig.tiny(window=window, predict=predict,
+                                      **({"layers": 2} if variant == "large" else {}))
+    if size == "paper":
+        base = AvatarPoserConfig.large() if variant == "large" else AvatarPoserConfig()
+        return dataclasses.replace(base, window=window, predict=predict)
+    if variant == "large":
+        return AvatarPoserConfig(embed=128, layers=4, heads=8, ffn=512, head_hidden=128,
+                                 window=window, predict=predict)
+    return AvatarPoserConfig(embed=64, layers=2, heads=4, ffn=256, head_hidden=64,
+                             window=window, predict=predict)
+
+
+def diffusion_config(*, size: str = "cpu", predict: str | None = None):
+    """The diffusion process: official (eps prediction) at the paper size; at the CPU size
+    the network predicts x0 (`DiffusionConfig(predict="x0")`, as MDM / AGRoL do), which gives
+    usable samples after minutes of training where eps prediction needs hours (its x0
+    estimate at large t amplifies the eps error by 1 / sqrt(abar) ~ 156)."""
+    return DiffusionConfig(predict=predict or ("eps" if size == "paper" else "x0"))
+
+
+def experiment_config(model, *, name: str, data_root: str | os.PathLike | None,
+                      budget_s: float | None, size: str = "cpu", tiny_test: bool = False,
+                      batch_size: int | None = None, lr: float | None = None, seed: int = 0,
+                      predict: str | None = None, train_steps: int | None = None):
+    """A training config for a short, time-budgeted run.
+
+    cpu: AdamW lr 1e-3, batch 64, 100 warmup steps, constant lr, clip 1, EMA 0.99 (a short
+    run: the EMA must forget its initialisation within a few hundred steps); paper size:
+    lr 1e-4, batch 256. No periodic evaluation; one checkpoint at the end.
+    tiny_test: TINY_TEST_STEPS steps of batch 4. train_steps: exactly that many steps, no
+    time budget.
+    """
+    window = model.window
+    if tiny_test:
+        train = TrainConfig(lr=1e-3, lr_scale_by_devices=False, batch_size=batch_size or 4,
+                            ema_decay=0.9, num_steps=TINY_TEST_STEPS, log_every=1,
+                            eval_every=0, ckpt_every=0, keep_checkpoints=1, val_batches=0,
+                            seed=seed, progress_bar=False)
+    else:
+        paper = size == "paper"
+        train = TrainConfig(
+            lr=lr or (1e-4 if paper else 1e-3), lr_scale_by_devices=False,
+            batch_size=batch_size or (256 if paper else 64), ema_decay=0.99,
+            warmup_steps=100, lr_schedule="constant", grad_clip=1.0,
+            num_steps=train_steps or 1_000_000, log_every=50, eval_every=0, ckpt_every=0,
+            keep_checkpoints=1, val_batches=0, seed=seed,
+            time_budget_s=None if train_steps else budget_s)
+    return ExperimentConfig(name=name, model=model,
+                            diffusion=diffusion_config(size=size, predict=predict),
+                            data=DataConfig(root=str(data_root) if data_root else None,
+                                            window=window),
+                            train=train)
