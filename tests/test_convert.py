@@ -17,9 +17,8 @@ from bodiff_jax import convert
 from bodiff_jax.models import DiTConfig, count_params, denoise, init_params
 from bodiff_jax.models.layers import sincos_pos_embed
 
-STATE_DICT_TXT = (
-    Path(__file__).parents[1].parent / "shared" / "data" / "official_dit_state_dict.txt"
-)
+# Names and shapes of the official checkpoint's state dict (one "name (shape)" a line).
+STATE_DICT_TXT = Path(__file__).parent / "data" / "official_dit_state_dict.txt"
 OFFICIAL_PARAMS = 21_942_270
 
 _denoise = jax.jit(denoise, static_argnums=1)
@@ -77,8 +76,6 @@ def _compare_with_reference(state, params, config, b, w, *, heads):
 
 
 def test_official_names_and_shapes_match_listing():
-    if not STATE_DICT_TXT.is_file():
-        pytest.skip(f"{STATE_DICT_TXT} not present in this checkout")
     listing = _official_names_and_shapes()
     ours = convert.official_shapes(DiTConfig.official())
     assert ours == listing

@@ -167,7 +167,8 @@ def test_amass_npz_round_trip(tmp_path):
 
 
 def test_amass_npz_loads_with_the_project_loader(tmp_path):
-    amass = pytest.importorskip("bodiff_jax.data.amass")
+    from bodiff_jax.data import amass
+
     t = 5
     rng = np.random.default_rng(8)
     pose, trans = rng.normal(size=(t, 22, 3)), rng.normal(size=(t, 3))

@@ -5,7 +5,6 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -184,10 +183,9 @@ def test_normal_kl_and_nll_basic_values():
 
 
 def test_diffusion_loss_with_tiny_dit():
-    models = pytest.importorskip("bodiff_jax.models")
-    if not hasattr(models, "denoise") or not hasattr(models, "DiTConfig"):
-        pytest.skip("bodiff_jax.models is not complete yet")
     import dataclasses
+
+    from bodiff_jax import models
 
     config = dataclasses.replace(
         models.DiTConfig.tiny(), width=32, depth=1, heads=2

@@ -18,9 +18,15 @@ def test_describe_names_the_cpu_the_backend_and_the_jax_version():
     assert "\n" not in line  # one line, so it can head a table
 
 
-def test_load_average_is_a_nonnegative_number_or_nan():
-    load = machine.load_average()
-    assert math.isnan(load) or load >= 0.0
+def test_load_average_is_the_one_minute_figure_or_nan(monkeypatch):
+    monkeypatch.setattr(machine.os, "getloadavg", lambda: (1.25, 0.5, 0.25))
+    assert machine.load_average() == 1.25
+
+    def unavailable():
+        raise OSError("no load average on this OS")
+
+    monkeypatch.setattr(machine.os, "getloadavg", unavailable)
+    assert math.isnan(machine.load_average())
 
 
 def test_gemm_peak_is_positive_and_finite():
