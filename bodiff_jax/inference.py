@@ -36,6 +36,7 @@ import math
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -307,6 +308,7 @@ def sample_with_apply(
         fusion=fusion,
         frame_shape=(joints, feats),
     )
+    chex.assert_shape(out, (plan.padded_frames, joints, feats))
     return unpad_sequence(out, plan)
 
 

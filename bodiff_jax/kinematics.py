@@ -14,6 +14,7 @@ from __future__ import annotations
 import functools
 from collections.abc import Sequence
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -121,7 +122,10 @@ def forward_kinematics(
         () if root_translation is None else root_translation.shape[:-1],
     )
     local_rotmats = jnp.broadcast_to(local_rotmats, batch + (num, 3, 3))
-    return _fk(local_rotmats, rest_offsets, root_translation, parents)
+    global_rotmats, positions = _fk(local_rotmats, rest_offsets, root_translation, parents)
+    chex.assert_shape(global_rotmats, batch + (num, 3, 3))
+    chex.assert_shape(positions, batch + (num, 3))
+    return global_rotmats, positions
 
 
 @functools.partial(jax.jit, static_argnames=("parents",))

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -226,7 +227,7 @@ def test_ik_refine_pulls_the_wrists_to_the_trackers(split):
     np.testing.assert_allclose(refined[:, others], pred[:, others], atol=1e-6)
     # frames are independent: chunks of 5 (12 = 5 + 5 + 2, the last padded) give the same
     # result as one chunk of 16 (fp32 rounding of different batch shapes only)
-    np.testing.assert_allclose(inference.ik_refine(pred, sparse, chunk=5), refined, atol=1e-5)
+    chex.assert_trees_all_close(inference.ik_refine(pred, sparse, chunk=5), refined, atol=1e-5)
 
 
 # --------------------------------------------------------------------------- the trainer

@@ -7,6 +7,7 @@ import dataclasses
 import re
 from pathlib import Path
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -130,12 +131,12 @@ def test_round_trip_export_load(tmp_path):
     assert {k: v.shape for k, v in state.items()} == convert.official_shapes(config)
     back, got = convert.load_official_weights(state, config=config)
     assert got == config
-    jax.tree.map(np.testing.assert_array_equal, back, params)  # a transpose is exact
+    chex.assert_trees_all_equal(back, params)  # a transpose is exact
     # Through an .npz file, with the config read off the shapes (tiny has 4 heads, not 64 / 64).
     path = convert.save_official_npz(tmp_path / "tiny.npz", params)
     back2, got2 = convert.load_official_weights(path)
     assert got2 == dataclasses.replace(config, heads=1)
-    jax.tree.map(np.testing.assert_array_equal, back2, params)
+    chex.assert_trees_all_equal(back2, params)
     assert not list(tmp_path.glob("*.tmp*"))
 
 

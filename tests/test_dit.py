@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -151,7 +152,7 @@ def test_init_follows_pytorch_defaults_and_adaln_zero(tiny_params):
     assert np.abs(np.asarray(p["adaln"]["bias"])).max() <= 1 / 8
     # Same key, same params; another key, other params.
     again = init_params(jax.random.key(0), TINY)
-    jax.tree.map(np.testing.assert_array_equal, again, p)
+    chex.assert_trees_all_equal(again, p)
     other = init_params(jax.random.key(1), TINY)
     assert not np.array_equal(other["input_proj"]["kernel"], p["input_proj"]["kernel"])
 

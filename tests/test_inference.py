@@ -99,7 +99,7 @@ def test_one_chunk_equals_several():
         fake_apply, FAKE, sparse, jax.random.key(0), window_chunk=1, **kw
     )
     # The same per-frame sums in another order: float32 rounding over 99 steps.
-    np.testing.assert_allclose(np.asarray(one), np.asarray(many), rtol=0, atol=1e-5)
+    chex.assert_trees_all_close(one, many, rtol=0, atol=1e-5)
 
 
 def _count_traces(monkeypatch, name: str, body, static, n: int) -> None:

@@ -15,6 +15,7 @@ import sys
 import textwrap
 from pathlib import Path
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -81,10 +82,8 @@ def read_jsonl(path: Path) -> list[dict]:
 
 
 def assert_trees_equal(a, b):
-    la, lb = jax.tree.leaves(jax.device_get(a)), jax.tree.leaves(jax.device_get(b))
-    assert jax.tree.structure(a) == jax.tree.structure(b)
-    for x, y in zip(la, lb):
-        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    """Same structure and bitwise the same leaves (on the host)."""
+    chex.assert_trees_all_equal(jax.device_get(a), jax.device_get(b))
 
 
 # ---------------------------------------------------------------------------------------------

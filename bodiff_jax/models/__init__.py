@@ -24,7 +24,9 @@ import math
 from collections.abc import Callable
 from typing import Any, Literal, NamedTuple
 
+import chex
 import jax
+import jax.numpy as jnp
 
 from bodiff_jax.models import dit_fast
 from bodiff_jax.models.avatarposer import AvatarPoserConfig, avatarposer_apply, init_avatarposer
@@ -120,13 +122,19 @@ def denoise(params, config, x_t: jax.Array, t: jax.Array, sparse: jax.Array) -> 
     sparse (B, W, 54) -> (B, W, 22, 12) (channels 0-5 eps, 6-11 v; 6 channels without
     learn_sigma). Pure; jit with `config` static. A shared scalar t computes the timestep
     conditioning once for the whole batch (the sampler's case)."""
-    return _spec_of_kind(config, "denoiser").apply(params, config, x_t, t, sparse)
+    out = _spec_of_kind(config, "denoiser").apply(params, config, x_t, t, sparse)
+    chex.assert_rank(out, 4)  # every denoiser of the table: (B, W, J, channels)
+    chex.assert_equal_shape_prefix([out, x_t], 3)
+    return out
 
 
 def regress(params, config, sparse: jax.Array) -> jax.Array:
     """The regressor named by `config`: sparse (B, W, 54) -> local 6D (B, 22, 6) (the last
     frame) or (B, W, 22, 6) (every frame). Pure; jit with `config` static."""
-    return _spec_of_kind(config, "regressor").apply(params, config, sparse)
+    out = _spec_of_kind(config, "regressor").apply(params, config, sparse)
+    chex.assert_rank(out, {3, 4})  # (B, J, F) the last frame, or (B, W, J, F) every frame
+    chex.assert_equal(out.shape[0], jnp.shape(sparse)[0])
+    return out
 
 
 def count_params(params) -> int:
