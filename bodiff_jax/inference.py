@@ -452,7 +452,7 @@ def _ik_jit(local_6d, sparse, rest_offsets, lr, steps, method: str):
 
     def loss(delta):
         _, pos = kinematics.forward_kinematics(posed(delta), rest_offsets)  # (T, 22, 3)
-        pos = pos - pos[:, skeleton.HEAD, None] + tracked[:, 0, None]  # head on the tracked head
+        pos = tracking.head_align(pos, tracked[:, 0])  # the head on the tracked head
         err = pos[:, list(skeleton.HAND_JOINTS)] - tracked[:, 1:]  # (T, 2, 3)
         return jnp.sum(err * err)  # frames are independent: a sum keeps per-frame gradients
 
