@@ -21,9 +21,14 @@ import jax
 import numpy as np
 
 from bodiff_jax import evaluate as E
-from bodiff_jax import export, fileio, skeleton, viz
-from bodiff_jax.data.prepare import open_split
+from bodiff_jax import export, fileio, runs, skeleton, viz
+from bodiff_jax.configs import recipes
+from bodiff_jax.data.splits import open_split
+from bodiff_jax.eval_report import write_results
+from bodiff_jax.inference import predict_sequence
 from bodiff_jax.metrics import TABLE1_COLUMNS, metrics_markdown
+from bodiff_jax.placement import place_prediction
+from bodiff_jax.published import PUBLISHED_TABLE1
 from experiments import common
 
 NAME = "quickstart"
@@ -37,32 +42,32 @@ def main(argv: list[str] | None = None) -> int:
     data = common.data_dir(args)  # 1. data
 
     # 2. train (or reuse the model of an earlier run in the run directory)
-    model = common.bodiffusion_model(size=args.size, tiny_test=args.tiny_test)
-    config = common.experiment_config(model, name="quickstart", data_root=args.data,
+    model = recipes.bodiffusion_model(size=args.size, tiny_test=args.tiny_test)
+    config = recipes.experiment_config(model, name="quickstart", data_root=args.data,
                                       budget_s=args.budget_s, size=args.size,
                                       tiny_test=args.tiny_test, seed=args.seed,
                                       train_steps=args.train_steps)
-    params, config, train_info = common.train_or_load(config, out / "bodiffusion",
+    params, config, train_info = runs.train_or_load(config, out / "bodiffusion",
                                                       retrain=args.retrain,
                                                       progress=not args.quiet)
 
     # 3. evaluate
     options = common.eval_options(args)
-    extractor = common.fid_extractor(data, options, progress=not args.quiet)
+    extractor = runs.fid_extractor(data, options, progress=not args.quiet)
     test = open_split(data, "test")
     result = E.evaluate_split(E.make_predictor(params, config, options), test,
                               method="BoDiffusion", options=options, fid_extractor=extractor,
                               progress=not args.quiet)
-    E.write_results(out / "eval", [result], title="quickstart: BoDiffusion on test",
+    write_results(out / "eval", [result], title="quickstart: BoDiffusion on test",
                     meta={"data": str(data), "options": options})
 
     # 4. one sequence: predict, place, export
     seq = test.sequence(0)
     frames = options.max_frames or len(seq["sparse"])
     sparse = np.asarray(seq["sparse"][:frames])
-    rot6d = E.predict_sequence(params, config, sparse, jax.random.key(args.seed),
+    rot6d = predict_sequence(params, config, sparse, jax.random.key(args.seed),
                                steps=options.steps)
-    placed = E.place_prediction(np.asarray(rot6d), sparse)  # FK + head alignment
+    placed = place_prediction(np.asarray(rot6d), sparse)  # FK + head alignment
     offsets = skeleton.default_rest_offsets()
     files = {
         "npz": fileio.write_npz(out / "sample.npz", placed),
@@ -81,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
         + f"; trained {train_info['steps']} steps"
         + (" (TINY TEST: numbers mean nothing)" if args.tiny_test else "") + ".\n",
         metrics_markdown({"BoDiffusion (ours)": result.overall}, TABLE1_COLUMNS),
-        common.published_markdown({"BoDiffusion": E.PUBLISHED_TABLE1["BoDiffusion"]},
+        runs.published_markdown({"BoDiffusion": PUBLISHED_TABLE1["BoDiffusion"]},
                                   TABLE1_COLUMNS),
         "Files: " + ", ".join(f"{k} `{v}`" for k, v in files.items()) + "\n",
     ]

@@ -28,12 +28,16 @@ from __future__ import annotations
 import sys
 
 from bodiff_jax import evaluate as E
+from bodiff_jax import runs
+from bodiff_jax.configs import recipes
+from bodiff_jax.eval_report import ALL_COLUMNS, write_results
 from bodiff_jax.metrics import TABLE1_COLUMNS, metrics_markdown
+from bodiff_jax.published import PUBLISHED_NOTE, PUBLISHED_TABLE1
 from experiments import common
 
 NAME = "table1_smoothness"
 METHODS = ("bodiffusion", "single_frame", "sequence", "large")
-LABELS = {"bodiffusion": "BoDiffusion", **common.AVATARPOSER_LABELS}
+LABELS = {"bodiffusion": "BoDiffusion", **recipes.AVATARPOSER_LABELS}
 
 
 def _parse_checkpoints(items: list[str]) -> dict[str, str]:
@@ -49,8 +53,8 @@ def _parse_checkpoints(items: list[str]) -> dict[str, str]:
 
 def model_for(key: str, args):
     if key == "bodiffusion":
-        return common.bodiffusion_model(size=args.size, tiny_test=args.tiny_test)
-    return common.avatarposer_model(key, size=args.size, tiny_test=args.tiny_test)
+        return recipes.bodiffusion_model(size=args.size, tiny_test=args.tiny_test)
+    return recipes.avatarposer_model(key, size=args.size, tiny_test=args.tiny_test)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -71,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
     out = common.run_dir(args, NAME)
     data = common.data_dir(args)
     options = common.eval_options(args)
-    extractor = common.fid_extractor(data, options, progress=not args.quiet)
+    extractor = runs.fid_extractor(data, options, progress=not args.quiet)
     from bodiff_jax import models
 
     results, info = [], {}
@@ -81,17 +85,17 @@ def main(argv: list[str] | None = None) -> int:
             params, cfg, step_dir = E.load_model(checkpoints[key])
             train_info = {"checkpoint": str(step_dir)}
         else:
-            cfg = common.experiment_config(
+            cfg = recipes.experiment_config(
                 model_for(key, args), name=key, data_root=args.data, budget_s=args.budget_s,
                 size=args.size, tiny_test=args.tiny_test, batch_size=args.batch_size,
                 lr=args.lr, seed=args.seed,
                 train_steps=args.train_steps)
-            params, cfg, train_info = common.train_or_load(cfg, out / key, retrain=args.retrain,
+            params, cfg, train_info = runs.train_or_load(cfg, out / key, retrain=args.retrain,
                                                            label=label,
                                                            progress=not args.quiet)
-        result = common.evaluate_model(params, cfg, data, options, method=label,
+        result = runs.evaluate_model(params, cfg, data, options, method=label,
                                        extractor=extractor, progress=not args.quiet)
-        E.write_results(out / key / "eval", [result], title=f"{label} on test",
+        write_results(out / key / "eval", [result], title=f"{label} on test",
                         meta={"data": str(data), "options": options})
         train_info["params"] = models.count_params(params)
         results.append(result)
@@ -99,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
                        "model": type(cfg.model).__name__, "model_config": cfg.model}
 
     ours = {r.method: r.overall for r in results}
-    training = common.simple_table(
+    training = runs.simple_table(
         ["Method", "parameters", "train steps", "train s", "final loss"],
         [[label, f"{v['train']['params']:,}", v["train"].get("steps", "-"),
           v["train"].get("seconds") or "-",
@@ -111,16 +115,16 @@ def main(argv: list[str] | None = None) -> int:
         f"BoDiffusion sampler {options.sampler}, {options.steps} steps; sizes: {args.size}"
         + (" (TINY TEST: numbers mean nothing)" if args.tiny_test else "") + ".\n",
         "## Ours\n", metrics_markdown(ours, TABLE1_COLUMNS),
-        "## Ours, every metric\n", metrics_markdown(ours, E.ALL_COLUMNS),
+        "## Ours, every metric\n", metrics_markdown(ours, ALL_COLUMNS),
         "## Training\n", training,
         "## Published (seed supplementary Table 1, protocol 1 on AMASS)\n",
-        common.published_markdown(E.PUBLISHED_TABLE1, TABLE1_COLUMNS),
-        E.PUBLISHED_NOTE + "\n",
+        runs.published_markdown(PUBLISHED_TABLE1, TABLE1_COLUMNS),
+        PUBLISHED_NOTE + "\n",
     ]
     common.write_table(out, title="Table 1: smoothness, BoDiffusion vs AvatarPoser",
                        sections=sections,
                        results={"run": common.describe_run(args, data), "options": options,
-                                "methods": info, "published": E.PUBLISHED_TABLE1})
+                                "methods": info, "published": PUBLISHED_TABLE1})
     return 0
 
 

@@ -22,9 +22,12 @@ from __future__ import annotations
 
 import sys
 
-from bodiff_jax import evaluate as E
-from bodiff_jax import models
+from bodiff_jax import models, runs
+from bodiff_jax.configs import recipes
+from bodiff_jax.eval_report import write_results
+from bodiff_jax.inference import default_stride
 from bodiff_jax.metrics import TABLE1_COLUMNS, metrics_markdown
+from bodiff_jax.published import PUBLISHED_NOTE, PUBLISHED_TABLE2
 from experiments import common
 
 NAME = "table2_window"
@@ -46,35 +49,35 @@ def main(argv: list[str] | None = None) -> int:
     out = common.run_dir(args, NAME)
     data = common.data_dir(args)
     options = common.eval_options(args)
-    extractor = common.fid_extractor(data, options, progress=not args.quiet)
+    extractor = runs.fid_extractor(data, options, progress=not args.quiet)
 
     results, info = [], {}
     for w in windows:
         label = f"W = {w}"
-        model = common.bodiffusion_model(size=args.size, window=w, tiny_test=args.tiny_test)
-        cfg = common.experiment_config(model, name=f"bodiffusion_w{w}", data_root=args.data,
+        model = recipes.bodiffusion_model(size=args.size, window=w, tiny_test=args.tiny_test)
+        cfg = recipes.experiment_config(model, name=f"bodiffusion_w{w}", data_root=args.data,
                                        budget_s=args.budget_s, size=args.size,
                                        tiny_test=args.tiny_test, batch_size=args.batch_size,
                                        lr=args.lr, seed=args.seed,
                                        train_steps=args.train_steps)
-        params, cfg, train_info = common.train_or_load(cfg, out / f"w{w}", retrain=args.retrain,
+        params, cfg, train_info = runs.train_or_load(cfg, out / f"w{w}", retrain=args.retrain,
                                                        label=f"BoDiffusion {label}",
                                                        progress=not args.quiet)
-        result = common.evaluate_model(params, cfg, data, options, method=label,
+        result = runs.evaluate_model(params, cfg, data, options, method=label,
                                        extractor=extractor, progress=not args.quiet)
-        E.write_results(out / f"w{w}" / "eval", [result], title=f"BoDiffusion {label}",
+        write_results(out / f"w{w}" / "eval", [result], title=f"BoDiffusion {label}",
                         meta={"data": str(data), "options": options, "window": w})
         train_info["params"] = models.count_params(params)
         results.append(result)
-        info[label] = {"window": w, "stride": E.default_stride(w), "overall": result.overall,
+        info[label] = {"window": w, "stride": default_stride(w), "overall": result.overall,
                        "train": train_info, "model_config": cfg.model}
 
     ours = {r.method: r.overall for r in results}
-    published = {f"W = {w}": v for w, v in E.PUBLISHED_TABLE2.items()}
-    training = common.simple_table(
+    published = {f"W = {w}": v for w, v in PUBLISHED_TABLE2.items()}
+    training = runs.simple_table(
         ["Window", "stride", "train steps", "train s", "final loss"],
         [[label, v["stride"], v["train"].get("steps", "-"), v["train"].get("seconds") or "-",
-          common.fmt(v["train"].get("final_loss"), 4)] for label, v in info.items()])
+          runs.fmt(v["train"].get("final_loss"), 4)] for label, v in info.items()])
     sections = [
         f"Data: `{data}` (test split, {results[0].overall['num_sequences']} sequences"
         + (f", first {options.max_frames} frames each" if options.max_frames else "") + "); "
@@ -83,12 +86,12 @@ def main(argv: list[str] | None = None) -> int:
         "## Ours\n", metrics_markdown(ours, TABLE1_COLUMNS, method_header="Window"),
         "## Training\n", training,
         "## Published (seed supplementary Table 2, protocol 1 on AMASS)\n",
-        common.published_markdown(published, COLUMNS, header="Window"),
-        E.PUBLISHED_NOTE + "\n",
+        runs.published_markdown(published, COLUMNS, header="Window"),
+        PUBLISHED_NOTE + "\n",
     ]
     common.write_table(out, title="Table 2: window size W", sections=sections,
                        results={"run": common.describe_run(args, data), "options": options,
-                                "windows": info, "published": E.PUBLISHED_TABLE2})
+                                "windows": info, "published": PUBLISHED_TABLE2})
     return 0
 
 

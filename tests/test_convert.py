@@ -1,5 +1,5 @@
 """Official state dict <-> params: names, shapes, errors, round trips, and the forward pass
-against an independent NumPy implementation of REFERENCE §6 (tests/reference_numpy_dit.py)."""
+against an independent NumPy implementation of docs/REFERENCE.md §6 (tests/reference_numpy_dit.py)."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ import dataclasses
 import re
 from pathlib import Path
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -17,9 +18,8 @@ from bodiff_jax import convert
 from bodiff_jax.models import DiTConfig, count_params, denoise, init_params
 from bodiff_jax.models.layers import sincos_pos_embed
 
-STATE_DICT_TXT = (
-    Path(__file__).parents[1].parent / "shared" / "data" / "official_dit_state_dict.txt"
-)
+# Names and shapes of the official checkpoint's state dict (one "name (shape)" a line).
+STATE_DICT_TXT = Path(__file__).parent / "data" / "official_dit_state_dict.txt"
 OFFICIAL_PARAMS = 21_942_270
 
 _denoise = jax.jit(denoise, static_argnums=1)
@@ -77,8 +77,6 @@ def _compare_with_reference(state, params, config, b, w, *, heads):
 
 
 def test_official_names_and_shapes_match_listing():
-    if not STATE_DICT_TXT.is_file():
-        pytest.skip(f"{STATE_DICT_TXT} not present in this checkout")
     listing = _official_names_and_shapes()
     ours = convert.official_shapes(DiTConfig.official())
     assert ours == listing
@@ -133,12 +131,12 @@ def test_round_trip_export_load(tmp_path):
     assert {k: v.shape for k, v in state.items()} == convert.official_shapes(config)
     back, got = convert.load_official_weights(state, config=config)
     assert got == config
-    jax.tree.map(np.testing.assert_array_equal, back, params)  # a transpose is exact
+    chex.assert_trees_all_equal(back, params)  # a transpose is exact
     # Through an .npz file, with the config read off the shapes (tiny has 4 heads, not 64 / 64).
     path = convert.save_official_npz(tmp_path / "tiny.npz", params)
     back2, got2 = convert.load_official_weights(path)
     assert got2 == dataclasses.replace(config, heads=1)
-    jax.tree.map(np.testing.assert_array_equal, back2, params)
+    chex.assert_trees_all_equal(back2, params)
     assert not list(tmp_path.glob("*.tmp*"))
 
 

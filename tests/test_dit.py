@@ -5,18 +5,19 @@ from __future__ import annotations
 
 import dataclasses
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from bodiff_jax import models
 from bodiff_jax.models import (
     DiTConfig,
     count_params,
     denoise,
     init_params,
     layers,
-    register_backbone,
 )
 from bodiff_jax.models.dit import param_shapes
 
@@ -31,7 +32,7 @@ def _abstract(config):
 
 
 def _expected_count(c: DiTConfig) -> int:
-    """Parameter count from the architecture of REFERENCE §6 (Linear = in * out + out)."""
+    """Parameter count from the architecture of docs/REFERENCE.md §6 (Linear = in * out + out)."""
 
     def lin(i, o, bias=True):
         return i * o + (o if bias else 0)
@@ -151,7 +152,7 @@ def test_init_follows_pytorch_defaults_and_adaln_zero(tiny_params):
     assert np.abs(np.asarray(p["adaln"]["bias"])).max() <= 1 / 8
     # Same key, same params; another key, other params.
     again = init_params(jax.random.key(0), TINY)
-    jax.tree.map(np.testing.assert_array_equal, again, p)
+    chex.assert_trees_all_equal(again, p)
     other = init_params(jax.random.key(1), TINY)
     assert not np.array_equal(other["input_proj"]["kernel"], p["input_proj"]["kernel"])
 
@@ -218,18 +219,43 @@ def test_config_is_hashable_frozen_and_validated():
         DiTConfig(final_layer="conv")  # type: ignore[arg-type]
 
 
-def test_dispatch_on_config_type():
+def test_dispatch_on_config_type(monkeypatch):
     @dataclasses.dataclass(frozen=True, kw_only=True)
     class Unknown:
         width: int = 1
 
-    with pytest.raises(ValueError, match="no denoiser registered for Unknown"):
+    with pytest.raises(ValueError, match="no model for config type Unknown"):
         init_params(jax.random.key(0), Unknown())
 
     @dataclasses.dataclass(frozen=True, kw_only=True)
     class Echo:
         pass
 
-    register_backbone(Echo, init=lambda key, c: {}, apply=lambda p, c, x, t, s: x * 2)
+    # a row added for this test only (monkeypatch restores the table afterwards)
+    monkeypatch.setitem(models.MODELS, Echo, models.ModelSpec(
+        init=lambda key, c: {}, apply=lambda p, c, x, t, s: x * 2, kind="denoiser",
+        name=lambda c: "Echo"))
     x_t, t, sparse = _inputs(1, 3)
     np.testing.assert_array_equal(denoise({}, Echo(), x_t, t, sparse), x_t * 2)
+    assert models.display_name(Echo()) == "Echo" and models.is_denoiser(Echo())
+    with pytest.raises(ValueError, match="is a denoiser, not a regressor"):
+        models.regress({}, Echo(), sparse)
+
+
+def test_model_table_kinds_and_names():
+    from bodiff_jax.models import AvatarPoserConfig, UNetConfig
+
+    assert set(models.MODELS) == {DiTConfig, UNetConfig, AvatarPoserConfig}
+    assert [models.display_name(c) for c in (
+        DiTConfig.tiny(), UNetConfig(), AvatarPoserConfig.tiny(),
+        AvatarPoserConfig.sequence())] == [
+        "BoDiffusion", "BoDiffusion-UNet", "AvatarPoser (single frame)", "AvatarPoser (sequence)"]
+    assert models.is_denoiser(UNetConfig()) and not models.is_denoiser(AvatarPoserConfig())
+    x_t, t, sparse = _inputs(1, 3)
+    with pytest.raises(ValueError, match="is a regressor, not a denoiser"):
+        denoise({}, AvatarPoserConfig.tiny(), x_t, t, sparse)
+    assert type(models.sampler_apply(TINY)).__name__ == "FastDiTApply"
+    assert isinstance(models.sampler_apply(TINY, fast=False), models.DenoiseApply)
+    assert isinstance(models.sampler_apply(UNetConfig()), models.DenoiseApply)
+    with pytest.raises(ValueError, match="compute_dtype"):
+        models.sampler_apply(UNetConfig(), compute_dtype="bfloat16")

@@ -6,7 +6,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from bodiff_jax.diffusion import losses as L
+from bodiff_jax import losses as L
+from bodiff_jax.diffusion import gaussian as G
 from bodiff_jax.diffusion import schedule as S
 from bodiff_jax.inference import sample_with_apply
 
@@ -39,7 +40,7 @@ def test_x0_posterior_uses_the_output_as_x0():
     sched = S.make_schedule(S.DiffusionConfig())
     x_t = jnp.ones((1, 2, 22, 6))
     x0_hat = jnp.full((1, 2, 22, 6), 0.25)
-    out = L.p_mean_variance(sched, x_t, jnp.array([500]), x0_hat, None, predict="x0")
+    out = G.p_mean_variance(sched, x_t, jnp.array([500]), x0_hat, None, predict="x0")
     np.testing.assert_array_equal(out["pred_x0"], x0_hat)
 
 
@@ -72,12 +73,12 @@ def test_v_target_and_x0_from_v_round_trip():
     noise = jax.random.normal(k2, x0.shape)
     t = jnp.array([0, 1, 500, 999])
     abar = np.asarray(sched.alphas_cumprod)[np.asarray(t)][:, None, None, None]
-    v = L.v_target(sched, x0, t, noise)
+    v = G.v_target(sched, x0, t, noise)
     # the definition: v = sqrt(abar) eps - sqrt(1 - abar) x0
     np.testing.assert_allclose(v, np.sqrt(abar) * noise - np.sqrt(1 - abar) * x0, atol=1e-6)
-    x_t = L.q_sample(sched, x0, t, noise)
-    np.testing.assert_allclose(L.predict_x0_from_v(sched, x_t, t, v), x0, atol=2e-5)
-    out = L.p_mean_variance(sched, x_t, t, v, None, predict="v")
+    x_t = G.q_sample(sched, x0, t, noise)
+    np.testing.assert_allclose(G.predict_x0_from_v(sched, x_t, t, v), x0, atol=2e-5)
+    out = G.p_mean_variance(sched, x_t, t, v, None, predict="v")
     np.testing.assert_allclose(out["pred_x0"], x0, atol=2e-5)
 
 
@@ -89,7 +90,7 @@ def test_v_loss_targets_the_velocity():
     t = jnp.array([3, 900])
     terms = L.training_losses(lambda x_t, t_, s: jnp.zeros_like(x0), sched, x0, None, t, noise,
                               predict="v", learn_sigma=False)
-    want = np.mean(np.asarray(L.v_target(sched, x0, t, noise)) ** 2, axis=(1, 2, 3))
+    want = np.mean(np.asarray(G.v_target(sched, x0, t, noise)) ** 2, axis=(1, 2, 3))
     np.testing.assert_allclose(terms["mse"], want, rtol=1e-5)
     np.testing.assert_array_equal(terms["vb"], 0.0)
 

@@ -1,6 +1,6 @@
 """AMASS (or synthetic) sequences -> training/test arrays, resumable and atomic.
 
-Per sequence (official protocol-1 preprocessing, REFERENCE.md sections 3 and 4), from the
+Per sequence (official protocol-1 preprocessing, docs/REFERENCE.md §3 and §4), from the
 60 fps poses of :func:`~bodiff_jax.data.amass.load_amass_sequence`:
 
 * local rotations of the 22 body joints from the axis-angle poses (root = global orientation,
@@ -44,9 +44,12 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+import jax
 import numpy as np
 
-from bodiff_jax import fileio
+from bodiff_jax import fileio, kinematics, rotations, tracking
+from bodiff_jax.body_model import load_body_model
+from bodiff_jax.data import synthetic
 from bodiff_jax.data.amass import (
     SPLITS,
     AmassFormatError,
@@ -58,13 +61,7 @@ from bodiff_jax.data.amass import (
     resolve_amass_path,
 )
 from bodiff_jax.data.prepare_summary import PrepareSummary, SplitSummary
-from bodiff_jax.data.splits import (  # noqa: F401  (re-exported: the prepared layout)
-    FIELD_SHAPES,
-    FIELDS,
-    PREP_VERSION,
-    PreparedSplit,
-    open_split,
-)
+from bodiff_jax.data.splits import FIELD_SHAPES, FIELDS, PREP_VERSION
 
 MIN_FRAMES = 42  # official: sequences shorter than 42 frames (41 prepared) are skipped
 HEAD = 15
@@ -83,10 +80,6 @@ def _features_fn(body_model):
     6D (C,22,6), global rotmats (C,22,3,3), FK positions, model positions (C,22,3), sparse
     (C-1,54). One compile per body model (by fingerprint: reloading the same file reuses it),
     dtype and chunk size."""
-    import jax
-
-    from bodiff_jax import kinematics, rotations, tracking
-
     key = (type(body_model).__qualname__, body_model_fingerprint(body_model))
     hit = _FEATURE_FNS.get(key)
     if hit is not None:
@@ -242,8 +235,6 @@ def body_model_fingerprint(body_model) -> str:
 
 def _load_body_model(body_model):
     if isinstance(body_model, (str, os.PathLike)) or body_model is None:
-        from bodiff_jax.body_model import load_body_model
-
         return load_body_model(body_model), str(body_model)
     return body_model, type(body_model).__name__
 
@@ -566,9 +557,6 @@ def prepare_synthetic_default(
     *, progress: bool = True, out_dir: str | os.PathLike | None = None
 ) -> Path:
     """The prepared bundled synthetic set (train and test), built on first use -> out dir."""
-    from bodiff_jax.body_model import load_body_model
-    from bodiff_jax.data import synthetic
-
     root = Path(synthetic.ensure_default_set(progress=progress))
     out = Path(out_dir) if out_dir is not None else default_prepared_dir(root)
     model = load_body_model("default")

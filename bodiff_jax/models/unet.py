@@ -1,4 +1,4 @@
-"""BoDiffusion-UNet (REFERENCE §13): the DDPM / guided-diffusion UNet as a denoiser backbone.
+"""BoDiffusion-UNet (docs/REFERENCE.md §13): the DDPM / guided-diffusion UNet as a denoiser backbone.
 
 The motion window is an image: height = time (W frames), width = joints (J = 22), channels =
 the 6D of each joint followed by the condition projected to the motion's size exactly as in
@@ -39,8 +39,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from bodiff_jax.config import register_model_config
-from bodiff_jax.models import boundary, register_backbone
+from bodiff_jax.models import boundary
 from bodiff_jax.models.dit import COND_GROUPS, ConditionProjection, check_inputs
 from bodiff_jax.models.layers import (
     linear,
@@ -52,7 +51,6 @@ from bodiff_jax.models.layers import (
 __all__ = ["UNetConfig", "apply_unet", "init_unet", "num_params", "padded_size", "param_shapes"]
 
 
-@register_model_config
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class UNetConfig:
     """Hyper-parameters of the UNet denoiser (hashable: a static jit argument).
@@ -138,7 +136,7 @@ class UNetConfig:
     # Presets -------------------------------------------------------------------------------
     @classmethod
     def paper(cls, **kw) -> UNetConfig:
-        """The ablation of REFERENCE §13: base 64, ImageNet-128 multipliers, middle attention."""
+        """The ablation of docs/REFERENCE.md §13: base 64, ImageNet-128 multipliers, middle attention."""
         return cls(**kw)
 
     @classmethod
@@ -347,5 +345,3 @@ def apply_unet(params, config: UNetConfig, x_t, t, sparse) -> jax.Array:
     model = boundary.merge(UNet, config, params)
     return model(jnp.asarray(x_t), jnp.asarray(t), jnp.asarray(sparse))
 
-
-register_backbone(UNetConfig, init=init_unet, apply=apply_unet)
