@@ -81,8 +81,8 @@ def predict_x0_from_v(sched: Schedule, x_t: jax.Array, t: jax.Array, v: jax.Arra
     (the "velocity" target of progressive distillation)."""
     n = x_t.ndim
     return (
-        _at(sched.sqrt_alphas_cumprod, t, n) * x_t
-        - _at(sched.sqrt_one_minus_alphas_cumprod, t, n) * v
+        at_t(sched.sqrt_alphas_cumprod, t, n) * x_t
+        - at_t(sched.sqrt_one_minus_alphas_cumprod, t, n) * v
     )
 
 
@@ -90,8 +90,8 @@ def v_target(sched: Schedule, x0: jax.Array, t: jax.Array, noise: jax.Array) -> 
     """v = sqrt(abar_t) noise - sqrt(1 - abar_t) x0 (the target of predict="v")."""
     n = x0.ndim
     return (
-        _at(sched.sqrt_alphas_cumprod, t, n) * noise
-        - _at(sched.sqrt_one_minus_alphas_cumprod, t, n) * x0
+        at_t(sched.sqrt_alphas_cumprod, t, n) * noise
+        - at_t(sched.sqrt_one_minus_alphas_cumprod, t, n) * x0
     )
 
 
