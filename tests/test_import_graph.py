@@ -162,7 +162,8 @@ GROUPS: dict[str, tuple[str, ...]] = {
     "core": (
         "bodiff_jax", "bodiff_jax.errors", "bodiff_jax.fileio", "bodiff_jax.machine",
         "bodiff_jax.rotations", "bodiff_jax.geometry_np", "bodiff_jax.skeleton",
-        "bodiff_jax.kinematics", "bodiff_jax.tracking", "bodiff_jax.body_model",
+        "bodiff_jax.kinematics", "bodiff_jax.tracking", "bodiff_jax.tracker_fit",
+        "bodiff_jax.body_model",
         "bodiff_jax.metrics", "bodiff_jax.published"),
     "io": ("bodiff_jax.data", "bodiff_jax.vr", "bodiff_jax.viz", "bodiff_jax.export",
            "bodiff_jax.fid"),
