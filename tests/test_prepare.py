@@ -144,8 +144,12 @@ def test_resume_redoes_nothing_and_cleans_tmp(prepared, model_path, monkeypatch)
     tree, out, _ = prepared
     stale = out / "cache" / "train" / ".CMU__142__142_04_poses.npz.4242.tmp"
     stale.write_bytes(b"half a file")
-    (out / ".train.tmp-4242").mkdir()
-    (out / ".train.tmp-4242" / "x0.npy").write_bytes(b"half")
+    scratch = out / prepare.SCRATCH  # where prepare's own half-written split folders live
+    (scratch / "train.tmp-4242").mkdir(parents=True)
+    (scratch / "train.tmp-4242" / "x0.npy").write_bytes(b"half")
+    foreign = out / ".train.tmp-4242"  # looks like a temporary, but prepare never made it
+    foreign.mkdir()
+    (foreign / "x0.npy").write_bytes(b"the user's")
     before = {
         p: p.stat().st_mtime_ns for p in (out / "cache").rglob("*") if p.is_file() and p != stale
     }
@@ -158,7 +162,8 @@ def test_resume_redoes_nothing_and_cleans_tmp(prepared, model_path, monkeypatch)
     train = summary.splits["train"]
     assert (train.prepared, train.reused, len(train.skipped)) == (0, 3, 4)
     assert train.consolidated == "up to date" and summary.splits["test"].reused == 2
-    assert not stale.exists() and not (out / ".train.tmp-4242").exists()
+    assert not stale.exists() and not (scratch / "train.tmp-4242").exists()
+    assert (foreign / "x0.npy").read_bytes() == b"the user's"
     after = {p: p.stat().st_mtime_ns for p in (out / "cache").rglob("*") if p.is_file()}
     assert after == before
 
@@ -184,7 +189,7 @@ def test_interrupted_writes_leave_no_partial_output(tmp_path, model_path, monkey
     monkeypatch.setattr(np, "save", real_save)
     # the visible split is the previous, complete one; the half-written one is hidden
     np.testing.assert_array_equal(prepare.open_split(out, "train").x0, old_x0)
-    assert [p.name for p in out.iterdir() if p.name.startswith(".train.tmp-")]
+    assert [p.name for p in (out / prepare.SCRATCH).iterdir() if p.name.startswith("train.tmp-")]
 
     real_savez = np.savez
 
@@ -205,7 +210,9 @@ def test_interrupted_writes_leave_no_partial_output(tmp_path, model_path, monkey
     summary = prepare.prepare_dataset(tree, model_path, out, splits=splits, progress=False)
     assert summary.splits["train"].prepared == 1 and summary.splits["train"].reused == 1
     assert not any(p.name.endswith(".tmp") for p in cache.iterdir())
-    assert not [p for p in out.iterdir() if p.name.startswith(".")]
+    hidden = {p.name for p in out.iterdir() if p.name.startswith(".")}
+    assert hidden <= {prepare.MARKER, prepare.LOCK, prepare.SCRATCH}
+    assert not list((out / prepare.SCRATCH).iterdir())
     np.testing.assert_array_equal(prepare.open_split(out, "train").x0, old_x0)
 
 
@@ -288,7 +295,7 @@ def test_cli_synthetic(tmp_path, monkeypatch, capsys):
             "not a folder",
         ),
         (
-            ["--amass-root", "{tmp}", "--body-model", "default", "--out", "{tmp}/o"],
+            ["--amass-root", "{tmp}/root", "--body-model", "default", "--out", "{tmp}/o"],
             "none of the listed files",
         ),
         (["--amass-root", "{tree}", "--out", "{tmp}/o"], "--body-model"),
@@ -310,6 +317,7 @@ def test_cli_synthetic(tmp_path, monkeypatch, capsys):
 )
 def test_cli_user_errors(prepared, tmp_path, capsys, argv, message):
     tree = prepared[0]
+    (tmp_path / "root").mkdir()
     argv = [a.format(tmp=tmp_path, tree=tree) for a in argv]
     assert prepare_cmd.main(argv) == 2
     err = capsys.readouterr().err

@@ -56,12 +56,17 @@ class SkipSequence(ValueError):
 
 
 class AmassFormatError(ValueError):
-    """A file that should be an AMASS sequence but cannot be read as one."""
+    """A file that should be an AMASS sequence but cannot be read as one.
 
-    def __init__(self, path: str | os.PathLike, reason: str, key: str | None = None):
+    transient: the file could not be read now (permission denied, an I/O error): a retry may
+    succeed, so `bodiff prepare` does not remember it as a permanent skip."""
+
+    def __init__(self, path: str | os.PathLike, reason: str, key: str | None = None, *,
+                 transient: bool = False):
         self.path = str(path)
         self.key = key
         self.reason = reason
+        self.transient = transient
         where = f" (key {key!r})" if key is not None else ""
         super().__init__(f"{self.path}{where}: {reason}")
 
@@ -118,8 +123,33 @@ def _decode_gender(value: np.ndarray) -> str:
 def _read_member(npz, path, key: str) -> np.ndarray:
     try:
         return np.asarray(npz[key])
-    except (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError) as err:
+    except (zipfile.BadZipFile, zlib.error, EOFError, ValueError) as err:
         raise AmassFormatError(path, f"cannot read array ({type(err).__name__}: {err})", key)
+    except MemoryError:
+        raise AmassFormatError(path, "array too large to load (MemoryError)", key) from None
+    except OSError as err:
+        raise AmassFormatError(path, f"cannot read array ({type(err).__name__}: {err})", key,
+                               transient=True) from None
+
+
+def _unreadable(path: Path) -> AmassFormatError:
+    """The error for a path that is not a readable regular file, saying which case it is."""
+    import errno
+
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        return AmassFormatError(path, "no such file")
+    except OSError as err:
+        if err.errno == errno.ELOOP:
+            return AmassFormatError(path, "symbolic link loop (the link points back at itself)")
+        return AmassFormatError(path, f"cannot be read ({type(err).__name__}: {err})",
+                                transient=True)
+    import stat
+
+    if stat.S_ISDIR(st.st_mode):
+        return AmassFormatError(path, "is a folder, not an .npz file")
+    return AmassFormatError(path, "not a regular file")
 
 
 def _read_frame_rate(npz, path) -> float:
@@ -180,11 +210,23 @@ def load_amass_sequence(path: str | os.PathLike) -> AmassSequence:
     if path.name == "shape.npz":
         raise SkipSequence(path, "shape.npz (betas and gender only, no motion)")
     if not path.is_file():
-        raise AmassFormatError(path, "no such file")
+        raise _unreadable(path)
+    from bodiff_jax import fileio
+
+    try:  # every array header against the file's size, before anything is allocated
+        fileio.check_array_file(path)
+    except fileio.ArrayFileError as err:
+        raise AmassFormatError(path, err.reason, err.key) from None
+    except OSError as err:
+        raise AmassFormatError(path, f"cannot be read ({type(err).__name__}: {err})",
+                               transient=True) from None
     try:
         npz = np.load(path, allow_pickle=False)
-    except (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError) as err:
+    except (zipfile.BadZipFile, zlib.error, EOFError, ValueError) as err:
         raise AmassFormatError(path, f"not a readable .npz ({type(err).__name__}: {err})")
+    except OSError as err:
+        raise AmassFormatError(path, f"cannot be read ({type(err).__name__}: {err})",
+                               transient=True) from None
     if not isinstance(npz, np.lib.npyio.NpzFile):
         raise AmassFormatError(path, f"not an .npz archive (a single {type(npz).__name__})")
     with npz:

@@ -16,6 +16,9 @@ give no 41-frame training window).
 
 On disk (``out_dir``)::
 
+    .bodiff-prepare.json                  the ownership marker: what in out_dir prepare wrote
+    .bodiff-prepare.lock                  held while a run writes (a second run is refused)
+    .bodiff-prepare.tmp/                  scratch: split folders being written, old ones
     cache/<split>/<safe_name>.npz        one per prepared sequence (resume: never redone)
     cache/<split>/<safe_name>.skip.json  why a file was skipped (redone if the file changes)
     <split>/{x0,sparse,positions,pose_aa,head_global,trans}.npy  all sequences concatenated
@@ -27,6 +30,13 @@ Every file is written to a temporary name in the same folder and moved into plac
 ``os.replace`` (a split folder as a whole), so a killed run leaves no half-written output;
 temporaries left by a killed run are removed by the next one. A cached sequence is valid while
 its source file (size, mtime), the body model and the preprocessing version are unchanged.
+
+Ownership: prepare replaces or deletes only what its marker lists (``cache/``, the split
+folders, ``summary.json``, its scratch folder): an existing entry of those names that the marker
+does not list (a folder of the user's, an AMASS subset called ``train/``) makes it refuse, and
+an ``--out`` that equals, contains or lies inside the AMASS root is refused. Output of an
+earlier version (no marker, but its own ``summary.json`` / ``meta.json``) is adopted.
+A file that cannot be read now (permission denied, an I/O error) is skipped for this run only.
 """
 
 from __future__ import annotations
@@ -47,6 +57,7 @@ from typing import Any
 import numpy as np
 
 from bodiff_jax import fileio
+from bodiff_jax.errors import UserError
 from bodiff_jax.data.amass import (
     SPLITS,
     AmassFormatError,
@@ -73,6 +84,11 @@ CHUNK = 256  # frames per device call: one compiled shape for every sequence len
 # float32 rounding at AMASS distances (tens of metres from the origin at most): 0.1 mm.
 _FK_AGREEMENT_TOL_M = 1e-4
 _TMP_RE = re.compile(r"^\..*\.tmp$")
+MARKER = ".bodiff-prepare.json"
+LOCK = ".bodiff-prepare.lock"
+SCRATCH = ".bodiff-prepare.tmp"
+_MARKER_FORMAT = "bodiff_jax.prepare-out"
+_SPLIT_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]*$")
 
 
 # ----------------------------------------------------------------------------- one sequence
@@ -179,9 +195,13 @@ def prepare_sequence(
 
 
 def safe_name(relpath: str) -> str:
-    """'CMU/142/142_19_poses.npz' -> 'CMU__142__142_19_poses' (a flat, portable file name)."""
+    """'CMU/142/142_19_poses.npz' -> 'CMU__142__142_19_poses-<10 hex>': a flat, portable
+    file name, unique by construction (the suffix is a hash of the exact relative path, so
+    'x y_poses.npz' and 'x_y_poses.npz', 'a+b' and 'a_b', 'A/B' and 'A__B' never share one)."""
     stem = relpath.removesuffix(".npz")
-    return re.sub(r"[^A-Za-z0-9._-]", "_", stem.strip("/").replace("/", "__"))
+    readable = re.sub(r"[^A-Za-z0-9._-]", "_", stem.strip("/").replace("/", "__"))[:120]
+    tag = hashlib.sha256(relpath.encode("utf-8", "surrogateescape")).hexdigest()[:10]
+    return f"{readable}-{tag}"
 
 
 def _write_sequence_cache(path: Path, arrays: Mapping[str, np.ndarray]) -> None:
@@ -192,18 +212,92 @@ def _write_sequence_cache(path: Path, arrays: Mapping[str, np.ndarray]) -> None:
 
 
 def _remove_stale_tmp(folder: Path) -> int:
-    """Delete temporaries ('.<name>.*.tmp' files, '.<split>.tmp-*' folders) of killed runs."""
+    """Delete the temporary files ('.<name>.*.tmp') of killed runs in one of prepare's own
+    cache folders (never called on a folder the marker does not list)."""
     removed = 0
     if not folder.is_dir():
         return 0
     for p in folder.iterdir():
-        if _TMP_RE.match(p.name) and p.is_file():
+        if _TMP_RE.match(p.name) and p.is_file() and not p.is_symlink():
             p.unlink(missing_ok=True)
             removed += 1
-        elif p.is_dir() and p.name.startswith(".") and (".tmp-" in p.name or ".old-" in p.name):
-            shutil.rmtree(p, ignore_errors=True)
-            removed += 1
     return removed
+
+
+# ----------------------------------------------------------------------------- ownership
+
+
+def _is_legacy_summary(path: Path) -> bool:
+    try:
+        d = json.loads(path.read_text())
+    except (OSError, ValueError, UnicodeDecodeError):
+        return False
+    return isinstance(d, dict) and {"out_dir", "amass_root", "splits"} <= set(d)
+
+
+def _is_own_split(folder: Path) -> bool:
+    try:
+        meta = json.loads((folder / "meta.json").read_text())
+    except (OSError, ValueError, UnicodeDecodeError):
+        return False
+    return isinstance(meta, dict) and meta.get("format") == "bodiff_jax.prepared"
+
+
+class _Ownership:
+    """The marker file of an output folder: the entries (top-level names) prepare wrote and
+    may therefore replace or delete. Anything else in the folder is never touched."""
+
+    def __init__(self, out: Path):
+        self.out = out
+        self.path = out / MARKER
+        self.owned: set[str] = set()
+        if self.path.exists():
+            try:
+                d = json.loads(self.path.read_text())
+                if d.get("format") != _MARKER_FORMAT:
+                    raise ValueError(f"format {d.get('format')!r}")
+                self.owned = {str(x) for x in d["owned"]}
+            except (OSError, ValueError, KeyError, TypeError, AttributeError) as err:
+                raise UserError(
+                    f"{self.path}: unreadable ownership marker ({err}); delete it only if "
+                    f"everything in {out} may be replaced") from None
+        # entries listed but gone (a run killed between claiming and writing) are dropped
+        self.owned = {e for e in self.owned if (out / e).exists() or (out / e).is_symlink()}
+        self._legacy = not self.path.exists() and _is_legacy_summary(out / "summary.json")
+
+    def claim(self, entry: str) -> Path:
+        """out/entry, now listed as prepare's own; raises UserError when it exists and is not."""
+        target = self.out / entry
+        if entry in self.owned:
+            if target.is_symlink():
+                raise UserError(f"{target}: is a symbolic link; prepare writes only real "
+                                "folders it created (remove the link or choose another --out)")
+            return target
+        if target.exists() or target.is_symlink():
+            legacy = self._legacy and not target.is_symlink() and (
+                (entry == "cache" and target.is_dir())
+                or (entry == "summary.json" and target.is_file())
+                or (target.is_dir() and _is_own_split(target)))
+            if not legacy:
+                raise UserError(
+                    f"{target} exists and was not written by bodiff prepare (not listed in "
+                    f"{self.path}): refusing to replace it; choose an empty or new --out")
+        self.owned.add(entry)
+        fileio.write_json(self.path, {"format": _MARKER_FORMAT, "version": 1,
+                                      "owned": sorted(self.owned)})
+        return target
+
+
+def _check_no_overlap(root: Path, out: Path) -> None:
+    r, o = root.resolve(), out.resolve()
+    if o == r:
+        raise UserError(f"--out {out} is the AMASS root itself: choose a folder outside it")
+    if r in o.parents:
+        raise UserError(f"--out {out} lies inside the AMASS root {root}: choose a folder "
+                        "outside it")
+    if o in r.parents:
+        raise UserError(f"--out {out} contains the AMASS root {root}: choose a folder that "
+                        "does not hold the source files")
 
 
 def _source_stamp(path: Path) -> list[int] | None:
@@ -341,10 +435,19 @@ def _prepare_split(
             continue
         seen.add(rel)
         src = resolve_amass_path(amass_root, rel)
-        stamp = _source_stamp(src)
-        if stamp is None:
+        try:
+            st = src.stat()
+        except (FileNotFoundError, NotADirectoryError):
             summary.missing.append(rel)
             continue
+        except OSError as err:  # a symlink loop, permission denied on a folder ...
+            import errno
+
+            summary.skipped.append((rel, "symbolic link loop" if err.errno == errno.ELOOP
+                                    else f"cannot be read now ({type(err).__name__}: {err}); "
+                                    "retried next run"))
+            continue
+        stamp = [int(st.st_size), int(st.st_mtime_ns)]
         name = safe_name(rel)
         cache_file = cache_dir / f"{name}.npz"
         skip_file = cache_dir / f"{name}.skip.json"
@@ -354,6 +457,7 @@ def _prepare_split(
             entries.append((rel, cache_file, frames, stamp))
             continue
         reason = _cached_skip(skip_file, stamp, min_frames)
+        transient = False
         if reason is None:
             try:
                 seq = load_amass_sequence(src)
@@ -364,12 +468,17 @@ def _prepare_split(
             except SkipSequence as err:
                 reason = err.reason
             except AmassFormatError as err:
+                transient = err.transient
                 reason = (
                     f"bad file: {err.reason}"
                     if err.key is None
                     else f"bad file: key {err.key!r}: {err.reason}"
                 )
-            if reason is not None:
+                if transient:
+                    reason = f"{err.reason} (retried next run)"
+            except MemoryError:
+                reason = "bad file: too large to load (MemoryError)"
+            if reason is not None and not transient:
                 fileio.write_json(
                     skip_file,
                     {
@@ -426,7 +535,8 @@ def _consolidate(
     lengths = np.asarray([e[2] for e in entries], dtype=np.int64)
     offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
     total = int(offsets[-1])
-    tmp = out_dir / f".{split}.tmp-{os.getpid()}"
+    scratch = out_dir / SCRATCH
+    tmp = scratch / f"{split}.tmp-{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     mms = {
@@ -466,7 +576,7 @@ def _consolidate(
     for p in tmp.iterdir():  # make the data durable before it becomes visible
         with open(p, "rb") as f:
             os.fsync(f.fileno())
-    fileio.replace_dir(tmp, final)
+    fileio.replace_dir(tmp, final, aside=scratch)
     return "written"
 
 
@@ -490,8 +600,13 @@ def prepare_dataset(
     root = Path(amass_root).expanduser()
     out = Path(out_dir).expanduser()
     if not root.is_dir():
-        raise ValueError(f"{root}: AMASS root is not a folder")
+        raise UserError(f"{root}: AMASS root is not a folder")
+    _check_no_overlap(root, out)
     lists = resolve_splits(root, splits)
+    for split in lists:
+        if not _SPLIT_NAME_RE.match(split) or split == "cache":
+            raise UserError(f"split name {split!r}: use letters, digits, '_' and '-' (not "
+                            "'cache')")
     present = sum(
         _source_stamp(resolve_amass_path(root, r)) is not None
         for rels in lists.values()
@@ -506,8 +621,21 @@ def prepare_dataset(
         )
     model, model_desc = _load_body_model(body_model)
     fingerprint = body_model_fingerprint(model)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out} exists and is not a folder")
     out.mkdir(parents=True, exist_ok=True)
-    _remove_stale_tmp(out)
+    with fileio.exclusive_lock(out / LOCK, f"--out {out} (bodiff prepare)"):
+        return _prepare_locked(root, out, lists, model, model_desc, fingerprint,
+                               min_frames=min_frames, progress=progress, t0=t0)
+
+
+def _prepare_locked(root: Path, out: Path, lists, model, model_desc: str, fingerprint: str, *,
+                    min_frames: int, progress: bool, t0: float) -> PrepareSummary:
+    owner = _Ownership(out)
+    scratch = owner.claim(SCRATCH)
+    for entry in ("cache", "summary.json", *lists):  # refuse before any work
+        owner.claim(entry)
+    shutil.rmtree(scratch, ignore_errors=True)  # folders of killed runs (the lock is ours)
     summary = PrepareSummary(out_dir=str(out), amass_root=str(root), splits={})
     for split, rels in lists.items():
         s, entries = _prepare_split(
@@ -569,10 +697,20 @@ def prepare_synthetic_default(
     from bodiff_jax.body_model import load_body_model
     from bodiff_jax.data import synthetic
 
-    root = Path(synthetic.ensure_default_set(progress=progress))
-    out = Path(out_dir) if out_dir is not None else default_prepared_dir(root)
-    model = load_body_model("default")
-    if _up_to_date(root, out, body_model_fingerprint(model), MIN_FRAMES):
-        return out
-    prepare_dataset(root, model, out, splits=None, progress=progress)
+    try:
+        root = Path(synthetic.ensure_default_set(progress=progress))
+        out = Path(out_dir) if out_dir is not None else default_prepared_dir(root)
+        model = load_body_model("default")
+        if _up_to_date(root, out, body_model_fingerprint(model), MIN_FRAMES):
+            return out
+        prepare_dataset(root, model, out, splits=None, progress=progress)
+    except OSError as err:  # a read-only cache without the prepared set
+        import errno
+
+        if err.errno not in (errno.EACCES, errno.EPERM, errno.EROFS):
+            raise
+        where = err.filename or out_dir or "the cache"
+        raise UserError(
+            f"{where}: cannot write the bundled synthetic set ({err.strerror or err}); set "
+            "BODIFF_CACHE to a writable folder, or pass a prepared --data folder") from None
     return out
