@@ -67,9 +67,13 @@ def read_input(path: str | Path, body_model) -> dict:
     from bodiff_jax.data.amass import load_amass_sequence
     from bodiff_jax.data.prepare import prepare_sequence
 
+    from bodiff_jax import fileio
+
     path = Path(path)
     if not path.is_file():
-        raise ValueError(f"{path}: no such file")
+        raise ValueError(f"{path}: " + ("is a folder, not a file" if path.is_dir()
+                                        else "no such file"))
+    fileio.check_array_file(path)  # headers against the file's size, before any allocation
     suffix = path.suffix.lower()
     if suffix == ".npy":
         try:
