@@ -14,8 +14,12 @@ complete, so a kill during a save leaves only a tmp directory, which is reported
 read. A finished step is checked against its manifest (a missing, truncated or altered file is
 caught), then restored; a step that fails any check is reported, moved to
 `workdir/checkpoints.corrupt/` (training only) and the previous step is tried. A step killed
-between Orbax's commit and the manifest has no manifest: it is restored only if Orbax can read
-all of it.
+between Orbax's commit and the manifest has no manifest: it is restored only if Orbax calls it
+finalized, can read all of it, and every value is finite (parameters also below 1e20 in
+magnitude); it is then reported as "verified without a manifest". A step with a file that
+cannot be read now (permission denied, an I/O error) is not damaged: it raises
+`CheckpointUnreadableError` (never moved, never skipped) so that a fixable problem does not turn
+into a silent fallback.
 
 Mismatches are not corruption: restoring into a model whose config or parameter shapes differ
 raises `CheckpointMismatchError` naming the key and both values / shapes.
@@ -40,14 +44,18 @@ from etils import epath
 
 from bodiff_jax import config as config_lib
 from bodiff_jax import fileio
+from bodiff_jax.errors import UserError
 
 __all__ = [
     "CheckpointMismatchError",
     "CheckpointStore",
+    "CheckpointUnreadableError",
     "CorruptCheckpointError",
+    "InferenceCheckpoint",
     "Restored",
     "find_checkpoint_dir",
     "load_for_inference",
+    "load_inference_checkpoint",
 ]
 
 MANIFEST = "bodiff_manifest.json"
@@ -55,12 +63,20 @@ ITEMS = ("params", "opt", "config", "data")
 TMP_MARKER = ".orbax-checkpoint-tmp"
 
 
-class CheckpointMismatchError(ValueError):
+class CheckpointMismatchError(UserError):
     """The checkpoint belongs to another model / config than the one asked for."""
 
 
-class CorruptCheckpointError(ValueError):
+class CorruptCheckpointError(UserError):
     """A checkpoint step is incomplete or damaged (never loaded)."""
+
+
+class CheckpointUnreadableError(UserError):
+    """A file of a checkpoint step cannot be read now (permissions, I/O): not damage."""
+
+
+# parameters of a trained network never come near this; a flipped exponent bit does
+_MAX_PARAM_MAGNITUDE = 1e20
 
 
 class Restored(NamedTuple):
@@ -105,12 +121,35 @@ def decode_json_tree(obj):
 # Manifest: size + sha256 of every file of a committed step
 
 
+def _unreadable(path: Path, err: OSError) -> CheckpointUnreadableError:
+    return CheckpointUnreadableError(
+        f"{path}: cannot be read ({type(err).__name__}: {err.strerror or err}); the step is "
+        "left as it is: fix the file's permissions (or the disk) and run again")
+
+
 def _file_digest(path: Path) -> str:
     h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
+    try:
+        with open(path, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
+    except FileNotFoundError:
+        raise CorruptCheckpointError(f"{path}: file listed in the manifest is missing") from None
+    except OSError as err:
+        raise _unreadable(path, err) from None
     return h.hexdigest()
+
+
+def _check_readable(step_dir: Path) -> None:
+    """Every file of the step can be opened (raises CheckpointUnreadableError otherwise)."""
+    for p in _step_files(step_dir) + [step_dir / MANIFEST]:
+        if not p.exists():
+            continue
+        try:
+            fd = os.open(p, os.O_RDONLY)
+        except OSError as err:
+            raise _unreadable(p, err) from None
+        os.close(fd)
 
 
 def _step_files(step_dir: Path) -> list[Path]:
@@ -129,12 +168,16 @@ def verify_step_dir(step_dir: Path) -> bool:
     for item in ITEMS:
         if not (step_dir / item).is_dir():
             raise CorruptCheckpointError(f"{step_dir}: item directory {item!r} is missing")
+    _check_readable(step_dir)
     manifest = step_dir / MANIFEST
     if not manifest.exists():
+        if not ocp.path.step.is_path_finalized(epath.Path(step_dir)):
+            raise CorruptCheckpointError(f"{step_dir}: no manifest and Orbax does not call "
+                                         "the step finalized")
         return False
     try:
         files = json.loads(manifest.read_text())["files"]
-    except (ValueError, KeyError) as err:
+    except (ValueError, KeyError, TypeError) as err:
         raise CorruptCheckpointError(f"{manifest}: unreadable manifest ({err})") from err
     for rel, want in files.items():
         path = step_dir / rel
@@ -214,6 +257,27 @@ def _restore_item(step_dir: Path, item: str, abstract):
             epath.Path(step_dir / item), args=ocp.args.StandardRestore(abstract))
     except Exception as err:
         raise CorruptCheckpointError(f"{step_dir / item}: restore failed ({err})") from err
+
+
+def check_values(step_dir: Path, trees: dict[str, Any]) -> None:
+    """Raises CorruptCheckpointError when a restored value is NaN / inf, or a parameter's
+    magnitude is implausible (above 1e20: a flipped exponent bit). trees: name -> pytree."""
+    for name, tree in trees.items():
+        leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
+        for path, leaf in leaves:
+            arr = np.asarray(jax.device_get(leaf))
+            if not np.issubdtype(arr.dtype, np.inexact):
+                continue
+            key = name + "/" + "/".join(_key_name(k) for k in path)
+            if not np.all(np.isfinite(arr)):
+                raise CorruptCheckpointError(
+                    f"{step_dir}: {key} holds {int(np.sum(~np.isfinite(arr)))} non-finite "
+                    "values")
+            if name in ("params", "ema_params") and arr.size and \
+                    float(np.max(np.abs(arr))) > _MAX_PARAM_MAGNITUDE:
+                raise CorruptCheckpointError(
+                    f"{step_dir}: {key} holds a value of magnitude "
+                    f"{float(np.max(np.abs(arr))):.3g} (implausible for a parameter)")
 
 
 def check_config(saved: config_lib.ExperimentConfig, current: config_lib.ExperimentConfig,
@@ -321,7 +385,7 @@ def restore_step_dir(step_dir: Path, abstract_state,
                      config: config_lib.ExperimentConfig | None = None) -> Restored:
     """Verifies and restores one step directory (see the module docstring for the checks)."""
     step_dir = Path(step_dir).absolute()  # Orbax refuses relative paths
-    verify_step_dir(step_dir)
+    manifested = verify_step_dir(step_dir)
     saved_config = read_config(step_dir)
     if config is not None:
         for key, old, new in check_config(saved_config, config, step_dir):
@@ -333,6 +397,11 @@ def restore_step_dir(step_dir: Path, abstract_state,
     params = _restore_item(step_dir, "params", params_abs)
     opt = _restore_item(step_dir, "opt", opt_abs)
     data_state = decode_json_tree(_read_json(step_dir, "data")) or None
+    if not manifested:  # no sha256 to vouch for the values: they must at least be plausible
+        check_values(step_dir, {"params": params["params"], "ema_params": params["ema_params"],
+                                "opt_state": opt["opt_state"]})
+        _report(f"{step_dir}: no manifest (killed before it was written); verified by Orbax's "
+                "own check and finite values")
     state = type(abstract_state)(params=params["params"], opt_state=opt["opt_state"],
                                  ema_params=params["ema_params"], step=opt["step"])
     return Restored(state=state, data_state=data_state, config=saved_config,
@@ -362,10 +431,19 @@ def find_checkpoint_dir(path: str | os.PathLike) -> Path:
     return candidates[0]
 
 
-def load_for_inference(path: str | os.PathLike):
-    """(ema_params, params, ExperimentConfig) from a workdir, its checkpoints/ dir, or one step
-    dir; nothing but the checkpoint is read (the model is rebuilt from the stored config).
-    Damaged steps are reported and skipped (not moved); arrays land on the default device."""
+class InferenceCheckpoint(NamedTuple):
+    ema_params: Any
+    params: Any
+    config: config_lib.ExperimentConfig
+    step_dir: Path  # the step actually loaded (after any fallback)
+    step: int
+
+
+def load_inference_checkpoint(path: str | os.PathLike) -> InferenceCheckpoint:
+    """The newest verified step of a workdir, its checkpoints/ dir, or one step dir, for
+    inference: nothing but the checkpoint is read (the model is rebuilt from the stored config).
+    Damaged steps are reported and skipped (not moved); arrays land on the default device.
+    `step_dir` / `step` name the step actually loaded."""
     from bodiff_jax import models
 
     path = Path(path).absolute()  # Orbax refuses relative paths
@@ -374,7 +452,7 @@ def load_for_inference(path: str | os.PathLike):
     device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
     for step_dir in candidates:
         try:
-            verify_step_dir(step_dir)
+            manifested = verify_step_dir(step_dir)
             cfg = read_config(step_dir)
             init = functools.partial(models.init_params, config=cfg.model)
             shapes = jax.eval_shape(init, jax.random.key(0))
@@ -383,9 +461,20 @@ def load_for_inference(path: str | os.PathLike):
             abstract = {"params": shapes, "ema_params": shapes}
             check_shapes(step_dir, "params", abstract)
             restored = _restore_item(step_dir, "params", abstract)
+            if not manifested:
+                check_values(step_dir, restored)
         except CorruptCheckpointError as err:
             _report(f"{step_dir} is damaged, skipped: {err}")
             continue
-        return restored["ema_params"], restored["params"], cfg
+        if step_dir != candidates[0]:
+            _report(f"loaded step {step_dir.name} ({step_dir}): the newer steps are damaged")
+        step = int(step_dir.name) if step_dir.name.isdigit() else -1
+        return InferenceCheckpoint(restored["ema_params"], restored["params"], cfg, step_dir,
+                                   step)
     raise CorruptCheckpointError(f"{path}: every checkpoint step is damaged (see the reports)")
 
+
+def load_for_inference(path: str | os.PathLike):
+    """(ema_params, params, ExperimentConfig) of `load_inference_checkpoint(path)`."""
+    ck = load_inference_checkpoint(path)
+    return ck.ema_params, ck.params, ck.config

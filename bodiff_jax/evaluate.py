@@ -288,9 +288,8 @@ def load_model(checkpoint: str | os.PathLike, *, use_ema: bool = True):
     from bodiff_jax import checkpoint as ckpt_lib
 
     _import_model_modules()
-    step_dir = ckpt_lib.find_checkpoint_dir(checkpoint)
-    ema, raw, cfg = ckpt_lib.load_for_inference(checkpoint)
-    return (ema if use_ema else raw), cfg, step_dir
+    ck = ckpt_lib.load_inference_checkpoint(checkpoint)  # step_dir: the step loaded
+    return (ck.ema_params if use_ema else ck.params), ck.config, ck.step_dir
 
 
 # ---------------------------------------------------------------------------------------------

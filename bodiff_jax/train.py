@@ -24,6 +24,7 @@ same parameters whether or not it was interrupted (on CPU). It writes `workdir/c
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import json
@@ -44,6 +45,7 @@ from jax.sharding import PartitionSpec as P
 from bodiff_jax import config as config_lib
 from bodiff_jax import fileio
 from bodiff_jax.config import ExperimentConfig, TrainConfig
+from bodiff_jax.errors import UserError
 
 __all__ = [
     "LossFn",
@@ -233,15 +235,40 @@ def shard_batch(batch: dict, mesh: Mesh) -> dict:
 # Logging helpers
 
 
-class _Logger:
-    """metrics.jsonl + TensorBoard (process 0 only)."""
+def _truncate_metrics(path: Path, step: int) -> int:
+    """Keeps the records of metrics.jsonl up to `step` (the step training resumes from), so
+    that the steps redone after a resume appear once; a torn last line (a kill mid-write) goes
+    too. Rewritten atomically; returns the number of records dropped."""
+    if not path.exists():
+        return 0
+    kept, dropped = [], 0
+    with open(path, encoding="utf-8", errors="replace") as f:
+        for line in f:
+            try:
+                rec = json.loads(line)
+                ok = isinstance(rec, dict) and int(rec["step"]) <= step and line.endswith("\n")
+            except (ValueError, KeyError, TypeError):
+                ok = False
+            if ok:
+                kept.append(line)
+            else:
+                dropped += 1
+    if dropped:
+        fileio.write_text(path, "".join(kept))
+    return dropped
 
-    def __init__(self, workdir: Path, enabled: bool):
+
+class _Logger:
+    """metrics.jsonl + TensorBoard (process 0 only). resume_step: records after it (written by
+    a run killed before its next checkpoint) are dropped from metrics.jsonl first."""
+
+    def __init__(self, workdir: Path, enabled: bool, resume_step: int = 0):
         self.enabled = enabled
         self._jsonl = None
         self._tb = None
         if not enabled:
             return
+        _truncate_metrics(workdir / "metrics.jsonl", resume_step)
         self._jsonl = open(workdir / "metrics.jsonl", "a")  # noqa: SIM115 - closed in close()
         try:
             from tensorboardX import SummaryWriter
@@ -342,27 +369,100 @@ def _cached_step_fns(key: ExperimentConfig, mesh: Mesh):
     return _build_step_fns(make_loss_fn(key), key.train, mesh)
 
 
+# ---------------------------------------------------------------------------------------------
+# Resume, divergence and the workdir lock
+
+WORKDIR_LOCK = ".bodiff-train.lock"
+
+
+class TrainingDivergedError(UserError):
+    """The loss or the parameters became NaN / inf: training stopped before saving them."""
+
+
+def _resume_or_init(store, abstract, config: ExperimentConfig, init_state: Callable[[], Any],
+                    sampler, *, lead: bool, restart: bool):
+    """(state, Restored | None): the newest verified checkpoint step, else a fresh state.
+
+    Refuses (UserError) to start again at step 0 when the workdir had checkpoint steps and
+    none is restorable (all damaged), unless `restart`. A checkpoint of another experiment
+    raises CheckpointMismatchError (a UserError) before anything is written."""
+    corrupt = store.directory.parent / (store.directory.name + ".corrupt")
+    had_steps = bool(store.steps()) or (corrupt.is_dir() and any(corrupt.iterdir()))
+    restored = store.restore_latest(abstract, config)
+    if restored is None:
+        if had_steps and not restart:
+            raise UserError(
+                f"{store.directory}: no checkpoint step can be restored (damaged steps are in "
+                f"{corrupt}); refusing to start again at step 0: pass --restart (restart=True) "
+                "to do so, or use a new --workdir")
+        return init_state(), None
+    if restored.data_state:
+        sampler.restore(restored.data_state)
+    if lead:
+        print(f"[train] resumed from step {restored.step} ({restored.path})", flush=True)
+    return restored.state, restored
+
+
+@jax.jit
+def _all_finite(tree) -> jax.Array:
+    return jnp.all(jnp.asarray([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)]))
+
+
+def _diverged(step: int, what: str, restored) -> TrainingDivergedError:
+    since = (f" after resuming from step {restored.step} ({restored.path})"
+             if restored is not None else "")
+    return TrainingDivergedError(
+        f"training diverged: {what} at step {step}{since}; stopped without saving, the "
+        "existing checkpoint steps are kept (lower --train.lr, or resume from an earlier step)")
+
+
+def _check_loss(step: int, record: dict, restored) -> None:
+    loss = record.get("loss")
+    if loss is not None and not np.isfinite(loss):
+        raise _diverged(step, f"loss {loss}", restored)
+
+
+def _save_checked(store, step: int, state: TrainState, config: ExperimentConfig, sampler,
+                  restored) -> None:
+    """store.save, refused when the parameters are not finite: a NaN state never rotates the
+    verified steps out."""
+    if not bool(_all_finite((state.params, state.ema_params))):
+        raise _diverged(step, "non-finite parameters", restored)
+    store.save(step, state, config, sampler.state())
+
+
 def train_and_evaluate(config: ExperimentConfig, workdir: str | os.PathLike, *,
                        loss_fn: LossFn | None = None,
                        init_fn: Callable[[jax.Array], PyTree] | None = None,
-                       splits=None) -> TrainState:
+                       splits=None, restart: bool = False) -> TrainState:
     """Trains `config` in `workdir` (created; resumed if it holds checkpoints).
 
     loss_fn / init_fn / splits ((train, val) PreparedSplit-like) override the registry and the
-    data config, for tests and custom experiments. Returns the final TrainState."""
+    data config, for tests and custom experiments. restart: start again at step 0 when every
+    checkpoint step is damaged (refused otherwise). A second run on the same workdir is refused
+    (a lock naming the holder's pid; a dead holder's lock is taken over). Returns the final
+    TrainState."""
+    maybe_initialize_distributed()
+    workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    lock = (fileio.exclusive_lock(workdir / WORKDIR_LOCK, f"workdir {workdir} (bodiff train)")
+            if jax.process_index() == 0 else contextlib.nullcontext())
+    with lock:
+        return _train_and_evaluate(config, workdir, loss_fn=loss_fn, init_fn=init_fn,
+                                   splits=splits, restart=restart)
+
+
+def _train_and_evaluate(config: ExperimentConfig, workdir: Path, *, loss_fn, init_fn, splits,
+                        restart: bool) -> TrainState:
     from bodiff_jax import checkpoint as ckpt_lib  # Orbax: imported only to train
     from bodiff_jax.data.windows import WindowSampler
 
-    maybe_initialize_distributed()
     t_start = time.monotonic()
     tc = config.train
-    workdir = Path(workdir)
     lead = jax.process_index() == 0
-    workdir.mkdir(parents=True, exist_ok=True)
     resolved = config_lib.to_dict(config)
     if lead:
         print(json.dumps(resolved, indent=2), flush=True)
-        fileio.write_json(workdir / "config.json", resolved, indent=2)
 
     mesh = make_mesh()
     num_devices = mesh.size
@@ -386,16 +486,16 @@ def train_and_evaluate(config: ExperimentConfig, workdir: str | os.PathLike, *,
         lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=replicated), abstract)
 
     store = ckpt_lib.CheckpointStore(workdir / "checkpoints", keep=tc.keep_checkpoints)
-    restored = store.restore_latest(abstract, config)
-    if restored is not None:
-        state = restored.state
-        if restored.data_state:
-            sampler.restore(restored.data_state)
-        if lead:
-            print(f"[train] resumed from step {restored.step} ({restored.path})", flush=True)
-    else:
+    try:
         # eager init (op by op) is far quicker than compiling the initialiser, then replicate
-        state = jax.device_put(init(key_init), state_sharding)
+        state, restored = _resume_or_init(
+            store, abstract, config, lambda: jax.device_put(init(key_init), state_sharding),
+            sampler, lead=lead, restart=restart)
+    except BaseException:
+        store.close()
+        raise
+    if lead:  # only now: a refused resume leaves the previous config.json as it was
+        fileio.write_json(workdir / "config.json", resolved, indent=2)
     step = int(jax.device_get(state.step))
     if lead:
         n_params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(abstract.params))
@@ -435,7 +535,7 @@ def train_and_evaluate(config: ExperimentConfig, workdir: str | os.PathLike, *,
                 out["val_ema/sample_mpjpe_cm"] = mpjpe
         return out
 
-    logger = _Logger(workdir, enabled=lead)
+    logger = _Logger(workdir, enabled=lead, resume_step=step)
     from tqdm.auto import tqdm
 
     bar = tqdm(total=tc.num_steps, initial=step, disable=not (tc.progress_bar and lead),
@@ -471,6 +571,7 @@ def train_and_evaluate(config: ExperimentConfig, workdir: str | os.PathLike, *,
                                                                      1e-9)
                     record["samples_per_s"] = record["steps_per_s"] * tc.batch_size * num_devices
                 last_time, last_step, history, paused = now, step, [], 0.0
+                _check_loss(step, record, restored)
                 logger.write(step, record)
                 bar.set_postfix(loss=f"{record['loss']:.4f}",
                                 steps_s=f"{record.get('steps_per_s', 0.0):.2f}")
@@ -486,7 +587,7 @@ def train_and_evaluate(config: ExperimentConfig, workdir: str | os.PathLike, *,
                 paused += time.monotonic() - t0  # steps/s counts training only
             if (tc.ckpt_every and step % tc.ckpt_every == 0) or final or out_of_time:
                 t0 = time.monotonic()
-                store.save(step, state, config, sampler.state())
+                _save_checked(store, step, state, config, sampler, restored)
                 saved_step = step
                 paused += time.monotonic() - t0
             if out_of_time:
@@ -495,7 +596,7 @@ def train_and_evaluate(config: ExperimentConfig, workdir: str | os.PathLike, *,
                               f"step {step}")
                 break
         if saved_step != step:  # e.g. num_steps already reached on a resumed run
-            store.save(step, state, config, sampler.state())
+            _save_checked(store, step, state, config, sampler, restored)
     finally:
         bar.close()
         logger.close()

@@ -40,6 +40,9 @@ def _base_parser(add_help: bool) -> argparse.ArgumentParser:
                                           "train")
     parser.add_argument("--print-config", action="store_true",
                         help="print the resolved config as JSON and exit")
+    parser.add_argument("--restart", action="store_true",
+                        help="start again at step 0 when every checkpoint step in --workdir is "
+                             "damaged (refused otherwise)")
     return parser
 
 
@@ -107,7 +110,7 @@ def main(argv: list[str]) -> int:
         return 2
     from bodiff_jax.train import train_and_evaluate
 
-    state = train_and_evaluate(cfg, args.workdir)
+    state = train_and_evaluate(cfg, args.workdir, restart=args.restart)
     print(f"[train] done at step {int(state.step)}; checkpoints in {args.workdir}/checkpoints")
     return 0
 
