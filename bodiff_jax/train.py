@@ -403,6 +403,27 @@ def _resume_or_init(store, abstract, config: ExperimentConfig, init_state: Calla
     return restored.state, restored
 
 
+def _refuse_mismatched_resume(workdir: Path, config: ExperimentConfig) -> None:
+    """Raises CheckpointMismatchError (a UserError) when the newest readable checkpoint step
+    in `workdir` was written for another experiment: before anything is loaded or written."""
+    from bodiff_jax import checkpoint as ckpt_lib
+
+    root = workdir / "checkpoints"
+    if not root.is_dir():
+        return
+    steps = sorted((int(p.name) for p in root.iterdir() if p.is_dir() and p.name.isdigit()),
+                   reverse=True)
+    for step in steps:
+        try:
+            saved = ckpt_lib.read_config(root / str(step))
+        except ckpt_lib.CheckpointMismatchError:
+            raise
+        except (ckpt_lib.CorruptCheckpointError, OSError):
+            continue  # a damaged step: the restore reports it
+        ckpt_lib.check_config(saved, config, root / str(step))
+        return
+
+
 @jax.jit
 def _all_finite(tree) -> jax.Array:
     return jnp.all(jnp.asarray([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)]))
@@ -460,6 +481,7 @@ def _train_and_evaluate(config: ExperimentConfig, workdir: Path, *, loss_fn, ini
     t_start = time.monotonic()
     tc = config.train
     lead = jax.process_index() == 0
+    _refuse_mismatched_resume(workdir, config)
     resolved = config_lib.to_dict(config)
     if lead:
         print(json.dumps(resolved, indent=2), flush=True)
