@@ -23,6 +23,11 @@ CSV (a header row is required; ``#`` lines are comments; column names are case-i
 * wide: ``t,head_px,head_py,head_pz,head_qw,...,left_...,right_...`` (one row per frame;
   empty cells: that device has no pose).
 
+Every record is bounded: a line or datagram longer than `MAX_RECORD_BYTES`, JSON nested deeper
+than `MAX_JSON_DEPTH`, an integer of more than `MAX_INT_DIGITS` digits, or bytes that are not
+UTF-8 make that one record a counted "malformed lines" skip (`Rejected` carries the reason from
+a reader to the parser).
+
 Errors never stop a stream: a malformed line is reported with its line number and skipped; a
 device with a NaN/inf value, a zero quaternion or a malformed pose is treated as missing (and
 said so); out-of-order timestamps are dropped by the Resampler with a message. Messages go
@@ -51,6 +56,53 @@ TIME_KEYS = ("t", "time", "timestamp")
 TIME_UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}
 # The per-device pose columns of a CSV row (long layout; prefixed "head_" etc. in the wide one).
 POSE_FIELDS = ("px", "py", "pz", "qw", "qx", "qy", "qz")
+# Bounds of one input record: a per-frame record is a few hundred bytes, nested 3 deep.
+MAX_RECORD_BYTES = 65536
+MAX_JSON_DEPTH = 8
+MAX_INT_DIGITS = 20
+
+
+class Rejected(str):
+    """A record a reader refused before parsing (too long, not UTF-8): an empty string that
+    carries the reason; the parser reports it as a malformed line."""
+
+    reason: str
+
+    def __new__(cls, reason: str):
+        obj = super().__new__(cls, "")
+        obj.reason = reason
+        return obj
+
+
+def _json_depth_exceeds(text: str, limit: int) -> bool:
+    """Whether brackets outside strings nest deeper than `limit` (cheap when few brackets)."""
+    if text.count("{") + text.count("[") <= limit:
+        return False
+    depth, in_str, esc = 0, False, False
+    for ch in text:
+        if in_str:
+            if esc:
+                esc = False
+            elif ch == "\\":
+                esc = True
+            elif ch == '"':
+                in_str = False
+        elif ch == '"':
+            in_str = True
+        elif ch in "{[":
+            depth += 1
+            if depth > limit:
+                return True
+        elif ch in "}]":
+            depth -= 1
+    return False
+
+
+def _bounded_int(digits: str) -> int:
+    if len(digits.lstrip("-")) > MAX_INT_DIGITS:
+        raise _Bad(f"an integer of {len(digits.lstrip('-'))} digits (more than "
+                   f"{MAX_INT_DIGITS})")
+    return int(digits)
 
 
 @dataclasses.dataclass
@@ -102,7 +154,10 @@ class _Bad(ValueError):
 def _number(v, what: str) -> float:
     if isinstance(v, bool) or not isinstance(v, (int, float)):
         raise _Bad(f"{what} must be a number, got {json.dumps(v)[:40]}")
-    return float(v)
+    try:
+        return float(v)
+    except OverflowError:
+        raise _Bad(f"{what} is too large") from None
 
 
 def _numbers(v, n: int, what: str) -> np.ndarray:
@@ -140,23 +195,47 @@ class RecordParser:
 
     # -- JSON
 
-    def parse_json(self, text: str | bytes, where: str) -> list[Sample]:
-        """One JSON record (a line or a datagram) -> samples (empty if skipped)."""
+    def reject(self, reason: str, where: str) -> list[Sample]:
+        """Reports a record refused unparsed (too long, not UTF-8, ...) -> no samples."""
+        self.messages(f"{where}: {reason}: skipped", "malformed lines")
+        return []
+
+    def _text(self, text: str | bytes, where: str) -> str | None:
+        """The record as bounded text, or None when it was refused (and reported)."""
+        if isinstance(text, Rejected):
+            self.reject(text.reason, where)
+            return None
+        if len(text) > MAX_RECORD_BYTES:
+            self.reject(f"record longer than {MAX_RECORD_BYTES} bytes", where)
+            return None
         if isinstance(text, bytes):
             try:
                 text = text.decode("utf-8")
             except UnicodeDecodeError:
-                self.messages(f"{where}: not UTF-8 text: skipped", "malformed lines")
-                return []
+                self.reject("not UTF-8 text", where)
+                return None
+        return text
+
+    def parse_json(self, text: str | bytes, where: str) -> list[Sample]:
+        """One JSON record (a line or a datagram) -> samples (empty if skipped)."""
+        text = self._text(text, where)
+        if text is None:
+            return []
         text = text.strip()
         if not text or text.startswith("#"):
             return []
+        if _json_depth_exceeds(text, MAX_JSON_DEPTH):
+            return self.reject(f"JSON nested deeper than {MAX_JSON_DEPTH} levels", where)
         try:
-            obj = json.loads(text)
+            obj = json.loads(text, parse_int=_bounded_int)
         except json.JSONDecodeError as err:
             self.messages(f"{where}: malformed JSON ({err.msg} at column {err.colno}): skipped",
                           "malformed lines")
             return []
+        except _Bad as err:
+            return self.reject(str(err), where)
+        except (RecursionError, ValueError, OverflowError) as err:  # belt and braces
+            return self.reject(f"unparsable JSON ({type(err).__name__})", where)
         return self.parse_record(obj, where)
 
     def parse_record(self, obj, where: str) -> list[Sample]:
@@ -273,6 +352,9 @@ class RecordParser:
 
     def parse_csv_line(self, text: str, where: str) -> list[Sample]:
         """One CSV line (the first non-comment line is the header) -> samples."""
+        text = self._text(text, where)
+        if text is None:
+            return []
         stripped = text.strip()
         if not stripped or stripped.startswith("#"):
             return []

@@ -23,6 +23,7 @@ STATUS_NAMES: tuple[str, ...] = ("ok", "interpolated", "held", "lost")
 OK, INTERPOLATED, HELD, LOST = 0, 1, 2, 3
 
 _EPS_T = 1e-6  # seconds: timestamps this close are the same instant
+MAX_BUFFERED = 4096  # samples kept per device (the oldest go first): memory stays bounded
 
 
 @dataclasses.dataclass(frozen=True)
@@ -116,8 +117,10 @@ class Resampler:
         if self._t0 is None:
             self._t0 = t
         if position is not None and quat is not None:
-            self._samples[device].append((t, np.asarray(position, np.float64),
-                                          quat_normalize(quat)))
+            buf = self._samples[device]
+            buf.append((t, np.asarray(position, np.float64), quat_normalize(quat)))
+            if len(buf) > MAX_BUFFERED:  # a flood within the lookahead window
+                del buf[: len(buf) - MAX_BUFFERED]
         self._clock = max(self._clock, t)
         return True
 
@@ -158,6 +161,10 @@ class Resampler:
         missing = [DEVICES[d] for d in range(3)
                    if not self._samples[d] or self._samples[d][0][0] > tk + _EPS_T]
         if missing:
+            for s in self._samples:  # keep what frame tk and later frames can still use
+                i = bisect.bisect_right([x[0] for x in s], tk + _EPS_T) - 1
+                if i > 0:
+                    del s[:i]
             if not self._waiting_reported:
                 self._msg(f"t={tk:.3f} s: waiting for {', '.join(missing)} (no pose yet): "
                           "frames skipped until every device has reported")

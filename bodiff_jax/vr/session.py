@@ -75,15 +75,23 @@ def read_session(
                           messages=messages)
     rs = Resampler(fps=fps, lookahead=max_gap, max_gap=max_gap,
                    on_message=lambda m: messages(f"{path}: {m}", "tracking changes"))
+    from bodiff_jax.vr.records import Rejected
+    from bodiff_jax.vr.sources import numbered_lines
+
     frames: list[DeviceFrame] = []
-    with open(path, newline="") as f:
-        text = f.read()
-    lines = text.splitlines()
-    first = next((ln for ln in lines if ln.strip() and not ln.lstrip().startswith("#")), "")
-    kind = sniff_format(path, first) if fmt == "auto" else fmt
-    parse = parser.parse_json if kind == "jsonl" else parser.parse_csv_line
-    for n, line in enumerate(lines, start=1):
-        frames.extend(feed(rs, parse(line, f"{path}:{n}")))
+    kind = "csv" if fmt == "csv" or (fmt == "auto" and path.lower().endswith(".csv")) else (
+        None if fmt == "auto" else fmt)
+    with open(path, "rb") as f:  # line by line, each bounded; a bad line is one skip
+        for line, where in numbered_lines(f, path):
+            if isinstance(line, Rejected):
+                parser.reject(line.reason, where)
+                continue
+            if kind is None:  # sniffed from the first line with content
+                if not line.strip() or line.lstrip().startswith("#"):
+                    continue
+                kind = sniff_format(path, line)
+            parse = parser.parse_json if kind == "jsonl" else parser.parse_csv_line
+            frames.extend(feed(rs, parse(line, where)))
     frames.extend(rs.flush())
     if not frames:
         messages(f"{path}: no frames (no line with poses of all three devices)", "empty input")

@@ -9,26 +9,50 @@ speed.
 
 from __future__ import annotations
 
+import io
 import ipaddress
 import socket
 import time
 from collections.abc import Callable, Iterable, Iterator
-from typing import TextIO
+from typing import BinaryIO, TextIO
 
-from bodiff_jax.vr.records import RecordParser
+from bodiff_jax.vr.records import MAX_RECORD_BYTES, RecordParser, Rejected
 from bodiff_jax.vr.resample import DeviceFrame, Resampler
 from bodiff_jax.vr.session import feed, sniff_format
 
 
-def numbered_lines(stream: TextIO, name: str) -> Iterator[tuple[str, str]]:
-    """Lines of a text stream as (text, "<name>:<n>"), read one at a time (live stdin)."""
+def numbered_lines(stream: TextIO | BinaryIO, name: str, *,
+                   max_bytes: int = MAX_RECORD_BYTES) -> Iterator[tuple[str, str]]:
+    """Lines of a stream as (text, "<name>:<n>"), read one at a time (live stdin).
+
+    Read as bytes (a text stream's underlying buffer), at most `max_bytes` per line held in
+    memory: a longer line is consumed to its end and yielded as a `Rejected` record, as is a
+    line that is not UTF-8, so one bad line never stops the stream or grows memory."""
+    raw = stream if isinstance(stream, (io.RawIOBase, io.BufferedIOBase)) else getattr(
+        stream, "buffer", None)
     n = 0
     while True:
-        line = stream.readline()
+        if raw is None:  # a text stream without bytes underneath (io.StringIO)
+            line = stream.readline(max_bytes + 1)
+        else:
+            line = raw.readline(max_bytes + 1)
         if not line:
             return
         n += 1
-        yield line, f"{name}:{n}"
+        where = f"{name}:{n}"
+        newline = "\n" if isinstance(line, str) else b"\n"
+        if len(line) > max_bytes and not line.endswith(newline):
+            while line and not line.endswith(newline):  # drop the rest of the line
+                line = (stream if raw is None else raw).readline(max_bytes + 1)
+            yield Rejected(f"line longer than {max_bytes} bytes"), where
+            continue
+        if isinstance(line, bytes):
+            try:
+                line = line.decode("utf-8")
+            except UnicodeDecodeError:
+                yield Rejected("not UTF-8 text"), where
+                continue
+        yield line, where
 
 
 def parse_host_port(spec: str, *, allow_remote: bool = False) -> tuple[str, int]:
@@ -85,8 +109,8 @@ class UdpSource:
                 n += 1
                 try:
                     text = data.decode("utf-8")
-                except UnicodeDecodeError:
-                    self._msg(f"datagram {n}: not UTF-8 text: skipped")
+                except UnicodeDecodeError:  # reported by the parser: counted and capped
+                    yield Rejected("not UTF-8 text"), f"datagram {n}"
                     continue
                 for i, line in enumerate(text.splitlines() or [""]):
                     yield line, f"datagram {n}" + (f" line {i + 1}" if i else "")
@@ -110,6 +134,9 @@ def device_frames(
     reported through the parser's messages and skipped; a bad CSV header raises ValueError."""
     sniffed = fmt != "auto"
     for text, where in lines:
+        if isinstance(text, Rejected):
+            parser.reject(text.reason, where)
+            continue
         if not sniffed:
             if not text.strip():
                 continue
