@@ -372,8 +372,9 @@ def fid_extractor_for(
 
     params, losses = fid.train_extractor(jax.random.key(seed), windows, steps,
                                          progress=report if progress else None)
-    fid.save_extractor(path, params, metadata={**settings, "final_loss": float(losses[-1]),
-                                               "train_windows": int(windows.shape[0])})
+    fid.cache_extractor(path, params, metadata={**settings, "final_loss": float(losses[-1]),
+                                                "train_windows": int(windows.shape[0])},
+                        say=lambda m: _say(m, True))
     return params, path
 
 

@@ -36,6 +36,7 @@ import dataclasses
 import functools
 import json
 import os
+import zipfile
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -506,15 +507,31 @@ def save_extractor(
     return path
 
 
+def cache_extractor(path: str | os.PathLike, params: Params, *, metadata: dict | None = None,
+                    say=None) -> bool:
+    """save_extractor into a cache, where failing to write is not an error: on a read-only or
+    full cache the extractor is used for this run only (said through ``say``). -> saved?"""
+    try:
+        save_extractor(path, params, metadata=metadata)
+    except OSError as err:
+        if say is not None:
+            say(f"[fid] cannot cache the extractor at {path} ({type(err).__name__}: "
+                f"{err.strerror or err}); using it for this run only (set BODIFF_CACHE to a "
+                "writable folder to keep it)")
+        return False
+    return True
+
+
 def load_extractor(path: str | os.PathLike) -> tuple[Params, ExtractorConfig]:
     """Read an extractor written by save_extractor -> (params, config)."""
     path = os.fspath(path)
     if not os.path.exists(path):
         raise FileNotFoundError(f"no FID extractor at {path}")
     try:
+        fileio.check_array_file(path)
         with np.load(path, allow_pickle=False) as z:
             flat = {k: z[k] for k in z.files}
-    except (OSError, ValueError) as err:
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:
         raise ValueError(f"{path}: not a readable .npz ({err})") from err
     if "__config__" not in flat:
         raise ValueError(f"{path}: missing '__config__' (not written by save_extractor)")
