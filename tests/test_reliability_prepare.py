@@ -237,3 +237,16 @@ def test_sample_input_with_a_crafted_header_names_file_and_shape(tmp_path):
     np.savez(z, sparse=np.array([{"a": 1}], dtype=object))
     with pytest.raises(ValueError, match=r"sparse\.npz.*'sparse'.*objects"):
         read_input(z, None)
+
+
+def test_temporaries_of_its_own_files_are_cleaned_others_kept(tmp_path):
+    root = tmp_path / "amass"
+    splits = _tree(root, ["CMU/a_poses.npz"])
+    out = tmp_path / "out"
+    prepare.prepare_dataset(root, "default", out, splits=splits, progress=False)
+    own = out / ".summary.json.k1ll3d.tmp"  # what a kill inside fileio.write_json leaves
+    own.write_text("{")
+    other = out / ".notes.txt.abc.tmp"
+    other.write_text("keep")
+    prepare.prepare_dataset(root, "default", out, splits=splits, progress=False)
+    assert not own.exists() and other.read_text() == "keep"

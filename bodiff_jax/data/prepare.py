@@ -636,6 +636,10 @@ def _prepare_locked(root: Path, out: Path, lists, model, model_desc: str, finger
     for entry in ("cache", "summary.json", *lists):  # refuse before any work
         owner.claim(entry)
     shutil.rmtree(scratch, ignore_errors=True)  # folders of killed runs (the lock is ours)
+    for p in out.iterdir():  # temporaries of its own files ('.summary.json.<random>.tmp')
+        if p.is_file() and not p.is_symlink() and _TMP_RE.match(p.name) and any(
+                p.name.startswith(f".{own}.") for own in ("summary.json", MARKER)):
+            p.unlink(missing_ok=True)
     summary = PrepareSummary(out_dir=str(out), amass_root=str(root), splits={})
     for split, rels in lists.items():
         s, entries = _prepare_split(
