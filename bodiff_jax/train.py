@@ -19,7 +19,11 @@ The loop resumes from the newest complete checkpoint in `workdir/checkpoints` (s
 bodiff_jax.checkpoint), draws windows with a seeded `WindowSampler` whose state is
 checkpointed, uses the key `fold_in(key_train, step)` at step `step`, and so gives bitwise the
 same parameters whether or not it was interrupted (on CPU). It writes `workdir/config.json`,
-`workdir/metrics.jsonl` and TensorBoard events under `workdir/tb/`.
+`workdir/metrics.jsonl` and TensorBoard events under `workdir/tb/`; on resume the records after
+the resumed step (a killed run's) are dropped, so every step is logged once. A resume is
+refused before anything is written when the checkpoint belongs to another experiment, and when
+every checkpoint step is damaged (unless `restart=True`); a loss or parameters that turn NaN /
+inf stop the run before they are saved; one run at a time holds `workdir/.bodiff-train.lock`.
 """
 
 from __future__ import annotations
@@ -273,7 +277,8 @@ class _Logger:
         try:
             from tensorboardX import SummaryWriter
 
-            self._tb = SummaryWriter(logdir=str(workdir / "tb"))
+            # events after the resumed step (a killed run's) are purged as well
+            self._tb = SummaryWriter(logdir=str(workdir / "tb"), purge_step=resume_step + 1)
         except ImportError:  # TensorBoard is optional
             self._tb = None
 

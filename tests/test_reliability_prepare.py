@@ -188,9 +188,9 @@ def test_a_second_run_on_one_out_is_refused_naming_the_holder(tmp_path):
     splits = _tree(root, ["CMU/a_poses.npz"])
     out = tmp_path / "out"
     out.mkdir()
-    with fileio.exclusive_lock(out / prepare.LOCK):
-        with pytest.raises(UserError, match=f"process {os.getpid()}"):
-            prepare.prepare_dataset(root, "default", out, splits=splits, progress=False)
+    with fileio.exclusive_lock(out / prepare.LOCK), pytest.raises(
+            UserError, match=f"process {os.getpid()}"):
+        prepare.prepare_dataset(root, "default", out, splits=splits, progress=False)
     assert not (out / "train").exists()
     # a lock file left by a dead process is taken over
     (out / prepare.LOCK).write_text(json.dumps({"pid": 2**22 + 12345}))
@@ -250,3 +250,16 @@ def test_temporaries_of_its_own_files_are_cleaned_others_kept(tmp_path):
     other.write_text("keep")
     prepare.prepare_dataset(root, "default", out, splits=splits, progress=False)
     assert not own.exists() and other.read_text() == "keep"
+
+
+def test_output_of_an_earlier_version_without_marker_is_adopted(tmp_path):
+    root = tmp_path / "amass"
+    splits = _tree(root, ["CMU/a_poses.npz"])
+    out = tmp_path / "out"
+    prepare.prepare_dataset(root, "default", out, splits=splits, progress=False)
+    (out / prepare.MARKER).unlink()  # as an earlier version left it: its summary.json, meta.json
+    src = root / "CMU/a_poses.npz"
+    os.utime(src, ns=(src.stat().st_atime_ns, src.stat().st_mtime_ns + 10**9))
+    s = prepare.prepare_dataset(root, "default", out, splits=splits, progress=False)
+    assert s.splits["train"].consolidated == "written"
+    assert "train" in json.loads((out / prepare.MARKER).read_text())["owned"]

@@ -13,8 +13,12 @@ import tracemalloc
 
 import numpy as np
 import pytest
-from test_stream import STEPS, _adapter, _session_lines
-from test_stream import motion  # noqa: F401  (a fixture)
+from test_stream import (
+    STEPS,
+    _adapter,
+    _session_lines,
+    motion,  # noqa: F401  (a fixture)
+)
 
 from bodiff_jax import vr
 from bodiff_jax.commands import stream

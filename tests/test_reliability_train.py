@@ -172,9 +172,9 @@ def test_cli_mismatched_resume_is_one_line_rc_2(tmp_path, capsys, monkeypatch):
 def test_a_second_run_on_one_workdir_is_refused_naming_the_holder(tmp_path):
     work = tmp_path / "w"
     work.mkdir()
-    with fileio.exclusive_lock(work / train.WORKDIR_LOCK):
-        with pytest.raises(UserError, match=f"process {os.getpid()}"):
-            train.train_and_evaluate(tiny_config(num_steps=1), work, splits=SPLITS)
+    with fileio.exclusive_lock(work / train.WORKDIR_LOCK), pytest.raises(
+            UserError, match=f"process {os.getpid()}"):
+        train.train_and_evaluate(tiny_config(num_steps=1), work, splits=SPLITS)
     assert not (work / "checkpoints").exists()
     (work / train.WORKDIR_LOCK).write_text(json.dumps({"pid": 2**22 + 4321}))  # a dead holder
     assert int(train.train_and_evaluate(tiny_config(num_steps=1), work, splits=SPLITS).step) == 1

@@ -64,10 +64,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def read_input(path: str | Path, body_model) -> dict:
     """{"sparse": (T, 54) float32, optionally "gt" (prepared sequence dict)} from a file."""
+    from bodiff_jax import fileio
     from bodiff_jax.data.amass import load_amass_sequence
     from bodiff_jax.data.prepare import prepare_sequence
-
-    from bodiff_jax import fileio
 
     path = Path(path)
     if not path.is_file():

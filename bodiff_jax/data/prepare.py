@@ -57,7 +57,6 @@ from typing import Any
 import numpy as np
 
 from bodiff_jax import fileio
-from bodiff_jax.errors import UserError
 from bodiff_jax.data.amass import (
     SPLITS,
     AmassFormatError,
@@ -76,6 +75,7 @@ from bodiff_jax.data.splits import (  # noqa: F401  (re-exported: the prepared l
     PreparedSplit,
     open_split,
 )
+from bodiff_jax.errors import UserError
 
 MIN_FRAMES = 42  # official: sequences shorter than 42 frames (41 prepared) are skipped
 HEAD = 15
