@@ -8,6 +8,7 @@ from __future__ import annotations
 import io
 import json
 import os
+import shutil
 import zipfile
 from pathlib import Path
 
@@ -258,6 +259,8 @@ def test_output_of_an_earlier_version_without_marker_is_adopted(tmp_path):
     out = tmp_path / "out"
     prepare.prepare_dataset(root, "default", out, splits=splits, progress=False)
     (out / prepare.MARKER).unlink()  # as an earlier version left it: its summary.json, meta.json
+    (out / prepare.LOCK).unlink()
+    shutil.rmtree(out / prepare.SCRATCH)
     src = root / "CMU/a_poses.npz"
     os.utime(src, ns=(src.stat().st_atime_ns, src.stat().st_mtime_ns + 10**9))
     s = prepare.prepare_dataset(root, "default", out, splits=splits, progress=False)
