@@ -145,9 +145,8 @@ def make_predictor(params, config, options: EvalOptions = EvalOptions(), *,
 
 def load_model(checkpoint: str | os.PathLike, *, use_ema: bool = True):
     """(params, ExperimentConfig, step dir) of a training workdir / checkpoints dir / step dir."""
-    step_dir = ckpt_lib.find_checkpoint_dir(checkpoint)
-    ema, raw, cfg = ckpt_lib.load_for_inference(checkpoint)
-    return (ema if use_ema else raw), cfg, step_dir
+    ck = ckpt_lib.load_inference_checkpoint(checkpoint)  # step_dir: the step loaded
+    return (ck.ema_params if use_ema else ck.params), ck.config, ck.step_dir
 
 
 # ---------------------------------------------------------------------------------------------
@@ -225,8 +224,9 @@ def fid_extractor_for(
 
     params, losses = fid.train_extractor(jax.random.key(seed), windows, steps,
                                          progress=report if progress else None)
-    fid.save_extractor(path, params, metadata={**settings, "final_loss": float(losses[-1]),
-                                               "train_windows": int(windows.shape[0])})
+    fid.cache_extractor(path, params, metadata={**settings, "final_loss": float(losses[-1]),
+                                                "train_windows": int(windows.shape[0])},
+                        say=lambda m: _say(m, True))
     return params, path
 
 

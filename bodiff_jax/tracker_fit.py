@@ -35,7 +35,7 @@ import numpy as np
 
 from bodiff_jax import kinematics, rotations, skeleton, tracking
 
-__all__ = ["FIT_JOINTS", "TrackerFit", "fit_to_trackers", "fit_frames"]
+__all__ = ["FIT_JOINTS", "TrackerFit", "fit_frames", "fit_to_trackers"]
 
 # joints whose local rotation the position fit corrects: spine3, neck, collars, shoulders, elbows
 FIT_JOINTS: tuple[int, ...] = (9, 12, 13, 14, 16, 17, 18, 19)

@@ -44,7 +44,7 @@ def test_device_frames_sniffs_the_format_and_matches_read_session(motion, tmp_pa
     parser = records.RecordParser()
     rs = vr.Resampler(lookahead=0.5, max_gap=0.5)
     with open(path, newline="") as fh:  # "auto": the header line is not JSON, so CSV
-        frames = list(sources.device_frames(sources.numbered_lines(fh, "s"), parser, rs))
+        frames = list(sources.device_frames(records.numbered_lines(fh, "s"), parser, rs))
     got = session.frames_to_arrays(frames)
     assert got.keys() == want.keys()
     for k in want:

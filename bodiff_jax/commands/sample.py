@@ -64,12 +64,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 def read_input(path: str | Path, body_model) -> dict:
     """{"sparse": (T, 54) float32, optionally "gt" (prepared sequence dict)} from a file."""
+    from bodiff_jax import fileio
     from bodiff_jax.data.amass import load_amass_sequence
     from bodiff_jax.data.prepare import prepare_sequence
 
     path = Path(path)
     if not path.is_file():
-        raise ValueError(f"{path}: no such file")
+        raise ValueError(f"{path}: " + ("is a folder, not a file" if path.is_dir()
+                                        else "no such file"))
+    fileio.check_array_file(path)  # headers against the file's size, before any allocation
     suffix = path.suffix.lower()
     if suffix == ".npy":
         try:

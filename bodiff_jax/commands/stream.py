@@ -271,7 +271,7 @@ def _open_lines(args, adapter, udp, say, stack) -> tuple[Iterable[tuple[str, str
         fh = stack.enter_context(open(args.input, newline=""))  # noqa: SIM115
         if fmt == "auto" and args.input.lower().endswith(".csv"):
             fmt = "csv"
-        return sources.numbered_lines(fh, args.input), fmt
+        return records.numbered_lines(fh, args.input), fmt
     if args.synthetic is not None:
         lines = synthetic_session_lines(
             adapter, seed=args.synthetic, seconds=args.synthetic_seconds,
@@ -280,7 +280,7 @@ def _open_lines(args, adapter, udp, say, stack) -> tuple[Iterable[tuple[str, str
     if udp is not None:
         say(f"listening on udp {udp.address[0]}:{udp.address[1]}")
         return iter(udp), "jsonl"
-    return sources.numbered_lines(sys.stdin, "stdin"), fmt
+    return records.numbered_lines(sys.stdin, "stdin"), fmt
 
 
 def _open_writer(args, adapter, conv, stack):

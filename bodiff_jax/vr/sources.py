@@ -13,22 +13,10 @@ import ipaddress
 import socket
 import time
 from collections.abc import Callable, Iterable, Iterator
-from typing import TextIO
 
-from bodiff_jax.vr.records import RecordParser
+from bodiff_jax.vr.records import RecordParser, Rejected
 from bodiff_jax.vr.resample import DeviceFrame, Resampler
 from bodiff_jax.vr.session import feed, sniff_format
-
-
-def numbered_lines(stream: TextIO, name: str) -> Iterator[tuple[str, str]]:
-    """Lines of a text stream as (text, "<name>:<n>"), read one at a time (live stdin)."""
-    n = 0
-    while True:
-        line = stream.readline()
-        if not line:
-            return
-        n += 1
-        yield line, f"{name}:{n}"
 
 
 def parse_host_port(spec: str, *, allow_remote: bool = False) -> tuple[str, int]:
@@ -85,8 +73,8 @@ class UdpSource:
                 n += 1
                 try:
                     text = data.decode("utf-8")
-                except UnicodeDecodeError:
-                    self._msg(f"datagram {n}: not UTF-8 text: skipped")
+                except UnicodeDecodeError:  # reported by the parser: counted and capped
+                    yield Rejected("not UTF-8 text"), f"datagram {n}"
                     continue
                 for i, line in enumerate(text.splitlines() or [""]):
                     yield line, f"datagram {n}" + (f" line {i + 1}" if i else "")
@@ -110,6 +98,9 @@ def device_frames(
     reported through the parser's messages and skipped; a bad CSV header raises ValueError."""
     sniffed = fmt != "auto"
     for text, where in lines:
+        if isinstance(text, Rejected):
+            parser.reject(text.reason, where)
+            continue
         if not sniffed:
             if not text.strip():
                 continue
