@@ -2,6 +2,10 @@
 
 Each subcommand lives in its own module and parses its own arguments, so `bodiff --help`
 imports nothing heavy. `python -m bodiff_jax <cmd>` is the same entry point.
+
+Exit status: 0 done; 2 a user error (bad option, path or value; a `UserError`): one line on
+stderr; 1 an internal failure: one line naming the exception and asking for --debug, which
+shows the traceback (of user errors too); 130 interrupted.
 """
 
 from __future__ import annotations
@@ -9,7 +13,7 @@ from __future__ import annotations
 import importlib
 import sys
 
-from bodiff_jax.errors import EXIT_USER, UserError
+from bodiff_jax.errors import EXIT_INTERNAL, EXIT_USER, UserError
 
 # name -> one-line description (kept here so `bodiff --help` needs no imports)
 COMMANDS: dict[str, str] = {
@@ -19,8 +23,9 @@ COMMANDS: dict[str, str] = {
     "evaluate": "evaluate a checkpoint on a prepared split (metrics JSON + Markdown)",
     "sample": "sample full-body motion for a sparse signal or an AMASS file",
     "stream": "online streaming from tracker frames (stdin JSON lines, UDP, or a recording)",
-    "bench": "run the benchmarks in benchmarks/",
-    "fk": "forward kinematics of a motion on the default skeleton and its sparse signal",
+    "signal": "the (T, 54) sparse signal of an AMASS .npz or a BVH file (Z-up, 60 fps)",
+    "bench": "run the benchmarks in benchmarks/ (source checkout)",
+    "fk": "forward kinematics of a procedural motion and its sparse signal (--out FILE.npy)",
 }
 
 
@@ -53,22 +58,29 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         module = importlib.import_module(f"bodiff_jax.commands.{name}")
-    except ModuleNotFoundError as err:
-        if err.name == f"bodiff_jax.commands.{name}":
-            print(f"bodiff: command {name!r} is not available in this build", file=sys.stderr)
-            return 2
-        raise
-    try:
         result = module.main(rest)
     except KeyboardInterrupt:
         print(f"bodiff {name}: interrupted", file=sys.stderr)
         return 130
+    except SystemExit as exc:  # argparse: --help (0) or a usage error (2), already printed
+        return exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
     except UserError as err:
         if debug:
             raise
-        print(f"bodiff {name}: error: {err}", file=sys.stderr)
+        print(f"bodiff {name}: error: {_one_line(err)}", file=sys.stderr)
         return EXIT_USER
+    except Exception as err:
+        if debug:
+            raise
+        print(f"bodiff {name}: internal error: {type(err).__name__}: {_one_line(err)} "
+              f"(run again with --debug for the traceback)", file=sys.stderr)
+        return EXIT_INTERNAL
     return int(result or 0)
+
+
+def _one_line(err: BaseException) -> str:
+    text = " ".join(str(err).split())
+    return text if len(text) <= 2000 else text[:1997] + "..."
 
 
 if __name__ == "__main__":

@@ -4,7 +4,8 @@
     params, config = load_official_weights("ema_0.9999_600000.pt")  # needs torch
     state_dict = export_official_state_dict(params, config)       # name -> np.ndarray
 
-Names and shapes of the official state dict: ../shared/data/official_dit_state_dict.txt.
+    params, experiment = load_official_experiment("model.pt")   # + the config to sample with
+
 PyTorch `nn.Linear.weight` is (out, in); our kernels are (in, out), so every Linear weight is
 transposed. The per-block `blocks.{i}.adaLN_modulation.1.{weight,bias}` (6D, D) / (6D,) are
 stacked into our `adaln.kernel` (D, depth, 6, D) / `adaln.bias` (depth, 6, D) (see
@@ -28,6 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from bodiff_jax import fileio
+from bodiff_jax.errors import UserError
 from bodiff_jax.models.dit import DiTConfig, param_shapes
 from bodiff_jax.models.layers import sincos_pos_embed
 
@@ -35,7 +37,7 @@ _HEAD_DIM = 64  # official: 384 / 6 heads; used to infer heads when the width di
 _WRAPPER_KEYS = ("state_dict", "model", "model_state_dict", "module", "ema")
 
 
-class WeightsError(ValueError):
+class WeightsError(UserError):
     """A state dict that does not fit the network (names the tensor and both shapes)."""
 
 
@@ -277,6 +279,36 @@ def load_official_weights(
             else:
                 stacked[path[2]] = value.reshape(-1, d)  # (K, D)
     return jax.tree.map(jnp.asarray, params), config
+
+
+def official_experiment(model_config: DiTConfig):
+    """The ExperimentConfig official weights are sampled with: the DiT read off the tensors,
+    the official diffusion (1000 linear steps, eps prediction, learned variance), windows of
+    the model's length (41)."""
+    from bodiff_jax.config import DataConfig, ExperimentConfig
+    from bodiff_jax.diffusion.schedule import DiffusionConfig
+
+    return ExperimentConfig(name="official-weights", model=model_config,
+                            diffusion=DiffusionConfig(predict="eps"),
+                            data=DataConfig(window=model_config.window))
+
+
+def load_official_experiment(path_or_mapping):
+    """(params, ExperimentConfig) of official weights, ready for `evaluate.predict_sequence` /
+    `inference.sample_sequence` with the official test script's settings (sampler "official",
+    50 steps, stride 20). A file that cannot be read or does not fit raises WeightsError (a
+    UserError) naming it."""
+    source = path_or_mapping if isinstance(path_or_mapping, (str, os.PathLike)) else None
+    try:
+        params, model_config = load_official_weights(path_or_mapping)
+    except FileNotFoundError as err:
+        raise WeightsError(str(err)) from err
+    except WeightsError:
+        raise
+    except (OSError, EOFError, ValueError) as err:  # a damaged zip / pickle
+        raise WeightsError(f"{source or 'weights'}: cannot be read as a state dict ({err})"
+                           ) from err
+    return params, official_experiment(model_config)
 
 
 def _short(config: DiTConfig) -> str:

@@ -284,8 +284,15 @@ def make_predictor(params, config, options: EvalOptions = EvalOptions(), *,
 
 
 def load_model(checkpoint: str | os.PathLike, *, use_ema: bool = True):
-    """(params, ExperimentConfig, step dir) of a training workdir / checkpoints dir / step dir."""
+    """(params, ExperimentConfig, step dir) of a training workdir / checkpoints dir / step dir,
+    or (params, official ExperimentConfig, the file) of official weights (.pt / .npz)."""
     from bodiff_jax import checkpoint as ckpt_lib
+
+    if Path(checkpoint).is_file():  # official weights: one set of parameters (use_ema moot)
+        from bodiff_jax.convert import load_official_experiment
+
+        params, cfg = load_official_experiment(checkpoint)
+        return params, cfg, Path(checkpoint)
 
     _import_model_modules()
     step_dir = ckpt_lib.find_checkpoint_dir(checkpoint)

@@ -1,9 +1,12 @@
-"""Skeleton animations (GIF, MP4) and error plots with matplotlib.
+"""Skeleton animations (GIF, MP4) and error plots with matplotlib (the `viz` extra).
 
 No pyplot: every figure is a ``matplotlib.figure.Figure`` on its own Agg canvas, so importing
 or calling this module never changes the global backend and works without a display.
-GIFs are written with Pillow; MP4 needs an ``ffmpeg`` executable on PATH (a clear error
-otherwise). Every file is written to a temporary name in the same directory and moved into
+matplotlib is imported on first use: without it (`pip install 'bodiff-jax[viz]'`) every
+function here raises a UserError naming the extra. GIFs are written with Pillow; a GIF frame
+lasts a whole number of centiseconds, so the animation rate is one whose frame time is whole
+centiseconds (25 fps by default; `gif_fps` gives the rate a request becomes). MP4 needs an
+``ffmpeg`` executable: on PATH, or the one of the ``imageio-ffmpeg`` wheel (viz extra). Every file is written to a temporary name in the same directory and moved into
 place, so a crash never leaves a half-written GIF.
 
 Axes: AMASS motions live in a Z-up world, SMPL's rest frame is Y-up. ``up_axis="auto"`` picks
@@ -16,14 +19,12 @@ from __future__ import annotations
 import os
 from collections.abc import Mapping, Sequence
 
+from typing import TYPE_CHECKING
+
 import numpy as np
-from matplotlib.animation import FFMpegWriter, writers
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.figure import Figure
-from mpl_toolkits.mplot3d.art3d import Line3DCollection
-from PIL import Image
 
 from bodiff_jax import fileio
+from bodiff_jax.errors import UserError
 from bodiff_jax.skeleton import (
     HEAD,
     JOINT_NAMES,
@@ -35,7 +36,69 @@ from bodiff_jax.skeleton import (
     TRACKED_JOINTS,
 )
 
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
 _AXIS_INDEX = {"x": 0, "y": 1, "z": 2}
+DEFAULT_FPS = 25.0  # 4 cs a frame: exact in a GIF (30 fps would play at 33.3)
+
+
+def require_matplotlib():
+    """The matplotlib module, or a UserError naming the extra that installs it."""
+    try:
+        import matplotlib
+    except ImportError:
+        raise UserError("animations and plots need matplotlib: pip install 'bodiff-jax[viz]'"
+                        ) from None
+    return matplotlib
+
+
+def _mpl():
+    """(Figure, FigureCanvasAgg, Line3DCollection), imported on first use."""
+    require_matplotlib()
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+    from mpl_toolkits.mplot3d.art3d import Line3DCollection
+
+    return Figure, FigureCanvasAgg, Line3DCollection
+
+
+def gif_fps(fps: float) -> tuple[float, int]:
+    """(real frame rate, frame time in centiseconds) of a GIF asked for at `fps`: GIF delays
+    are whole 1/100 s, so the frame time is the nearest whole centisecond (at least 2: viewers
+    play shorter delays at 10 cs) and the rate 100 / centiseconds. 25 and 50 fps are exact;
+    30 fps becomes 3 cs = 33.3 fps."""
+    if not fps > 0:
+        raise ValueError(f"fps must be positive, got {fps}")
+    cs = max(2, round(100.0 / fps))
+    return 100.0 / cs, cs
+
+
+def frame_times(num_source: int, source_fps: float, fps: float) -> list[int]:
+    """Source frame indices shown at `fps`: frame k shows the source frame nearest to time
+    k / fps, so the animation plays in real time whatever the ratio of the rates."""
+    if not (fps > 0 and source_fps > 0):
+        raise ValueError(f"fps and source_fps must be positive, got {fps}, {source_fps}")
+    count = int(np.floor((num_source - 1) * fps / source_fps + 1e-9)) + 1
+    idx = np.round(np.arange(count) * (source_fps / fps)).astype(int)
+    return [int(i) for i in np.minimum(idx, num_source - 1)]
+
+
+def ffmpeg_path() -> str | None:
+    """ffmpeg on PATH, else the imageio-ffmpeg wheel's binary, else None."""
+    import shutil
+
+    found = shutil.which("ffmpeg")
+    if found:
+        return found
+    try:
+        import imageio_ffmpeg
+    except ImportError:
+        return None
+    try:
+        return imageio_ffmpeg.get_ffmpeg_exe()
+    except (RuntimeError, OSError):
+        return None
 _COLORS = ("#333333", "#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e")
 
 
@@ -120,6 +183,8 @@ class _Scene:
         self.half = self.side / 2
 
         n = len(self.seqs)
+        Figure, FigureCanvasAgg, Line3DCollection = _mpl()
+        self._lines_cls = Line3DCollection
         self.fig = Figure(figsize=(panel_size[0] * n, panel_size[1]), dpi=dpi)
         FigureCanvasAgg(self.fig)
         self.axes, self.bones, self.markers, self.floors = [], [], [], []
@@ -149,9 +214,8 @@ class _Scene:
         self.caption = self.fig.suptitle("", fontsize=9)
         self.fig.subplots_adjust(left=0.0, right=1.0, bottom=0.0, top=0.88, wspace=0.0)
 
-    @staticmethod
-    def _floor(ax):
-        floor = Line3DCollection([], colors="#bbbbbb", linewidths=0.6)
+    def _floor(self, ax):
+        floor = self._lines_cls([], colors="#bbbbbb", linewidths=0.6)
         ax.add_collection3d(floor, autolim=False)
         return floor
 
@@ -198,7 +262,7 @@ def animate_skeletons(
     labels: Sequence[str] | None,
     path: str | os.PathLike,
     *,
-    fps: float = 30.0,
+    fps: float = DEFAULT_FPS,
     source_fps: float = 60.0,
     marked_joints: Sequence[int] = TRACKED_JOINTS,
     up_axis: str = "auto",
@@ -216,9 +280,10 @@ def animate_skeletons(
         frame).
       labels: a title per panel (None: "#0", "#1", ...).
       path: output; ``.gif`` (Pillow) or ``.mp4`` (needs ffmpeg).
-      fps: frame rate of the animation; frames are subsampled from ``source_fps`` by
-        round(source_fps / fps) (60 -> 30: every second frame). GIF frame times are whole
-        centiseconds, so 30 fps plays at 1/0.03 = 33 fps.
+      fps: frame rate asked for. A GIF frame lasts whole centiseconds (`gif_fps`): 25 fps
+        (the default) and 50 fps are exact, 30 fps becomes 33.3 fps (a warning states it).
+        Frame k shows the ``source_fps`` frame nearest to time k / rate (`frame_times`), so
+        the animation plays in real time. MP4 uses `fps` as given.
       marked_joints: joints drawn as markers (default: the tracked head and wrists).
       up_axis: "auto", "x", "y", "z" or with a sign ("-y"); see the module docstring.
       max_frames: cap on the number of animation frames (after subsampling).
@@ -233,15 +298,22 @@ def animate_skeletons(
     ext = os.path.splitext(path)[1].lower()
     if ext not in (".gif", ".mp4"):
         raise ValueError(f"animation path must end with .gif or .mp4, got {path!r}")
-    if ext == ".mp4" and not writers.is_available("ffmpeg"):
-        raise ValueError(
-            f"cannot write {path}: MP4 needs the ffmpeg executable on PATH (not found); "
-            "install ffmpeg or write a .gif instead"
+    require_matplotlib()
+    ffmpeg = ffmpeg_path() if ext == ".mp4" else None
+    if ext == ".mp4" and ffmpeg is None:
+        raise UserError(
+            f"cannot write {path}: MP4 needs ffmpeg (not on PATH): install ffmpeg, or "
+            "pip install 'bodiff-jax[viz]' (imageio-ffmpeg), or write a .gif instead"
         )
     if not (fps > 0 and source_fps > 0):
         raise ValueError(f"fps and source_fps must be positive, got {fps}, {source_fps}")
-    step = max(1, round(source_fps / fps))
-    out_fps = source_fps / step
+    out_fps, centis = gif_fps(fps) if ext == ".gif" else (float(fps), 0)
+    if ext == ".gif" and abs(out_fps - fps) > 1e-6:
+        import warnings
+
+        warnings.warn(f"{path}: a GIF frame lasts whole centiseconds: {fps:.4g} fps is shown "
+                      f"at {out_fps:.4g} fps ({centis} cs a frame); 25 or 50 fps are exact",
+                      stacklevel=2)
     scene = _Scene(
         sequences,
         labels,
@@ -253,15 +325,19 @@ def animate_skeletons(
         dpi=dpi,
         title=title,
     )
-    frames = list(range(0, scene.num_frames, step))
+    frames = frame_times(scene.num_frames, source_fps, out_fps)
     if max_frames is not None:
         if max_frames < 1:
             raise ValueError(f"max_frames must be >= 1, got {max_frames}")
         frames = frames[:max_frames]
     with fileio.atomic_path(path, suffix=ext) as tmp:
         if ext == ".gif":
-            _write_gif(scene, frames, str(tmp), out_fps)
+            _write_gif(scene, frames, str(tmp), centis)
         else:
+            import matplotlib
+            from matplotlib.animation import FFMpegWriter
+
+            matplotlib.rcParams["animation.ffmpeg_path"] = ffmpeg
             writer = FFMpegWriter(fps=out_fps)
             with writer.saving(scene.fig, str(tmp), dpi):
                 for f in frames:
@@ -270,10 +346,12 @@ def animate_skeletons(
     return path
 
 
-def _write_gif(scene: _Scene, frames: Sequence[int], path: str, fps: float) -> None:
+def _write_gif(scene: _Scene, frames: Sequence[int], path: str, centis: int) -> None:
     """Render frames on the Agg canvas and write them with Pillow, all frames mapped to the
     first frame's 128-colour palette (fast octree + nearest colour: ~10x faster than
     matplotlib's PillowWriter, which median-cuts every frame, and no palette flicker)."""
+    from PIL import Image
+
     canvas = scene.fig.canvas
     images: list[Image.Image] = []
     palette = None
@@ -289,7 +367,7 @@ def _write_gif(scene: _Scene, frames: Sequence[int], path: str, fps: float) -> N
         format="GIF",
         save_all=True,
         append_images=images[1:],
-        duration=round(1000.0 / fps),
+        duration=10 * centis,  # ms, a multiple of 10: stored exactly
         loop=0,
     )
 
@@ -366,6 +444,7 @@ def plot_per_joint_error(
         if not np.all(np.isfinite(a)):
             raise ValueError(f"errors[{label!r}]: contains NaN or inf")
         arrays[label] = a
+    Figure, FigureCanvasAgg, _ = _mpl()
     fig = Figure(figsize=(max(8.0, 0.45 * num + 2), 4.0), dpi=100)
     FigureCanvasAgg(fig)
     ax = fig.add_subplot(1, 1, 1)

@@ -4,7 +4,6 @@ import os
 
 import numpy as np
 import pytest
-from matplotlib.animation import writers
 from PIL import Image
 
 from bodiff_jax import viz
@@ -33,11 +32,11 @@ def test_detect_up_axis():
 def test_gif_has_the_expected_frames(tmp_path):
     a = walking(t=12)
     b = a + np.array([0.05, 0, 0])
-    path = viz.animate_skeletons([a, b], ["GT", "pred"], tmp_path / "anim.gif", fps=30, dpi=40)
+    path = viz.animate_skeletons([a, b], ["GT", "pred"], tmp_path / "anim.gif", fps=20, dpi=40)
     assert path.endswith("anim.gif")
     with Image.open(path) as im:
         assert im.format == "GIF"
-        assert im.n_frames == 6  # 12 frames at 60 fps shown at 30 fps: every second frame
+        assert im.n_frames == 4  # 12 frames at 60 fps shown at 20 fps: every third frame
         assert im.size[0] > im.size[1]  # two panels side by side
     assert os.listdir(tmp_path) == ["anim.gif"]  # no temporary left behind
 
@@ -66,7 +65,7 @@ def test_animation_errors(tmp_path):
         viz.animate_skeletons([a, a], ["x"], tmp_path / "a.gif")
     with pytest.raises(ValueError, match="up_axis"):
         viz.animate_skeletons([a], ["x"], tmp_path / "a.gif", up_axis="w")
-    if not writers.is_available("ffmpeg"):
+    if viz.ffmpeg_path() is None:
         with pytest.raises(ValueError, match="ffmpeg"):
             viz.animate_skeletons([a], ["x"], tmp_path / "a.mp4")
     assert os.listdir(tmp_path) == []

@@ -1,64 +1,67 @@
-"""`bodiff sample`: full-body motion from a trained model for one input.
+"""`bodiff sample`: full-body motion from a trained model or the official weights for one input.
 
     bodiff sample --checkpoint runs/demo/bodiffusion --input walk_poses.npz      # AMASS file
+    bodiff sample --checkpoint ema_0.9999_600000.pt --input sparse.npy           # official
     bodiff sample --checkpoint runs/tiny --input sparse.npy --out pred.npz --gif pred.gif
-    bodiff sample --checkpoint runs/tiny --input walk_poses.npz --bvh walk.bvh \\
-        --amass-npz walk_pred.npz
+    bodiff sample --checkpoint runs/tiny --input walk_poses.npz --bvh walk.bvh --amass-npz w.npz
 
---input is either an AMASS .npz (a `poses` key: it is loaded at 60 fps, run through the body
-model and turned into the 54-D sparse signal of head and hands, REFERENCE §4; frame 0 only
-feeds the first velocity, so the output has N - 1 frames) or a (T, 54) sparse signal as .npy,
-or .npz with a `sparse` key (or a single array). The model's local rotations go through FK and
-the body is placed with its head on the tracked head.
+--checkpoint: a training workdir, its checkpoints/ folder, one step folder, or the official
+BoDiffusion weights (a .pt state dict, read with the torch extra, or an .npz of it): these are
+sampled as the official test script does (official DiT, eps prediction, sampler "official",
+50 steps, windows of 41 frames every 20).
+
+--input is an AMASS .npz (a `poses` key: loaded at 60 fps, run through the body model and
+turned into the 54-D signal of head and hands; frame 0 only feeds the first velocity, so the
+output has N - 1 frames), or a (T, 54) signal as .npy, or .npz with a `sparse` key (or a single
+array); `bodiff signal` makes one from an AMASS or BVH file. The models are trained in the
+Z-up AMASS world at 60 fps: --up auto checks a signal's up axis (the head's up vector and its
+height over the wrists), says what it found, and turns a Y-up signal to Z-up.
 
 --out (default <input stem>_pred.npz in the current directory) holds rot6d (T, 22, 6),
 local_rotmats (T, 22, 3, 3), pose_aa (T, 22, 3), positions (T, 22, 3) world joints, trans (T, 3)
 root translation, sparse (T, 54), fps. --bvh writes a BVH (Blender: File > Import > BVH),
 --amass-npz an AMASS-layout .npz, --gif an animation (with the ground truth beside it for an
 AMASS input). For an AMASS input the metrics against the file's own motion are printed.
+Every output path is checked before sampling starts.
 """
 
 from __future__ import annotations
 
-import argparse
 import sys
 import zipfile
 from pathlib import Path
 
 import numpy as np
 
+from bodiff_jax.commands import _common as C
+from bodiff_jax.errors import UserError
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="bodiff sample", description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter,
-                                epilog="\n\n".join(__doc__.split("\n\n")[1:]))
-    p.add_argument("--checkpoint", required=True, metavar="DIR",
-                   help="training workdir, its checkpoints/ dir, or one step dir")
-    p.add_argument("--input", required=True, metavar="FILE",
-                   help="AMASS .npz, or a (T, 54) sparse signal .npy / .npz")
-    p.add_argument("--out", default=None, metavar="NPZ", help="predictions (.npz)")
-    p.add_argument("--bvh", default=None, metavar="FILE", help="also write a BVH")
-    p.add_argument("--bvh-axes", choices=("auto", "z-up", "y-up"), default="auto",
-                   help="world up axis of the motion; z-up (AMASS) is rotated to BVH's Y-up "
-                        "(default auto: from the data)")
-    p.add_argument("--amass-npz", default=None, metavar="FILE",
-                   help="also write an AMASS-layout .npz")
-    p.add_argument("--gif", default=None, metavar="FILE", help="also write an animation "
-                   "(.gif, or .mp4 with ffmpeg)")
-    p.add_argument("--gif-frames", type=int, default=300,
-                   help="animation frames at most (30 fps; default %(default)s)")
-    p.add_argument("--body-model", default="default", metavar="PATH",
-                   help="body model: 'default' or an SMPL-H .npz/.pkl (for an AMASS input "
-                        "and for FK)")
-    p.add_argument("--steps", type=int, default=50, help="sampling steps (default 50)")
-    p.add_argument("--sampler", choices=("official", "ddim", "ddpm"), default="official")
-    p.add_argument("--stride", type=int, default=None,
-                   help="frames between window starts (default 20 at W = 41)")
+
+def build_parser():
+    first, examples, notes = C.split_doc(__doc__)
+    p = C.make_parser("bodiff sample", first, examples, notes=notes, parents=(
+        C.checkpoint_options(), C.sampling_options(), C.gif_options(frames=300),
+        C.progress_options()))
+    io = p.add_argument_group("input and output")
+    io.add_argument("--input", required=True, metavar="FILE",
+                    help="AMASS .npz, or a (T, 54) sparse signal .npy / .npz")
+    io.add_argument("--up", choices=("auto", "z", "y"), default="auto",
+                    help="up axis of a (T, 54) signal: auto (detected and said; Y-up is "
+                         "turned to Z-up), z (as is), y (turned to Z-up)")
+    io.add_argument("--out", default=None, metavar="NPZ",
+                    help="predictions (.npz; default <input stem>_pred.npz here)")
+    io.add_argument("--bvh", default=None, metavar="FILE", help="also write a BVH")
+    io.add_argument("--bvh-axes", choices=("auto", "z-up", "y-up"), default="auto",
+                    help="world up axis of the motion; z-up (AMASS) is rotated to BVH's Y-up "
+                         "(auto: from the data)")
+    io.add_argument("--amass-npz", default=None, metavar="FILE",
+                    help="also write an AMASS-layout .npz")
+    io.add_argument("--body-model", default="default", metavar="PATH",
+                    help="body model: 'default' or an SMPL-H .npz/.pkl (for an AMASS input "
+                         "and for FK)")
+    io.add_argument("--max-frames", type=int, default=None, metavar="N",
+                    help="use only the first N frames")
     p.add_argument("--ik-steps", type=int, default=0, help="AvatarPoser hand IK steps")
-    p.add_argument("--max-frames", type=int, default=None, metavar="N",
-                   help="use only the first N frames")
-    p.add_argument("--raw-params", action="store_true", help="raw instead of EMA parameters")
-    p.add_argument("--seed", type=int, default=0)
     return p
 
 
@@ -69,16 +72,16 @@ def read_input(path: str | Path, body_model) -> dict:
 
     path = Path(path)
     if not path.is_file():
-        raise ValueError(f"{path}: no such file")
+        raise UserError(f"{path}: no such file")
     suffix = path.suffix.lower()
     if suffix == ".npy":
         try:
             arr = np.load(path, allow_pickle=False)
         except (OSError, ValueError) as err:
-            raise ValueError(f"{path}: not a readable .npy ({err})") from err
+            raise UserError(f"{path}: not a readable .npy ({err})") from err
         return {"sparse": _check_sparse(arr, path)}
     if suffix != ".npz":
-        raise ValueError(f"{path}: expected an AMASS .npz or a (T, 54) .npy/.npz")
+        raise UserError(f"{path}: expected an AMASS .npz or a (T, 54) .npy/.npz")
     try:
         with np.load(path, allow_pickle=False) as z:
             keys = list(z.files)
@@ -87,12 +90,15 @@ def read_input(path: str | Path, body_model) -> dict:
                     return {"sparse": _check_sparse(z["sparse"], path, "sparse")}
                 if len(keys) == 1:
                     return {"sparse": _check_sparse(z[keys[0]], path, keys[0])}
-                raise ValueError(f"{path}: neither an AMASS file ('poses') nor a sparse signal "
+                raise UserError(f"{path}: neither an AMASS file ('poses') nor a sparse signal "
                                  f"('sparse' or a single array); keys: {keys}")
     except (OSError, EOFError, zipfile.BadZipFile) as err:
-        raise ValueError(f"{path}: not a readable .npz ({err})") from err
-    seq = load_amass_sequence(path)  # raises AmassFormatError / SkipSequence (ValueErrors)
-    prepared = prepare_sequence(seq, body_model)
+        raise UserError(f"{path}: not a readable .npz ({err})") from err
+    try:
+        seq = load_amass_sequence(path)
+        prepared = prepare_sequence(seq, body_model)
+    except ValueError as err:  # AmassFormatError / SkipSequence
+        raise UserError(str(err)) from err
     return {"sparse": prepared["sparse"], "gt": prepared}
 
 
@@ -100,12 +106,12 @@ def _check_sparse(arr, path, key: str | None = None) -> np.ndarray:
     arr = np.asarray(arr)
     where = f"{path}" + (f"[{key!r}]" if key else "")
     if arr.ndim != 2 or arr.shape[1] != 54 or arr.shape[0] < 1:
-        raise ValueError(f"{where}: expected a sparse signal of shape (T, 54), got {arr.shape}")
+        raise UserError(f"{where}: expected a sparse signal of shape (T, 54), got {arr.shape}")
     if not np.issubdtype(arr.dtype, np.floating):
-        raise ValueError(f"{where}: expected floats, got {arr.dtype}")
+        raise UserError(f"{where}: expected floats, got {arr.dtype}")
     if not np.all(np.isfinite(arr)):
         bad = np.argwhere(~np.isfinite(arr))[0]
-        raise ValueError(f"{where}: non-finite value at frame {bad[0]}, feature {bad[1]}")
+        raise UserError(f"{where}: non-finite value at frame {bad[0]}, feature {bad[1]}")
     return arr.astype(np.float32)
 
 
@@ -117,6 +123,25 @@ def _up_axis(positions: np.ndarray) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    say = (lambda m: None) if args.quiet else (
+        lambda m: print(f"bodiff sample: {m}", file=sys.stderr, flush=True))
+    # Preflight: everything that would fail after sampling is checked first.
+    C.positive("--steps", args.steps)
+    C.positive("--stride", args.stride)
+    C.positive("--max-frames", args.max_frames)
+    C.positive("--gif-frames", args.gif_frames)
+    if args.ik_steps < 0:
+        raise UserError(f"--ik-steps must be >= 0, got {args.ik_steps}")
+    if not Path(args.input).is_file():
+        raise UserError(f"--input {args.input}: no such file")
+    out = Path(args.out) if args.out else Path.cwd() / f"{Path(args.input).stem}_pred.npz"
+    if out.suffix != ".npz":
+        out = out.with_suffix(".npz")
+    C.check_writable(out, "--out")
+    C.check_writable(args.bvh, "--bvh")
+    C.check_writable(args.amass_npz, "--amass-npz")
+    C.check_animation_path(args.gif)
+
     import jax
 
     from bodiff_jax import evaluate as E
@@ -125,34 +150,32 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         body_model = load_body_model(args.body_model)
-        params, cfg, step_dir = E.load_model(args.checkpoint, use_ema=not args.raw_params)
-        inp = read_input(args.input, body_model)
-    except (ValueError, FileNotFoundError) as err:
-        print(f"bodiff sample: error: {err}", file=sys.stderr)
-        return 2
+    except (OSError, ValueError) as err:
+        raise UserError(f"--body-model {args.body_model}: {err}") from err
+    model = C.resolve_model(args.checkpoint, use_ema=not args.no_ema, say=say)
+    params, cfg = model.params, model.config
+    inp = read_input(args.input, body_model)
     sparse = inp["sparse"]
     gt = inp.get("gt")
+    if gt is None:
+        from bodiff_jax.commands.signal import to_training_frame
+
+        sparse = to_training_frame(sparse, args.up, where=args.input, say=say)
     if args.max_frames is not None:
-        if args.max_frames < 1:
-            print("bodiff sample: error: --max-frames must be >= 1", file=sys.stderr)
-            return 2
         sparse = sparse[: args.max_frames]
         if gt is not None:
             gt = {k: v[: args.max_frames] for k, v in gt.items()}
     offsets = np.asarray(body_model.rest_offsets(None), np.float32)
     method = E.method_name(cfg)
-    print(f"bodiff sample: {method} ({step_dir}) on {args.input}: {len(sparse)} frames",
-          file=sys.stderr, flush=True)
+    say(f"{method} ({model.describe()}) on {args.input}: {len(sparse)} frames"
+        + ("" if E.is_regressor(cfg) else f"; sampler {args.sampler}, {args.steps} steps"))
     pred6d = E.predict_sequence(params, cfg, sparse, jax.random.key(args.seed),
                                 steps=args.steps, stride=args.stride, sampler=args.sampler,
                                 ik_steps=args.ik_steps, rest_offsets=offsets)
     placed = E.place_prediction(np.asarray(pred6d), sparse, offsets)
 
-    out = Path(args.out) if args.out else Path.cwd() / f"{Path(args.input).stem}_pred.npz"
-    if out.suffix != ".npz":
-        out = out.with_suffix(".npz")
     fileio.write_npz(out, {**placed, "sparse": sparse, "fps": np.asarray(60.0),
-                    "method": np.asarray(method), "checkpoint": np.asarray(str(step_dir))})
+                    "method": np.asarray(method), "checkpoint": np.asarray(str(model.source))})
     print(f"wrote {out}")
     if gt is not None and len(sparse) >= 4:
         from bodiff_jax.metrics import metrics_markdown, motion_metrics
@@ -178,8 +201,8 @@ def main(argv: list[str] | None = None) -> int:
 
         seqs = [placed["positions"]] + ([np.asarray(gt["positions"])] if gt is not None else [])
         labels = [method] + (["ground truth"] if gt is not None else [])
-        viz.animate_skeletons(seqs, labels, args.gif, fps=30.0, max_frames=args.gif_frames,
-                              title=Path(args.input).name)
+        viz.animate_skeletons(seqs, labels, args.gif, fps=viz.DEFAULT_FPS,
+                              max_frames=args.gif_frames, title=Path(args.input).name)
         print(f"wrote {args.gif}")
     return 0
 

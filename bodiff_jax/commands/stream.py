@@ -5,13 +5,16 @@
     bodiff stream --checkpoint runs/tiny --udp 127.0.0.1:9000      # one JSON per datagram
     bodiff stream --checkpoint runs/tiny --input session.csv --realtime --gif session.gif
     bodiff stream --checkpoint runs/tiny --convention unity --calibrate 1.0 --out poses.jsonl
+    bodiff stream --checkpoint model.pt --mode fast --udp 127.0.0.1:9000 --osc 127.0.0.1:9001
 
 Tracker records (layouts: `bodiff_jax.vr.records`) in the device convention `--convention`
 (`bodiff_jax.vr.conventions`) come from stdin, loopback UDP, a recorded file or a synthetic
 motion (`bodiff_jax.vr.sources`, `.synthetic`), are resampled to `--fps` with dropped devices
 interpolated / held / flagged lost (`.resample`), and go through `.pipeline.StreamPipeline`
 (adapter -> 54-D signal -> Streamer -> FK); one pose record a frame goes to stdout or --out as
-JSON lines or npy-stream (`.sinks`, which documents both). --out is written as the stream goes
+JSON lines or npy-stream (`.sinks`, which documents both), and with --osc as OSC messages
+over UDP, one a frame (layout: docs/STREAM_OUTPUT.md and `bodiff_jax.vr.sinks.OscSender`).
+--checkpoint takes a training workdir, a step folder, or official weights (.pt / .npz). --out is written as the stream goes
 (flushed per record: it can be followed live, and an interrupted run leaves the complete
 records so far), not atomically. Bad input is reported on stderr and skipped; stderr also gets
 a running latency line every --latency-every frames and a summary at the end.
@@ -33,6 +36,8 @@ from typing import Any
 import numpy as np
 
 from bodiff_jax import vr
+from bodiff_jax.commands import _common as C
+from bodiff_jax.errors import UserError
 from bodiff_jax.vr import records, sinks, sources
 from bodiff_jax.vr.latency import LatencyMeter
 from bodiff_jax.vr.pipeline import StreamPipeline, run_frames, stream_records, warm_up
@@ -62,33 +67,27 @@ def _floats3(text: str) -> tuple[float, float, float]:
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="bodiff stream",
-        description="Online full-body poses from VR tracker frames (HMD + controllers): JSON "
-        "lines on stdin, UDP datagrams, or a recorded session; one pose per frame out.",
-        epilog="Record layouts: see bodiff_jax/vr/records.py; conventions and calibration: "
-        "bodiff_jax/vr/conventions.py, calibration.py; output formats: bodiff_jax/vr/sinks.py.",
-    )
-    m = p.add_argument_group("model")
-    src = m.add_mutually_exclusive_group(required=True)
-    src.add_argument("--checkpoint", metavar="DIR", help="a training workdir or checkpoint step")
-    src.add_argument("--random-tiny", action="store_true",
-                     help="a tiny DiT with random weights (demo and tests; poses are noise)")
-    m.add_argument("--no-ema", action="store_true", help="use the raw params, not the EMA")
+    first, examples, notes = C.split_doc(__doc__)
+    notes += ("\n\nRecord layouts: bodiff_jax/vr/records.py; conventions and calibration: "
+              "bodiff_jax/vr/conventions.py, calibration.py; output formats: "
+              "bodiff_jax/vr/sinks.py, docs/STREAM_OUTPUT.md.")
+    p = C.make_parser("bodiff stream", first, examples, notes=notes, parents=(
+        C.checkpoint_options(required=False, title="model (--checkpoint or --random-tiny)"),
+        C.sampling_options(stride=False), C.gif_options(frames=900)))
+    m = p.add_argument_group("streaming")
+    m.add_argument("--random-tiny", action="store_true",
+                   help="a tiny DiT with random weights (demo and tests; poses are noise)")
     m.add_argument("--mode", choices=("paper", "fast", "fast-bf16"), default=None,
                    help="a Streamer preset (inference.STREAMER_MODES); it sets --steps, "
                         "--warm-start, --warm-start-frac and --compute-dtype. fast: one network "
                         "call a frame (60 fps for the official model on 2 CPU cores)")
-    m.add_argument("--steps", type=int, default=50, help="respaced diffusion steps (default 50)")
     m.add_argument("--compute-dtype", default="float32", choices=("float32", "bfloat16"),
                    help="GEMM operand dtype (bfloat16: faster, ~0.1 degree from float32)")
-    m.add_argument("--sampler", default="official", choices=("official", "ddim", "ddpm"))
     m.add_argument("--eta", type=float, default=0.0, help="DDIM eta")
     m.add_argument("--warm-start", action="store_true",
                    help="fast mode: start each window from the previous one, noised part-way")
     m.add_argument("--warm-start-frac", type=float, default=0.3,
-                   help="fraction of the reverse steps a warm start runs (default 0.3)")
-    m.add_argument("--seed", type=int, default=0, help="sampling seed (and --random-tiny init)")
+                   help="fraction of the reverse steps a warm start runs")
     m.add_argument("--no-warmup", action="store_true",
                    help="do not compile before the first frame (the first pose is then slow)")
 
@@ -99,19 +98,22 @@ def _parser() -> argparse.ArgumentParser:
     isrc.add_argument("--synthetic", type=int, metavar="SEED",
                       help="a synthetic motion rendered into --convention as input (with "
                       "--calibrate: after that long of the calibration pose)")
-    i.add_argument("--synthetic-seconds", type=float, default=4.0)
+    i.add_argument("--synthetic-seconds", type=float, default=4.0,
+                   help="length of the --synthetic motion")
     i.add_argument("--realtime", action="store_true",
                    help="replay --input/--synthetic at its own speed (default: fast as possible)")
     i.add_argument("--allow-remote", action="store_true", help="allow a non-loopback --udp host")
     i.add_argument("--idle-timeout", type=float, default=None,
                    help="UDP: stop after this many seconds without a datagram")
-    i.add_argument("--input-format", default="auto", choices=FORMATS)
-    i.add_argument("--convention", default="openxr", choices=vr.CONVENTIONS)
+    i.add_argument("--input-format", default="auto", choices=FORMATS, help="record format")
+    i.add_argument("--convention", default="openxr", choices=vr.CONVENTIONS,
+                   help="device axes and quaternion conventions")
     i.add_argument("--up", help="generic convention: the up axis (+x, -y, +z, ...)")
     i.add_argument("--forward", help="generic convention: the forward axis")
     i.add_argument("--quat-order", choices=vr.QUAT_ORDERS,
                    help="order of quaternion lists (default: xyzw for openxr/unity, else wxyz)")
-    i.add_argument("--time-unit", default="s", choices=tuple(records.TIME_UNITS))
+    i.add_argument("--time-unit", default="s", choices=tuple(records.TIME_UNITS),
+                   help="unit of the records' 't' field")
     i.add_argument("--input-fps", type=float, default=60.0,
                    help="frame rate of records without a 't' field")
     i.add_argument("--fps", type=float, default=60.0, help="model frame rate (training: 60)")
@@ -125,11 +127,12 @@ def _parser() -> argparse.ArgumentParser:
     c.add_argument("--calibrate", type=float, default=0.0, metavar="SECONDS",
                    help="estimate scale, yaw and device rotation offsets from the first SECONDS "
                    "of a user standing still (see --calibration-pose)")
-    c.add_argument("--calibration-pose", default="T", choices=("T", "A"))
+    c.add_argument("--calibration-pose", default="T", choices=("T", "A"),
+                   help="the pose held while calibrating")
     c.add_argument("--scale-from", default="head", choices=("head", "span"),
                    help="calibrated scale from the head height (floor known) or the wrist span")
     c.add_argument("--calibration", metavar="FILE", help="a calibration JSON to apply")
-    c.add_argument("--save-calibration", metavar="FILE")
+    c.add_argument("--save-calibration", metavar="FILE", help="write the calibration JSON")
     c.add_argument("--scale", type=float, help="height scale (default height / user height)")
     c.add_argument("--height", type=float, help="user stature in metres (sets the scale)")
     c.add_argument("--yaw-deg", type=float, help="heading correction about the up axis")
@@ -143,16 +146,23 @@ def _parser() -> argparse.ArgumentParser:
 
     o = p.add_argument_group("output")
     o.add_argument("--out", metavar="FILE", help="write records here (default stdout)")
-    o.add_argument("--format", default="jsonl", choices=("jsonl", "npy-stream"))
-    o.add_argument("--rotations", default="6d", choices=sinks.ROTATIONS)
-    o.add_argument("--positions-frame", default="training", choices=sinks.POSITION_FRAMES)
+    o.add_argument("--format", default="jsonl", choices=("jsonl", "npy-stream"),
+                   help="record format of --out / stdout")
+    o.add_argument("--rotations", default="6d", choices=sinks.ROTATIONS,
+                   help="rotation layout of the records (and of --osc)")
+    o.add_argument("--positions-frame", default="training", choices=sinks.POSITION_FRAMES,
+                   help="joint positions in the training world or the device's")
     o.add_argument("--digits", type=int, default=6, help="jsonl: decimals kept")
-    o.add_argument("--gif", metavar="PATH", help="a skeleton animation (.gif/.mp4) at the end")
-    o.add_argument("--gif-max-frames", type=int, default=900)
+    o.add_argument("--osc", metavar="HOST:PORT", default=None,
+                   help="also send one OSC message a frame over UDP (python-osc; layout in "
+                        "docs/STREAM_OUTPUT.md); loopback unless --allow-remote")
+    o.add_argument("--osc-address", default=sinks.OSC_ADDRESS, metavar="PATH",
+                   help="OSC address of the pose messages")
     o.add_argument("--max-frames", type=int, help="stop after this many poses")
     o.add_argument("--latency-every", type=int, default=60,
                    help="print the running latency every N frames (0: only the summary)")
     o.add_argument("--quiet", action="store_true", help="no messages but errors and the summary")
+    C.add_alias(o, "--no-progress", "--quiet", "quiet", flag=True)
     return p
 
 
@@ -163,7 +173,7 @@ def build_adapter(args) -> vr.DeviceAdapter:
                                              right=args.right_offset)
     cal = vr.Calibration.load(args.calibration) if args.calibration else vr.Calibration()
     if args.scale is not None and args.height is not None:
-        raise ValueError("give --scale or --height, not both")
+        raise UserError("give --scale or --height, not both")
     changes: dict[str, Any] = {}
     if args.scale is not None:
         changes["scale"] = args.scale
@@ -190,12 +200,15 @@ def load_model(args):
         cfg = DiTConfig.tiny()
         params = models.init_params(jax.random.key(args.seed), cfg)
         return params, cfg, DiffusionConfig(), f"random tiny DiT (seed {args.seed})"
-    from bodiff_jax.checkpoint import load_for_inference
+    model = C.resolve_model(args.checkpoint, use_ema=not args.no_ema, say=_log)
+    from bodiff_jax.models import DiTConfig
 
-    ema, params, exp = load_for_inference(args.checkpoint)
-    which = "params" if args.no_ema else "EMA params"
-    chosen = params if args.no_ema else ema
-    return chosen, exp.model, exp.diffusion, f"{args.checkpoint} ({which})"
+    if not isinstance(model.config.model, DiTConfig):
+        raise UserError(f"--checkpoint {args.checkpoint}: stream needs a BoDiffusion DiT, "
+                        f"this is {type(model.config.model).__name__}")
+    which = "" if model.kind == "official" else (
+        " (params)" if args.no_ema else " (EMA params)")
+    return model.params, model.config.model, model.config.diffusion, model.describe() + which
 
 
 def make_streamer(args, params, model_config, diffusion_config):
@@ -225,6 +238,8 @@ def apply_mode(args) -> None:
 def main(argv: list[str] | None = None) -> int:
     parser = _parser()
     args = parser.parse_args(argv)
+    if (args.checkpoint is None) == (not args.random_tiny):
+        parser.error("give one of --checkpoint PATH or --random-tiny")
     apply_mode(args)
     if args.steps < 1:
         parser.error(f"--steps must be >= 1, got {args.steps}")
@@ -232,24 +247,31 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--convention generic needs --up and --forward (e.g. --up +z --forward +x)")
     if args.realtime and not (args.input or args.synthetic is not None):
         parser.error("--realtime applies to --input or --synthetic")
-    if args.gif and not args.gif.lower().endswith((".gif", ".mp4")):
-        parser.error(f"--gif must end with .gif or .mp4, got {args.gif!r}")
+    C.positive("--gif-frames", args.gif_frames)
+    C.positive("--max-frames", args.max_frames)
+    C.check_animation_path(args.gif)
+    C.check_writable(args.out, "--out")
+    C.check_writable(args.save_calibration, "--save-calibration")
     say: Callable[[str], None] = (lambda m: None) if args.quiet else _log
+    if args.input and not os.path.isfile(args.input):
+        raise UserError(f"--input {args.input}: no such file")
+    if args.calibration and not os.path.isfile(args.calibration):
+        raise UserError(f"--calibration {args.calibration}: no such file")
+    osc = None
     try:
         adapter = build_adapter(args)
-        if args.input and not os.path.isfile(args.input):
-            raise ValueError(f"--input {args.input}: no such file")
+        if args.osc:
+            osc = sinks.OscSender(args.osc, address=args.osc_address,
+                                  allow_remote=args.allow_remote)
         udp = (UdpSource(args.udp, allow_remote=args.allow_remote,
                          idle_timeout=args.idle_timeout, on_message=say) if args.udp else None)
+    except UserError:
+        raise
     except (ValueError, OSError) as err:
-        _log(f"error: {err}")
-        return 2
+        raise UserError(str(err)) from err
+    args.osc_sender = osc
 
-    try:
-        params, model_config, diffusion_config, desc = load_model(args)
-    except (FileNotFoundError, ValueError) as err:
-        _log(f"error: {err}")
-        return 2
+    params, model_config, diffusion_config, desc = load_model(args)
     streamer = make_streamer(args, params, model_config, diffusion_config)
     say(f"model: {desc}; sampler {args.sampler}, steps {args.steps}"
         + (f", warm start {args.warm_start_frac:g}" if args.warm_start else "")
@@ -261,6 +283,9 @@ def main(argv: list[str] | None = None) -> int:
     with contextlib.ExitStack() as stack:
         if udp is not None:
             stack.callback(udp.close)
+        if osc is not None:
+            stack.callback(osc.close)
+            say(f"sending OSC {args.osc_address} to {osc.host}:{osc.port}")
         return _run(args, adapter, streamer, udp, records.Messages(say), say, stack)
 
 
@@ -326,6 +351,8 @@ def _run(args, adapter, streamer, udp, messages, say, stack) -> int:
         for rec in stream_records(pipeline, frames, max_records=args.max_frames,
                                   pacer=sources.RealtimePacer() if args.realtime else None):
             writer.write(rec)
+            if args.osc_sender is not None:
+                args.osc_sender.send(rec, conv)
             meter.add(model=rec.compute_ms, pipeline=rec.pipeline_ms)
             count += 1
             if args.gif:
@@ -336,9 +363,10 @@ def _run(args, adapter, streamer, udp, messages, say, stack) -> int:
         _log("interrupted")
     except BrokenPipeError:
         return 0
+    except UserError:
+        raise
     except ValueError as err:  # a bad CSV header and the like
-        _log(f"error: {err}")
-        return 2
+        raise UserError(str(err)) from err
     writer.close()
 
     lat = ", ".join(f"{k} mean {v['mean_ms']:.1f} ms, p95 {v['p95_ms']:.1f} ms"
@@ -348,8 +376,8 @@ def _run(args, adapter, streamer, udp, messages, say, stack) -> int:
         from bodiff_jax.viz import animate_skeletons
 
         path = animate_skeletons([np.stack(gif_positions)], ["streamed"], args.gif,
-                                 fps=min(30.0, args.fps), source_fps=args.fps,
-                                 max_frames=args.gif_max_frames)
+                                 fps=25.0, source_fps=args.fps,
+                                 max_frames=args.gif_frames)
         say(f"wrote {path}")
     return 0
 

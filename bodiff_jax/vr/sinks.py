@@ -1,4 +1,4 @@
-"""Output sinks of a pose stream: JSON lines and the npy-stream binary format.
+"""Output sinks of a pose stream: JSON lines, the npy-stream binary format, and OSC.
 
 One record a frame:
 * JSON lines (`JsonlWriter`): ``{"frame": k, "t": seconds, "status": {"head": "ok",
@@ -12,6 +12,12 @@ One record a frame:
   frames), then one record per frame of ``record_floats`` little-endian float32 values: frame
   index, t - t0 (seconds), status (3 codes: 0 ok, 1 interpolated, 2 held, 3 lost), compute_ms,
   rotations (22 x 6 or 22 x 3), positions (22 x 3). `read_npy_stream` reads it back.
+* OSC (`OscSender`, python-osc, the `osc` extra): one UDP message a frame to HOST:PORT at the
+  address ``/bodiff/pose`` (``--osc-address``), arguments in this order: frame (int32), t
+  (float32, seconds), status of head, left, right (3 int32: 0 ok, 1 interpolated, 2 held, 3
+  lost), compute_ms (float32), rotations (22 x 6 float32 for 6D, or 22 x 3 axis-angle radians,
+  joint-major: joint 0's values first), positions (22 x 3 float32, metres, joint-major): 204
+  arguments with 6D, 138 with axis-angle. docs/STREAM_OUTPUT.md has the same table.
 
 Writers flush per record (a live stream can be followed; an interrupted run leaves the complete
 records so far), so they write to an open stream, not atomically.
@@ -34,6 +40,7 @@ from bodiff_jax.vr.pipeline import PoseRecord
 from bodiff_jax.vr.resample import STATUS_NAMES
 
 NPY_STREAM_MAGIC = b"BDSTRM01"
+OSC_ADDRESS = "/bodiff/pose"
 ROTATIONS = ("6d", "aa")
 POSITION_FRAMES = ("training", "device")
 
@@ -150,3 +157,46 @@ def read_npy_stream(source: str | os.PathLike | bytes) -> tuple[dict, dict[str, 
         out[f["name"]] = arr.reshape((-1, *f["shape"])) if f["shape"] else arr[:, 0]
         col += size
     return header, out
+
+
+class OscSender:
+    """One OSC message a frame over UDP (layout in the module docstring).
+
+    spec: "HOST:PORT"; a non-loopback host is refused unless allow_remote (it sends the user's
+    motion over the network). Needs python-osc (`pip install 'bodiff-jax[osc]'`)."""
+
+    def __init__(self, spec: str, *, address: str = OSC_ADDRESS, allow_remote: bool = False):
+        from bodiff_jax.errors import UserError
+        from bodiff_jax.vr.sources import parse_host_port
+
+        try:
+            from pythonosc.udp_client import SimpleUDPClient
+        except ImportError:
+            raise UserError("--osc needs python-osc: pip install 'bodiff-jax[osc]'") from None
+        if not address.startswith("/") or any(c in address for c in " #*,?[]{}"):
+            raise UserError(f"--osc-address {address!r}: an OSC address starts with '/' and has "
+                            "no spaces or pattern characters")
+        try:
+            self.host, self.port = parse_host_port(spec, allow_remote=allow_remote)
+        except ValueError as err:
+            raise UserError(str(err).replace("--udp", "--osc")) from err
+        self.address = address
+        self._client = SimpleUDPClient(self.host, self.port)
+        self.sent = 0
+
+    @staticmethod
+    def arguments(rec: PoseRecord, conv: RecordConverter) -> list:
+        """The message's arguments for one record (ints and floats, see the docstring)."""
+        rot = np.asarray(conv.rot(rec), np.float32).reshape(-1)
+        pos = np.asarray(conv.positions(rec), np.float32).reshape(-1)
+        return ([int(rec.frame), float(rec.t)] + [int(s) for s in rec.status]
+                + [float(rec.compute_ms)] + rot.tolist() + pos.tolist())
+
+    def send(self, rec: PoseRecord, conv: RecordConverter) -> None:
+        self._client.send_message(self.address, self.arguments(rec, conv))
+        self.sent += 1
+
+    def close(self) -> None:
+        sock = getattr(self._client, "_sock", None)
+        if sock is not None:
+            sock.close()

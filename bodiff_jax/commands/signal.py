@@ -1,0 +1,286 @@
+"""`bodiff signal`: the (T, 54) sparse signal that `bodiff sample --input` takes, from an AMASS
+.npz or a BVH file, in the training frame (the Z-up AMASS world, 60 fps).
+
+    bodiff signal --from walk_poses.npz --out walk_sparse.npy
+    bodiff signal --from take.bvh --out take_sparse.npy
+    bodiff signal --from take.bvh --joints Head,LeftHand,RightHand --scale 0.01 --out s.npy
+    bodiff sample --checkpoint model.pt --input take_sparse.npy --out take_pred.npz
+
+AMASS: the `poses` / `trans` of the file at 60 fps (120 fps taken every second frame, other
+rates resampled) through the body model (--body-model: the SMPL-H model the data comes with;
+'default' = the built-in skeleton), as training data is prepared. BVH: forward kinematics of
+the file's skeleton; the head and wrist joints are found by name (SMPL names, or Head /
+LeftHand / RightHand and the like; --joints names them); the file's rest pose (every channel
+zero) is taken as the SMPL rest pose (standing, arms out, facing +Z, Y up), its world is
+turned from --bvh-up (default y, as BVH tools write) to the Z-up training world, lengths are
+multiplied by --scale (default 0.01: centimetres), and the frames resampled to 60 fps.
+Frame 0 only feeds the first velocity: N frames in give N - 1 signal frames.
+
+The 54 columns: global 6D of head, left wrist, right wrist (first two columns of each
+rotation matrix), their 6D frame-to-frame rotations inv(R_t-1) R_t, their positions (m), and
+their position deltas p_t - p_t-1.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from bodiff_jax.commands import _common as C
+from bodiff_jax.errors import UserError
+
+TRAINING_FPS = 60.0
+# Y-up -> Z-up (x, y, z) -> (x, -z, y): a rotation (det +1) about +X by +90 degrees.
+Y_UP_TO_Z_UP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+_AXIS_NAMES = "XYZ"
+BVH_JOINT_NAMES = {  # lower-cased candidates, first match wins
+    "head": ("head",),
+    "left": ("left_wrist", "leftwrist", "lefthand", "l_wrist", "lwrist", "left_hand",
+             "lhand", "l_hand", "mixamorig:lefthand"),
+    "right": ("right_wrist", "rightwrist", "righthand", "r_wrist", "rwrist", "right_hand",
+              "rhand", "r_hand", "mixamorig:righthand"),
+}
+
+
+# ---------------------------------------------------------------------------------------------
+# The up axis of a sparse signal
+
+
+def signal_up_axis(sparse: np.ndarray) -> tuple[int, dict[str, float]]:
+    """(axis 0/1/2, evidence) of the world's up axis in a (T, 54) signal.
+
+    The head's local Y axis (columns 3:6, the head rotation's second column) points up in the
+    world for an upright head, and the head sits above the wrists; both are averaged over the
+    frames: the axis with the largest |mean head-up component| + |mean head-minus-wrists| is
+    up. The evidence: head height (mean position) and head-up component along Y and Z.
+    """
+    s = np.asarray(sparse, np.float64)
+    head_up = s[:, 3:6].mean(axis=0)
+    head = s[:, 36:39]
+    wrists = 0.5 * (s[:, 39:42] + s[:, 42:45])
+    above = (head - wrists).mean(axis=0)
+    score = np.abs(head_up) + np.abs(above) / max(1e-6, float(np.abs(above).max()))
+    axis = int(np.argmax(score))
+    evidence = {"head_height_y": float(head[:, 1].mean()), "head_height_z": float(head[:, 2].mean()),
+                "head_up_y": float(head_up[1]), "head_up_z": float(head_up[2])}
+    return axis, evidence
+
+
+def rotate_signal(sparse: np.ndarray, rot: np.ndarray) -> np.ndarray:
+    """The signal of the same motion in a world turned by `rot` (3, 3): global rotations and
+    positions (and deltas) are left-multiplied; the frame-to-frame rotations do not change."""
+    s = np.asarray(sparse, np.float64).copy()
+    t = s.shape[0]
+    six = s[:, :18].reshape(t, 3, 2, 3)  # joint, column, xyz
+    s[:, :18] = np.einsum("ij,tkcj->tkci", rot, six).reshape(t, 18)
+    for lo in (36, 45):
+        s[:, lo:lo + 9] = np.einsum("ij,tkj->tki", rot, s[:, lo:lo + 9].reshape(t, 3, 3)
+                                    ).reshape(t, 9)
+    return s.astype(np.float32)
+
+
+def to_training_frame(sparse: np.ndarray, up: str = "auto", *, where: str = "input",
+                      say=lambda msg: None) -> np.ndarray:
+    """A (T, 54) signal in the Z-up training world. up: "auto" (detected, see
+    `signal_up_axis`: a Y-up signal is turned to Z-up, an X-up one refused), "z" (taken as it
+    is) or "y" (turned). Says what it assumed."""
+    if up == "z":
+        say(f"{where}: taken as Z-up (--up z)")
+        return sparse
+    if up == "y":
+        say(f"{where}: Y-up (--up y), turned to the Z-up training world")
+        return rotate_signal(sparse, Y_UP_TO_Z_UP)
+    axis, ev = signal_up_axis(sparse)
+    facts = (f"head at {ev['head_height_z']:.2f} m along Z / {ev['head_height_y']:.2f} m along "
+             f"Y, head-up vector Z {ev['head_up_z']:+.2f} / Y {ev['head_up_y']:+.2f}")
+    if axis == 2:
+        say(f"{where}: Z-up as the training data ({facts})")
+        return sparse
+    if axis == 1:
+        say(f"{where}: looks Y-up ({facts}); turned to the Z-up training world "
+            "(--up z keeps it as it is)")
+        return rotate_signal(sparse, Y_UP_TO_Z_UP)
+    raise UserError(f"{where}: the head is above the wrists along X ({facts}); the models are "
+                    "trained in the Z-up AMASS world: give --up z or --up y, or convert it")
+
+
+# ---------------------------------------------------------------------------------------------
+# Sources
+
+
+def find_bvh_joints(names, joints: str | None, path) -> list[int]:
+    """Indices of the head, left wrist and right wrist joints of a BVH skeleton."""
+    lower = [n.lower() for n in names]
+    if joints:
+        wanted = [j.strip() for j in joints.split(",")]
+        if len(wanted) != 3:
+            raise UserError(f"--joints {joints!r}: give three names HEAD,LEFT,RIGHT")
+        out = []
+        for w in wanted:
+            if w not in names:
+                raise UserError(f"{path}: no joint {w!r} (joints: {', '.join(names)})")
+            out.append(list(names).index(w))
+        return out
+    out = []
+    for role, cands in BVH_JOINT_NAMES.items():
+        idx = next((lower.index(c) for c in cands if c in lower), None)
+        if idx is None:
+            raise UserError(f"{path}: no {role} joint among {', '.join(names)}; name them with "
+                            "--joints HEAD,LEFT,RIGHT")
+        out.append(idx)
+    return out
+
+
+def resample(rot: np.ndarray, pos: np.ndarray, fps: float, target: float = TRAINING_FPS):
+    """Tracked rotations (T, K, 3, 3) and positions (T, K, 3) from `fps` to `target`: linear
+    positions, rotations by normalized linear interpolation of quaternions (slerp to first
+    order; frames 1/fps apart)."""
+    if abs(fps - target) < 1e-6:
+        return rot, pos
+    import jax.numpy as jnp
+
+    from bodiff_jax.rotations import matrix_to_quaternion, quaternion_to_matrix
+
+    t_src = np.arange(rot.shape[0]) / fps
+    n_out = int(np.floor(t_src[-1] * target + 1e-9)) + 1
+    t_out = np.arange(n_out) / target
+    x = np.clip(t_out * fps, 0, rot.shape[0] - 1)
+    i0 = np.floor(x).astype(int)
+    i1 = np.minimum(i0 + 1, rot.shape[0] - 1)
+    w = (x - i0)[:, None]
+    p = pos[i0] * (1 - w[..., None]) + pos[i1] * w[..., None]
+    q = np.asarray(matrix_to_quaternion(jnp.asarray(rot)), np.float64)  # (T, K, 4)
+    q0, q1 = q[i0], q[i1]
+    q1 = np.where((np.sum(q0 * q1, -1, keepdims=True) < 0), -q1, q1)
+    qi = q0 * (1 - w[..., None]) + q1 * w[..., None]
+    qi /= np.linalg.norm(qi, axis=-1, keepdims=True)
+    r = np.asarray(quaternion_to_matrix(jnp.asarray(qi)), np.float64)
+    return r, p
+
+
+def signal_from_bvh(path, *, joints: str | None = None, scale: float = 0.01,
+                    up: str = "y", say=lambda msg: None) -> np.ndarray:
+    """The (T, 54) training-frame signal of a BVH file (see the module docstring)."""
+    import jax.numpy as jnp
+
+    from bodiff_jax import export
+    from bodiff_jax.kinematics import forward_kinematics
+    from bodiff_jax.tracking import sparse_from_tracked
+
+    try:
+        motion = export.read_bvh(path, scale=scale)
+    except OSError as err:
+        raise UserError(f"{path}: cannot read ({err})") from err
+    except ValueError as err:
+        raise UserError(str(err)) from err
+    idx = find_bvh_joints(motion.names, joints, path)
+    rot, pos = forward_kinematics(jnp.asarray(motion.local_rotmats), jnp.asarray(motion.offsets),
+                                  motion.parents, jnp.asarray(motion.root_translation))
+    rot = np.asarray(rot, np.float64)[:, idx]
+    pos = np.asarray(pos, np.float64)[:, idx]
+    if up == "y":
+        rot = np.einsum("ij,tkjl->tkil", Y_UP_TO_Z_UP, rot)
+        pos = pos @ Y_UP_TO_Z_UP.T
+    elif up != "z":
+        raise UserError(f"--bvh-up must be y or z, got {up!r}")
+    fps = motion.fps
+    if not np.isfinite(fps) or fps <= 0:
+        raise UserError(f"{path}: Frame Time must be > 0")
+    if abs(fps - TRAINING_FPS) > 1e-3:
+        say(f"{path}: {fps:g} fps resampled to {TRAINING_FPS:g}")
+        rot, pos = resample(rot, pos, fps)
+    if rot.shape[0] < 2:
+        raise UserError(f"{path}: {rot.shape[0]} frame(s); need at least 2")
+    names = ", ".join(motion.names[i] for i in idx)
+    say(f"{path}: joints {names}; world turned from Y-up to Z-up" if up == "y"
+        else f"{path}: joints {names} (Z-up as given)")
+    return np.asarray(sparse_from_tracked(jnp.asarray(rot, jnp.float32),
+                                          jnp.asarray(pos, jnp.float32)), np.float32)
+
+
+def signal_from_amass(path, body_model="default") -> np.ndarray:
+    """The (T, 54) signal of an AMASS .npz, as training data is prepared."""
+    from bodiff_jax.body_model import load_body_model
+    from bodiff_jax.data.amass import load_amass_sequence
+    from bodiff_jax.data.prepare import prepare_sequence
+
+    try:
+        model = load_body_model(body_model)
+        seq = load_amass_sequence(path)
+        return np.asarray(prepare_sequence(seq, model)["sparse"], np.float32)
+    except OSError as err:
+        raise UserError(f"{path}: cannot read ({err})") from err
+    except ValueError as err:  # AmassFormatError, SkipSequence, a bad body model
+        raise UserError(str(err)) from err
+
+
+# ---------------------------------------------------------------------------------------------
+# The command
+
+
+def build_parser():
+    first, examples, notes = C.split_doc(__doc__)
+    p = C.make_parser("bodiff signal", first, examples, notes=notes)
+    p.add_argument("--from", dest="source", required=True, metavar="FILE",
+                   help="an AMASS .npz (poses, trans) or a .bvh")
+    p.add_argument("--out", required=True, metavar="FILE.npy", help="the (T, 54) signal")
+    p.add_argument("--body-model", default="default", metavar="PATH",
+                   help="AMASS: 'default' or an SMPL-H .npz/.pkl")
+    p.add_argument("--joints", default=None, metavar="HEAD,LEFT,RIGHT",
+                   help="BVH: the head, left and right wrist joint names (default: by name)")
+    p.add_argument("--scale", type=float, default=0.01, help="BVH: file units -> metres")
+    p.add_argument("--bvh-up", choices=("y", "z"), default="y",
+                   help="BVH: the file's up axis")
+    p.add_argument("--max-frames", type=int, default=None, metavar="N",
+                   help="keep the first N signal frames")
+    p.add_argument("--quiet", action="store_true", help="no messages")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    say = (lambda m: None) if args.quiet else (
+        lambda m: print(f"bodiff signal: {m}", file=sys.stderr, flush=True))
+    src, out = Path(args.source), Path(args.out)
+    if not src.is_file():
+        raise UserError(f"--from {src}: no such file")
+    if out.suffix.lower() != ".npy":
+        raise UserError(f"--out {out}: must end with .npy")
+    C.check_writable(out, "--out")
+    C.positive("--max-frames", args.max_frames)
+    if not args.scale > 0:
+        raise UserError(f"--scale must be > 0, got {args.scale}")
+    suffix = src.suffix.lower()
+    if suffix == ".bvh":
+        sparse = signal_from_bvh(src, joints=args.joints, scale=args.scale, up=args.bvh_up,
+                                 say=say)
+    elif suffix == ".npz":
+        sparse = signal_from_amass(src, args.body_model)
+    else:
+        raise UserError(f"--from {src}: expected an AMASS .npz or a .bvh")
+    if args.max_frames is not None:
+        sparse = sparse[: args.max_frames]
+    axis, ev = signal_up_axis(sparse)
+    if axis != 2:
+        say(f"warning: the result does not look Z-up (head-up vector Z {ev['head_up_z']:+.2f}, "
+            f"Y {ev['head_up_y']:+.2f}); check --bvh-up")
+    write_npy(out, sparse)
+    print(f"wrote {out}: {sparse.shape[0]} frames x 54 at {TRAINING_FPS:g} fps (Z-up)")
+    return 0
+
+
+def write_npy(path: Path, arr: np.ndarray) -> Path:
+    """An .npy written atomically (a temporary name, then moved into place)."""
+    import io
+
+    from bodiff_jax import fileio
+
+    buf = io.BytesIO()
+    np.save(buf, np.asarray(arr))
+    return fileio.write_bytes(path, buf.getvalue())
+
+
+if __name__ == "__main__":
+    sys.exit(main())
