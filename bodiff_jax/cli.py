@@ -57,6 +57,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"bodiff: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
         return 2
     try:
+        if debug:
+            from bodiff_jax.commands import _common
+
+            _common.DEBUG = True
         module = importlib.import_module(f"bodiff_jax.commands.{name}")
         result = module.main(rest)
     except KeyboardInterrupt:

@@ -262,7 +262,7 @@ def test_cli_dotted_overrides_print_and_help(capsys, tmp_path):
     with pytest.raises(SystemExit) as exit_info:
         cmd.main(["--config", "official", "--help"])
     assert exit_info.value.code == 0
-    assert "--train.ema_decay" in capsys.readouterr().out
+    assert "--train.ema-decay" in capsys.readouterr().out
 
 
 # ---------------------------------------------------------------------------------------------

@@ -33,6 +33,29 @@ CHECKPOINT_HELP = ("a training workdir, its checkpoints/ folder, one step folder
 
 
 # ---------------------------------------------------------------------------------------------
+# Running a command
+
+DEBUG = False  # set by the `bodiff` dispatcher for --debug: user errors are then re-raised
+
+
+def run_command(prog: str, fn, argv) -> int:
+    """fn(argv) with a UserError turned into one line on stderr and exit status 2 (re-raised
+    under --debug), so that `commands.X.main(argv)` behaves as `bodiff X` does."""
+    try:
+        return fn(argv)
+    except UserError as err:
+        if DEBUG:
+            raise
+        print(f"{prog}: error: {one_line(err)}", file=sys.stderr)
+        return 2
+
+
+def one_line(err: BaseException) -> str:
+    text = " ".join(str(err).split())
+    return text if len(text) <= 2000 else text[:1997] + "..."
+
+
+# ---------------------------------------------------------------------------------------------
 # Help
 
 

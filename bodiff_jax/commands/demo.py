@@ -42,10 +42,10 @@ _DEMO_NAMES = {"bodiffusion": "demo_bodiffusion", "avatarposer": "demo_avatarpos
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="bodiff demo", description=__doc__.split("\n\n")[0],
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog="\n\n".join(__doc__.split("\n\n")[1:]))
+    from bodiff_jax.commands import _common as C
+
+    first, examples, notes = C.split_doc(__doc__)
+    p = C.make_parser("bodiff demo", first, examples, notes=notes)
     p.add_argument("--budget-s", type=float, default=DEFAULT_BUDGET_S, metavar="S",
                    help="training wall time a model, seconds (default %(default)s)")
     p.add_argument("--out", default="runs/demo", metavar="DIR",
@@ -63,7 +63,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-fid", action="store_true", help="skip the FID")
     p.add_argument("--no-gif", action="store_true", help="skip the GIF and the plots")
     p.add_argument("--gif-frames", type=int, default=120, metavar="N",
-                   help="GIF length in frames at 30 fps (default %(default)s)")
+                   help="GIF length in frames at 25 fps (default %(default)s)")
     p.add_argument("--reuse", action="store_true",
                    help="reuse models trained by an earlier demo in --out")
     p.add_argument("--seed", type=int, default=0)
@@ -112,10 +112,30 @@ def _check_workdir(workdir: Path, expected_name: str) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """`bodiff demo`: exit status 0, or 2 with one line on stderr for a user error."""
+    from bodiff_jax.commands import _common
+
+    return _common.run_command("bodiff demo", _main, argv)
+
+
+def _main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    from bodiff_jax.commands import _common as C
+    from bodiff_jax.errors import UserError
+
     if args.budget_s <= 0:
-        print("bodiff demo: --budget-s must be > 0", file=sys.stderr)
-        return 2
+        raise UserError(f"--budget-s must be > 0, got {args.budget_s}")
+    if args.data is not None and not Path(args.data).expanduser().is_dir():
+        raise UserError(f"--data {args.data}: no such directory (expected the --out of "
+                        "`bodiff prepare`)")
+    C.check_writable_dir(args.out, "--out")
+    if not args.no_gif:
+        from bodiff_jax.viz import require_matplotlib
+
+        try:
+            require_matplotlib()
+        except UserError as err:
+            raise UserError(f"{err} (or bodiff demo --no-gif)") from None
     clock = _Clock()
     clock.log("starting: JAX and the project load (a few seconds)")
     import jax
@@ -265,7 +285,7 @@ def _pictures(out: Path, test, results, name: str, options, args, tiny: bool) ->
     gt = np.asarray(seq["positions"][:stop])
     panels = [gt] + [r.predictions[name]["positions"] for r in results]
     labels = ["Ground truth"] + [r.method for r in results]
-    gif = viz.animate_skeletons(panels, labels, out / "demo.gif", fps=30.0,
+    gif = viz.animate_skeletons(panels, labels, out / "demo.gif", fps=viz.DEFAULT_FPS,
                                 max_frames=5 if tiny else args.gif_frames,
                                 dpi=50 if tiny else 70,
                                 title=f"test sequence {name} (markers: tracked head and hands)")

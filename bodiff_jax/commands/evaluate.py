@@ -51,6 +51,13 @@ def build_parser():
 
 
 def main(argv: list[str] | None = None) -> int:
+    """`bodiff evaluate`: exit status 0, or 2 with one line on stderr for a user error."""
+    from bodiff_jax.commands import _common
+
+    return _common.run_command("bodiff evaluate", _main, argv)
+
+
+def _main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     for name in ("steps", "stride", "max_sequences", "max_frames", "fid_steps"):
         C.positive("--" + name.replace("_", "-"), getattr(args, name))

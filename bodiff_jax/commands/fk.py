@@ -2,18 +2,25 @@
 
 A small real pipeline with no data and no model file: sinusoidal joint rotations -> FK on the
 default SMPL skeleton (REFERENCE §2) -> the 54-D sparse tracking signal (REFERENCE §4).
-Prints the shapes, the body's proportions and the first sparse frame.
+Prints the shapes, the body's proportions and the first sparse frame; --out writes the
+(T - 1, 54) signal as .npy for `bodiff sample --input`, in the training frame (the motion's Y-up
+SMPL world turned to the Z-up AMASS world; --frame smpl keeps it Y-up).
 
     bodiff fk --frames 120 --seed 0
+    bodiff fk --frames 600 --out walk_sparse.npy
+    bodiff sample --checkpoint runs/demo/bodiffusion --input walk_sparse.npy
 """
 
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 import numpy as np
 
 from bodiff_jax import skeleton as sk
+from bodiff_jax.commands import _common as C
+from bodiff_jax.errors import UserError
 
 
 def procedural_motion(num_frames: int, seed: int, fps: float = 60.0):
@@ -42,18 +49,30 @@ def procedural_motion(num_frames: int, seed: int, fps: float = 60.0):
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="bodiff fk",
-        description="Forward kinematics of a procedural motion on the default SMPL skeleton, "
-        "and its 54-D sparse tracking signal (head + wrists).",
-    )
+    _, examples, notes = C.split_doc(__doc__)
+    p = C.make_parser(
+        "bodiff fk", "Forward kinematics of a procedural motion on the default SMPL skeleton, "
+        "and its 54-D sparse\ntracking signal (head + wrists).", examples, notes=notes)
     p.add_argument("--frames", type=int, default=120, help="number of frames T (>= 2)")
     p.add_argument("--seed", type=int, default=0, help="seed of the procedural motion")
-    p.add_argument("--fps", type=float, default=60.0, help="frame rate of the motion")
+    p.add_argument("--fps", type=float, default=60.0,
+                   help="frame rate of the motion (the models expect 60)")
+    p.add_argument("--out", default=None, metavar="FILE.npy",
+                   help="write the (T - 1, 54) sparse signal here")
+    p.add_argument("--frame", choices=("training", "smpl"), default="training",
+                   help="world of --out: training (Z-up, as the models are trained) or smpl "
+                        "(Y-up, the motion's own)")
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
+    """`bodiff fk`: exit status 0, or 2 with one line on stderr for a user error."""
+    from bodiff_jax.commands import _common
+
+    return _common.run_command("bodiff fk", _main, argv)
+
+
+def _main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     if args.frames < 2:
         _parser().error(
@@ -61,6 +80,10 @@ def main(argv: list[str] | None = None) -> int:
         )
     if not args.fps > 0:
         _parser().error(f"--fps must be positive, got {args.fps}")
+    if args.out is not None:
+        if Path(args.out).suffix.lower() != ".npy":
+            raise UserError(f"--out {args.out}: must end with .npy")
+        C.check_writable(args.out, "--out")
 
     import jax.numpy as jnp
 
@@ -105,6 +128,14 @@ def main(argv: list[str] | None = None) -> int:
             f"  [{cols.start:2d}:{cols.stop:2d}] {name} "
             + " ".join(f"{v:+.4f}" for v in sparse[0, cols])
         )
+    if args.out is not None:
+        from bodiff_jax.commands.signal import Y_UP_TO_Z_UP, rotate_signal, write_npy
+
+        out = rotate_signal(sparse, Y_UP_TO_Z_UP) if args.frame == "training" else sparse
+        write_npy(Path(args.out), np.asarray(out, np.float32))
+        print(f"wrote {args.out}: {out.shape[0]} x 54 sparse signal "
+              f"({'Z-up training frame' if args.frame == 'training' else 'Y-up SMPL frame'}, "
+              f"{args.fps:g} fps)")
     return 0
 
 

@@ -12,14 +12,18 @@ from __future__ import annotations
 import argparse
 import sys
 
+from bodiff_jax.commands import _common as C
+from bodiff_jax.errors import UserError
+
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="bodiff prepare",
-        description="Turn AMASS sequence .npz files (protocol 1) or the bundled synthetic set "
-        "into memory-mapped training/test arrays (x0 local 6D, 54-D sparse signal, joint "
-        "positions, head transforms). Resumable and atomic; prints a summary.",
-    )
+    _, examples, notes = C.split_doc(__doc__)
+    p = C.make_parser(
+        "bodiff prepare",
+        "Turn AMASS sequence .npz files (protocol 1) or the bundled synthetic set into\n"
+        "memory-mapped training/test arrays (x0 local 6D, 54-D sparse signal, joint positions,\n"
+        "head transforms). Resumable and atomic; prints a summary.", examples, notes=notes,
+        parents=(C.progress_options(),))
     p.add_argument(
         "--amass-root",
         metavar="DIR",
@@ -52,21 +56,20 @@ def _parser() -> argparse.ArgumentParser:
         default=None,
         help="skip sequences with fewer frames at 60 fps (default 42, official)",
     )
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
 
 def _run(args) -> int:
     from bodiff_jax.data import prepare
 
-    kwargs = {"progress": not args.no_progress}
+    kwargs = {"progress": not args.quiet}
     if args.min_frames is not None:
         if args.min_frames < 2:
-            raise ValueError(f"--min-frames must be >= 2, got {args.min_frames}")
+            raise UserError(f"--min-frames must be >= 2, got {args.min_frames}")
         kwargs["min_frames"] = args.min_frames
     if args.synthetic:
         if args.amass_root:
-            raise ValueError("--synthetic and --amass-root exclude each other")
+            raise UserError("--synthetic and --amass-root exclude each other")
         from bodiff_jax.data import synthetic
 
         root = synthetic.ensure_default_set(progress=kwargs["progress"])
@@ -76,14 +79,15 @@ def _run(args) -> int:
         )
     else:
         if not args.amass_root:
-            raise ValueError("give --amass-root DIR (or --synthetic for the bundled set)")
+            raise UserError("give --amass-root DIR (or --synthetic for the bundled set)")
         if not args.body_model:
-            raise ValueError(
+            raise UserError(
                 "give --body-model PATH (protocol 1: smplh/male/model.npz) or "
                 "--body-model default for the built-in skeleton"
             )
         if not args.out:
-            raise ValueError("give --out DIR for the prepared arrays")
+            raise UserError("give --out DIR for the prepared arrays")
+        C.check_writable_dir(args.out, "--out")
         summary = prepare.prepare_dataset(
             args.amass_root, args.body_model, args.out, splits=args.splits, **kwargs
         )
@@ -98,15 +102,23 @@ def _run(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """`bodiff prepare`: exit status 0, or 2 with one line on stderr for a user error."""
+    from bodiff_jax.commands import _common
+
+    return _common.run_command("bodiff prepare", _main, argv)
+
+
+def _main(argv: list[str] | None = None) -> int:
     try:
         args = _parser().parse_args(sys.argv[1:] if argv is None else argv)
     except SystemExit as exc:  # --help (0) or a usage error (2), already printed
         return int(exc.code or 0)
     try:
         return _run(args)
-    except (ValueError, OSError) as err:
-        print(f"bodiff prepare: error: {err}", file=sys.stderr)
-        return 2
+    except UserError:
+        raise
+    except (ValueError, OSError) as err:  # the data's own problems, named by prepare
+        raise UserError(str(err)) from err
 
 
 if __name__ == "__main__":

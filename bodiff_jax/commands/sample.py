@@ -122,6 +122,13 @@ def _up_axis(positions: np.ndarray) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """`bodiff sample`: exit status 0, or 2 with one line on stderr for a user error."""
+    from bodiff_jax.commands import _common
+
+    return _common.run_command("bodiff sample", _main, argv)
+
+
+def _main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     say = (lambda m: None) if args.quiet else (
         lambda m: print(f"bodiff sample: {m}", file=sys.stderr, flush=True))

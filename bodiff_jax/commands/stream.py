@@ -236,6 +236,13 @@ def apply_mode(args) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """`bodiff stream`: exit status 0, or 2 with one line on stderr for a user error."""
+    from bodiff_jax.commands import _common
+
+    return _common.run_command("bodiff stream", _main, argv)
+
+
+def _main(argv: list[str] | None = None) -> int:
     parser = _parser()
     args = parser.parse_args(argv)
     if (args.checkpoint is None) == (not args.random_tiny):

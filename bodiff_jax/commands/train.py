@@ -1,14 +1,19 @@
 """`bodiff train`: train a model from a named config with dotted overrides.
 
     bodiff train --config tiny --workdir runs/tiny
-    bodiff train --config tiny --workdir runs/t2 --train.lr 3e-5 --train.num_steps 200 \\
+    bodiff train --config tiny --workdir runs/t2 --train.lr 3e-5 --train.num-steps 200 \\
         --model.width 96 --model.heads 4
+    bodiff train --config official --workdir runs/official --data prepared/p1 --quiet
     bodiff train --config runs/tiny/config.json --workdir runs/tiny   # a saved config
     bodiff train --config official --print-config                      # resolve, print, exit
 
 Every field of the config's dataclasses is an option `--<section>.<field>` (sections: name,
-model, diffusion, data, train), parsed with the field's type: ints, floats, booleans
+model, diffusion, data, train) with hyphens (`--train.time-budget-s`; the field's own name
+`--train.time_budget_s` is accepted too), parsed with the field's type: ints, floats, booleans
 (true/false), `none` for optional fields, choices for Literal fields, comma lists for tuples.
+`--data DIR` is `--data.root DIR`, `--quiet` is `--train.progress-bar false`. Before anything
+in --workdir is written, a workdir that holds checkpoints is checked against the config: a
+changed model, diffusion or data window is refused (exit status 2) instead of overwritten.
 `bodiff train --config X --help` lists them with X's values. A plain argparse parser built from
 the dataclass fields (rather than tyro) keeps the options flat and the model section typed by
 whichever model config the chosen experiment uses.
@@ -19,23 +24,25 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 from bodiff_jax import config as config_lib
+from bodiff_jax.commands import _common as C
+from bodiff_jax.errors import UserError
 
 SECTIONS = ("model", "diffusion", "data", "train")
 
 
 def _base_parser(add_help: bool) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="bodiff train", add_help=add_help,
-        description="Train a model (BoDiffusion, baselines) from a config in experiments/configs; "
-                    "resumes automatically from the checkpoints in --workdir.",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog="Every config field is an option --<section>.<field> VALUE (see above).",
-    )
+    _, examples, notes = C.split_doc(__doc__)
+    parser = C.make_parser(
+        "bodiff train",
+        "Train a model (BoDiffusion, baselines) from a config in experiments/configs;\nresumes "
+        "automatically from the checkpoints in --workdir.", examples, notes=notes,
+        add_help=add_help)
     parser.add_argument("--config", default="tiny",
                         help="config name in experiments/configs (tiny, official, ...) or a "
-                             "config.json path (default: tiny)")
+                             "config.json path")
     parser.add_argument("--workdir", help="output directory (checkpoints, logs); required to "
                                           "train")
     parser.add_argument("--print-config", action="store_true",
@@ -68,8 +75,20 @@ def _add_field_options(parser: argparse.ArgumentParser, cfg) -> dict[str, object
         for name, tp in config_lib.field_types(type(obj)).items():
             dest = f"ovr__{section}__{name}"
             types[dest] = tp
-            group.add_argument(f"--{section}.{name}", dest=dest, default=None,
+            flag = f"--{section}.{name.replace('_', '-')}"
+            group.add_argument(flag, dest=dest, default=None,
                                metavar="V", help=f"{_type_name(tp)} (now {getattr(obj, name)!r})")
+            if "_" in name:  # the field's own spelling, accepted silently
+                group.add_argument(f"--{section}.{name}", dest=dest, default=argparse.SUPPRESS,
+                                   help=argparse.SUPPRESS)
+    short = parser.add_argument_group("short forms")
+    if "ovr__data__root" in types:
+        short.add_argument("--data", dest="ovr__data__root", default=argparse.SUPPRESS,
+                           metavar="DIR", help="= --data.root DIR: a prepared data directory")
+    if "ovr__train__progress_bar" in types:
+        short.add_argument("--quiet", dest="ovr__train__progress_bar", action="store_const",
+                           const="false", default=argparse.SUPPRESS,
+                           help="= --train.progress-bar false: no progress bar")
     return types
 
 
@@ -93,21 +112,68 @@ def resolve_config(argv: list[str]):
     return config_lib.apply_overrides(cfg, overrides), args
 
 
-def main(argv: list[str]) -> int:
+def check_resumable(cfg, workdir: str | Path) -> Path | None:
+    """Before anything in `workdir` is written: the newest committed step (None if there is
+    none) must have been trained with the same model, diffusion and data window as `cfg`;
+    raises UserError naming every difference otherwise. A damaged step is left to training
+    (which skips it)."""
+    from bodiff_jax import checkpoint as ckpt_lib
+
+    ckpts = Path(workdir) / "checkpoints"
+    if not ckpts.is_dir():
+        return None
+    try:
+        step_dir = ckpt_lib.find_checkpoint_dir(ckpts)
+    except FileNotFoundError:
+        return None
+    try:
+        saved = ckpt_lib.read_config(step_dir)
+    except ckpt_lib.CorruptCheckpointError:
+        return None
+    except ckpt_lib.CheckpointMismatchError as err:
+        raise UserError(f"--workdir {workdir}: {err}") from err
+    try:
+        ckpt_lib.check_config(saved, cfg, step_dir)
+    except ckpt_lib.CheckpointMismatchError as err:
+        raise UserError(f"--workdir {workdir}: cannot resume: {err} (the checkpoint's config: "
+                        f"--config {Path(workdir) / 'config.json'})") from err
+    return step_dir
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`bodiff train`: exit status 0, or 2 with one line on stderr for a user error."""
+    from bodiff_jax.commands import _common
+
+    return _common.run_command("bodiff train", _main, argv)
+
+
+def _main(argv: list[str]) -> int:
     try:
         cfg, args = resolve_config(argv)
+    except UserError:
+        raise
     except ValueError as err:
-        print(f"bodiff train: {err}", file=sys.stderr)
-        return 2
+        raise UserError(str(err)) from err
     if args.print_config:
         print(json.dumps(config_lib.to_dict(cfg), indent=2))
         return 0
     if not args.workdir:
-        print("bodiff train: --workdir is required (or --print-config)", file=sys.stderr)
-        return 2
+        raise UserError("--workdir is required (or --print-config)")
+    if cfg.data.root is not None and not Path(cfg.data.root).expanduser().is_dir():
+        raise UserError(f"--data {cfg.data.root}: no such directory (expected the --out of "
+                        "`bodiff prepare`)")
+    C.check_writable_dir(args.workdir, "--workdir")
+    resumed = check_resumable(cfg, args.workdir)
+    if resumed is not None:
+        print(f"[train] resuming {args.workdir} from {resumed.name} (config checked)",
+              file=sys.stderr, flush=True)
+    from bodiff_jax import checkpoint as ckpt_lib
     from bodiff_jax.train import train_and_evaluate
 
-    state = train_and_evaluate(cfg, args.workdir)
+    try:
+        state = train_and_evaluate(cfg, args.workdir)
+    except ckpt_lib.CheckpointMismatchError as err:
+        raise UserError(f"--workdir {args.workdir}: cannot resume: {err}") from err
     print(f"[train] done at step {int(state.step)}; checkpoints in {args.workdir}/checkpoints")
     return 0
 
