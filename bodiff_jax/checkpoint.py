@@ -123,6 +123,20 @@ def write_manifest(step_dir: Path) -> None:
     fileio.write_json(step_dir / MANIFEST, {"files": files})
 
 
+METADATA = "bodiff_meta.json"
+
+
+def write_metadata(step_dir: Path, step: int) -> None:
+    """`<step>/bodiff_meta.json`: the package version, git commit (None outside a source
+    checkout), step and wall time of the save (written before the manifest, which covers it)."""
+    from bodiff_jax.provenance import provenance
+
+    now = time.time()
+    fileio.write_json(step_dir / METADATA, {
+        **provenance(), "step": int(step), "saved_unix": round(now, 3),
+        "saved_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(now))})
+
+
 def verify_step_dir(step_dir: Path) -> bool:
     """Raises CorruptCheckpointError if `step_dir` is incomplete or differs from its manifest.
     Returns True when a manifest vouched for every file, False when there is none."""
@@ -285,6 +299,7 @@ class CheckpointStore:
         self._manager.wait_until_finished()
         step_dir = self.directory / str(int(step))
         if jax.process_index() == 0:
+            write_metadata(step_dir, int(step))
             write_manifest(step_dir)
         return step_dir
 

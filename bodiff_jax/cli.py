@@ -57,12 +57,14 @@ def main(argv: list[str] | None = None) -> int:
         print(f"bodiff: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
         return 2
     try:
-        if debug:
-            from bodiff_jax.commands import _common
+        from bodiff_jax.commands import _common
 
-            _common.DEBUG = True
-        module = importlib.import_module(f"bodiff_jax.commands.{name}")
-        result = module.main(rest)
+        _common.DEBUG = debug  # user errors re-raised (traceback) under --debug only
+        try:
+            module = importlib.import_module(f"bodiff_jax.commands.{name}")
+            result = module.main(rest)
+        finally:
+            _common.DEBUG = False
     except KeyboardInterrupt:
         print(f"bodiff {name}: interrupted", file=sys.stderr)
         return 130
