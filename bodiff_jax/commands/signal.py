@@ -144,7 +144,7 @@ def resample(rot: np.ndarray, pos: np.ndarray, fps: float, target: float = TRAIN
     from bodiff_jax.rotations import matrix_to_quaternion, quaternion_to_matrix
 
     t_src = np.arange(rot.shape[0]) / fps
-    n_out = int(np.floor(t_src[-1] * target + 1e-9)) + 1
+    n_out = int(np.floor(t_src[-1] * target + 1e-3)) + 1  # a Frame Time rounded in the file
     t_out = np.arange(n_out) / target
     x = np.clip(t_out * fps, 0, rot.shape[0] - 1)
     i0 = np.floor(x).astype(int)

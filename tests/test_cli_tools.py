@@ -1,0 +1,358 @@
+"""The shared vocabulary and help of the commands, bench's list, `bodiff signal` / `fk --out`
+and the up axis, GIF timing, OSC output over loopback, checkpoint metadata, train's resume
+preflight and the package's declared dependencies."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import socket
+import subprocess
+import sys
+import threading
+import time
+import tomllib
+from pathlib import Path
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from bodiff_jax import export, skeleton, viz
+from bodiff_jax.commands import _common as C
+from bodiff_jax.commands import bench, demo, fk, prepare, sample, signal, stream, train
+from bodiff_jax.commands import evaluate as evaluate_cmd
+from bodiff_jax.diffusion.sampler import SAMPLERS
+from bodiff_jax.errors import UserError
+
+ROOT = Path(__file__).resolve().parents[1]
+PARSERS = {
+    "sample": sample.build_parser, "evaluate": evaluate_cmd.build_parser,
+    "stream": stream._parser, "signal": signal.build_parser, "fk": fk._parser,
+    "prepare": prepare._parser, "demo": demo.build_parser,
+    "train": lambda: train._base_parser(add_help=True),
+}
+
+
+# ---------------------------------------------------------------------------------------------
+# Vocabulary and help
+
+
+@pytest.mark.parametrize("name", sorted(PARSERS))
+def test_every_help_shows_defaults_and_ends_with_examples(name):
+    text = PARSERS[name]().format_help()
+    assert "examples:\n  bodiff " in text
+    assert text.rstrip().splitlines()[-1].startswith("  bodiff")
+    parser = PARSERS[name]()
+    for action in parser._actions:  # every option with a real default shows it
+        if (action.option_strings and action.help not in (None, argparse.SUPPRESS)
+                and action.default not in (None, False, argparse.SUPPRESS)):
+            line = parser._get_formatter()._expand_help(action)
+            assert "default" in line.lower(), (name, action.option_strings, line)
+
+
+@pytest.mark.parametrize("name", ["sample", "evaluate", "stream"])
+def test_sampler_choices_come_from_one_constant(name):
+    (sampler,) = [a for a in PARSERS[name]()._actions if "--sampler" in a.option_strings]
+    assert tuple(sampler.choices) == SAMPLERS
+
+
+def test_old_spellings_are_hidden_aliases(capsys):
+    p = sample.build_parser()
+    base = ["--checkpoint", "x", "--input", "y"]
+    assert p.parse_args(base + ["--raw-params"]).no_ema is True
+    assert "--raw-params is deprecated, use --no-ema" in capsys.readouterr().err
+    assert p.parse_args(base + ["--no-progress"]).quiet is True
+    assert p.parse_args(base).gif_frames == 300 and not p.parse_args(base).no_ema
+    s = stream._parser().parse_args(["--random-tiny", "--gif-max-frames", "7"])
+    assert s.gif_frames == 7
+    assert evaluate_cmd.build_parser().parse_args(
+        ["--checkpoint", "x", "--data.root", "d"]).data == "d"
+    assert prepare._parser().parse_args(["--no-progress"]).quiet is True
+    helps = p.format_help() + stream._parser().format_help()
+    for old in ("--raw-params", "--no-progress", "--gif-max-frames"):
+        assert old not in helps
+
+
+def test_train_flags_are_hyphenated_with_the_field_names_accepted():
+    cfg, _ = train.resolve_config(["--config", "tiny", "--train.time-budget-s", "5",
+                                   "--train.num_steps", "7", "--data", "/d", "--quiet"])
+    assert cfg.train.time_budget_s == 5.0 and cfg.train.num_steps == 7
+    assert cfg.data.root == "/d" and cfg.train.progress_bar is False
+    text = subprocess.run([sys.executable, "-m", "bodiff_jax", "train", "--help"],
+                          capture_output=True, text=True, timeout=120, cwd=ROOT).stdout
+    assert "--train.time-budget-s V" in text and "--train.time_budget_s V" not in text
+    assert "examples:" in text
+
+
+# ---------------------------------------------------------------------------------------------
+# bench
+
+
+def test_bench_without_a_name_lists_and_exits_2(capsys):
+    assert bench.main([]) == 2
+    err = capsys.readouterr().err
+    assert "sampler" in err and "train_step" in err
+    names = bench.available(ROOT / "benchmarks")
+    assert "torch_reference" not in names and "torch_sampler_reference" not in names
+    assert set(names) >= {"sampler", "dit_forward", "train_step"}
+
+
+def test_bench_outside_a_checkout_says_where_the_scripts_are(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("BODIFF_BENCHMARKS", str(tmp_path / "none"))
+    assert bench.main(["--list"]) == 2
+    assert bench.main(["sampler"]) == 2
+    assert "source checkout" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------------------------------------
+# Signals: fk --out, bodiff signal, the up axis
+
+
+def _motion(frames=50, seed=3):
+    from bodiff_jax.kinematics import forward_kinematics
+    from bodiff_jax.rotations import axis_angle_to_matrix
+
+    pose_aa, trans = fk.procedural_motion(frames, seed)
+    local = np.asarray(axis_angle_to_matrix(jnp.asarray(pose_aa, jnp.float32)), np.float64)
+    offsets = np.asarray(skeleton.default_rest_offsets(), np.float64)
+    rot, pos = forward_kinematics(jnp.asarray(local), jnp.asarray(offsets),
+                                  root_translation=jnp.asarray(trans))
+    return local, offsets, trans, np.asarray(rot, np.float64), np.asarray(pos, np.float64)
+
+
+def test_rotate_signal_is_the_signal_of_the_rotated_motion():
+    from bodiff_jax.tracking import sparse_signal
+
+    _, _, _, rot, pos = _motion()
+    r = signal.Y_UP_TO_Z_UP
+    direct = np.asarray(sparse_signal(jnp.asarray(np.einsum("ij,tkjl->tkil", r, rot)),
+                                      jnp.asarray(pos @ r.T)))
+    turned = signal.rotate_signal(np.asarray(sparse_signal(jnp.asarray(rot), jnp.asarray(pos))),
+                                  r)
+    np.testing.assert_allclose(turned, direct, atol=1e-5)
+    assert signal.signal_up_axis(direct)[0] == 2
+    assert signal.signal_up_axis(signal.rotate_signal(direct, r.T))[0] == 1
+    with pytest.raises(UserError, match="along X"):
+        x_up = np.array([[0.0, 0, 1], [0, 1, 0], [-1, 0, 0]])  # Z -> X
+        signal.to_training_frame(signal.rotate_signal(direct, x_up))
+
+
+def test_fk_out_and_signal_from_bvh_agree(tmp_path, capsys):
+    local, offsets, trans, _, _ = _motion(frames=61)
+    assert fk.main(["--frames", "61", "--seed", "3", "--out", str(tmp_path / "fk.npy")]) == 0
+    assert fk.main(["--frames", "61", "--seed", "3", "--out", str(tmp_path / "y.npy"),
+                    "--frame", "smpl"]) == 0
+    z_up, y_up = np.load(tmp_path / "fk.npy"), np.load(tmp_path / "y.npy")
+    assert z_up.shape == (60, 54) and signal.signal_up_axis(z_up)[0] == 2
+    np.testing.assert_allclose(signal.rotate_signal(y_up, signal.Y_UP_TO_Z_UP), z_up, atol=1e-6)
+    # the same motion as a Y-up BVH in centimetres -> the same Z-up signal
+    export.write_bvh(tmp_path / "m.bvh", local, offsets, trans, fps=60.0)
+    assert signal.main(["--from", str(tmp_path / "m.bvh"), "--out", str(tmp_path / "b.npy")]) == 0
+    np.testing.assert_allclose(np.load(tmp_path / "b.npy"), z_up, atol=2e-4)
+    capsys.readouterr()
+    assert signal.main(["--from", str(tmp_path / "m.bvh"), "--out", str(tmp_path / "b.txt")]) == 2
+    assert signal.main(["--from", str(tmp_path / "m.bvh"), "--out", str(tmp_path / "c.npy"),
+                        "--joints", "head,nope,right_wrist"]) == 2
+    err = capsys.readouterr().err
+    assert "must end with .npy" in err and "no joint 'nope'" in err
+
+
+def test_signal_resamples_a_30_fps_bvh_to_60(tmp_path):
+    local, offsets, trans, _, _ = _motion(frames=61)
+    export.write_bvh(tmp_path / "m30.bvh", local[::2], offsets, trans[::2], fps=30.0)
+    assert signal.main(["--from", str(tmp_path / "m30.bvh"), "--out", str(tmp_path / "s.npy"),
+                        "--quiet"]) == 0
+    out = np.load(tmp_path / "s.npy")
+    assert out.shape == (60, 54)  # 31 frames at 30 fps = 61 at 60 fps, minus frame 0
+    full = signal.rotate_signal(np.asarray(fk_signal(local, offsets, trans)),
+                                signal.Y_UP_TO_Z_UP)
+    # positions on the even frames are the file's own; interpolated ones are close
+    np.testing.assert_allclose(out[1::2, 36:45], full[1::2, 36:45], atol=1e-4)
+    np.testing.assert_allclose(out[:, 36:45], full[:, 36:45], atol=0.02)
+
+
+def fk_signal(local, offsets, trans):
+    from bodiff_jax.kinematics import forward_kinematics
+    from bodiff_jax.tracking import sparse_signal
+
+    rot, pos = forward_kinematics(jnp.asarray(local), jnp.asarray(offsets),
+                                  root_translation=jnp.asarray(trans))
+    return sparse_signal(rot, pos)
+
+
+def test_signal_from_an_amass_file(tmp_path):
+    pose_aa, trans = fk.procedural_motion(30, 1)
+    export.write_amass_npz(tmp_path / "a.npz", pose_aa, trans, fps=60.0)
+    assert signal.main(["--from", str(tmp_path / "a.npz"), "--out", str(tmp_path / "a.npy"),
+                        "--quiet"]) == 0
+    assert np.load(tmp_path / "a.npy").shape == (29, 54)
+
+
+# ---------------------------------------------------------------------------------------------
+# GIF timing
+
+
+def test_gif_frame_times_are_exact(tmp_path):
+    from PIL import Image
+
+    _, _, _, _, pos = _motion(frames=60)
+    path = viz.animate_skeletons([pos], ["a"], tmp_path / "a.gif", dpi=30)  # default 25 fps
+    with Image.open(path) as im:
+        durations = []
+        for k in range(im.n_frames):
+            im.seek(k)
+            durations.append(im.info["duration"])
+    assert durations == [40] * len(durations)  # 4 cs: 25 fps exactly
+    assert len(durations) == 25  # 59/60 s of motion shown at 25 fps: frames at 0..0.96 s
+    assert viz.frame_times(60, 60.0, 25.0)[:4] == [0, 2, 5, 7]  # nearest source frame in time
+    with pytest.warns(UserWarning, match="shown at 33.33 fps"):
+        path = viz.animate_skeletons([pos], ["a"], tmp_path / "b.gif", fps=30, dpi=30)
+    with Image.open(path) as im:
+        # 33.3 fps, still real time: 33 frames 30 ms apart cover the 59/60 s of motion
+        assert im.info["duration"] == 30 and im.n_frames == 33
+
+
+def test_matplotlib_is_optional(monkeypatch):
+    code = ("import sys; import bodiff_jax.viz, bodiff_jax.commands.stream, "
+            "bodiff_jax.inference; assert 'matplotlib' not in sys.modules, 'imported'")
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=120, cwd=ROOT)
+    monkeypatch.setitem(sys.modules, "matplotlib", None)
+    with pytest.raises(UserError, match=r"bodiff-jax\[viz\]"):
+        viz.require_matplotlib()
+
+
+# ---------------------------------------------------------------------------------------------
+# OSC
+
+
+def test_osc_one_message_a_frame_over_loopback(tmp_path):
+    from pythonosc.dispatcher import Dispatcher
+    from pythonosc.osc_server import ThreadingOSCUDPServer
+
+    got: list[tuple] = []
+    dispatcher = Dispatcher()
+    dispatcher.map("/bodiff/pose", lambda address, *args: got.append(args))
+    server = ThreadingOSCUDPServer(("127.0.0.1", 0), dispatcher)
+    server.timeout = 0.2
+    port = server.server_address[1]
+    thread = threading.Thread(target=server.serve_forever, kwargs={"poll_interval": 0.05},
+                              daemon=True)
+    thread.start()
+    try:
+        out = tmp_path / "poses.jsonl"
+        assert stream.main(["--random-tiny", "--synthetic", "0", "--synthetic-seconds", "0.3",
+                            "--max-frames", "6", "--steps", "2", "--out", str(out), "--quiet",
+                            "--osc", f"127.0.0.1:{port}"]) == 0
+        deadline = time.monotonic() + 10.0
+        while len(got) < 6 and time.monotonic() < deadline:
+            time.sleep(0.05)
+    finally:
+        server.shutdown()
+        server.server_close()
+        thread.join(timeout=5)
+    records = [json.loads(line) for line in out.read_text().splitlines()]
+    assert len(got) == len(records) == 6
+    for args, rec in zip(sorted(got, key=lambda a: a[0]), records):
+        assert len(args) == 204 and args[0] == rec["frame"]
+        assert isinstance(args[0], int) and isinstance(args[2], int)
+        np.testing.assert_allclose(np.reshape(args[6:138], (22, 6)), rec["rot6d"], atol=2e-6)
+        np.testing.assert_allclose(np.reshape(args[138:], (22, 3)), rec["positions"], atol=2e-6)
+
+
+def test_osc_refuses_remote_hosts_and_bad_addresses():
+    from bodiff_jax.vr.sinks import OscSender
+
+    with pytest.raises(UserError, match="--allow-remote"):
+        OscSender("8.8.8.8:9000")
+    with pytest.raises(UserError, match="OSC address"):
+        OscSender("127.0.0.1:9000", address="no-slash")
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        sender = OscSender(f"127.0.0.1:{s.getsockname()[1]}")
+        sender.close()
+
+
+# ---------------------------------------------------------------------------------------------
+# Checkpoint metadata and train's resume preflight
+
+
+class _State(NamedTuple):
+    params: dict
+    opt_state: dict
+    ema_params: dict
+    step: jax.Array
+
+
+def _save_step(workdir: Path, cfg, step=3) -> Path:
+    from bodiff_jax.checkpoint import CheckpointStore
+
+    state = _State({"w": jnp.ones(3)}, {"m": jnp.zeros(3)}, {"w": jnp.ones(3)},
+                   jnp.asarray(step))
+    store = CheckpointStore(workdir / "checkpoints")
+    try:
+        return store.save(step, state, cfg)
+    finally:
+        store.close()
+
+
+def test_checkpoint_metadata_and_resume_preflight(tmp_path, capsys):
+    from bodiff_jax import __version__
+    from bodiff_jax.checkpoint import verify_step_dir
+    from bodiff_jax.provenance import git_commit
+    from experiments.configs import get_config
+
+    cfg = get_config("tiny")
+    step_dir = _save_step(tmp_path / "run", cfg)
+    meta = json.loads((step_dir / "bodiff_meta.json").read_text())
+    assert meta["version"] == __version__ and meta["step"] == 3
+    assert meta["git_commit"] == git_commit() and abs(meta["saved_unix"] - time.time()) < 600
+    assert verify_step_dir(step_dir) is True  # the manifest covers the metadata
+    manifest = json.loads((step_dir / "bodiff_manifest.json").read_text())["files"]
+    assert "bodiff_meta.json" in manifest
+
+    assert train.check_resumable(cfg, tmp_path / "run") == step_dir
+    rc = train.main(["--config", "tiny", "--workdir", str(tmp_path / "run"),
+                     "--model.width", "96"])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "cannot resume" in err and "model.width" in err and "Traceback" not in err
+    assert not (tmp_path / "run" / "config.json").exists()  # refused before writing anything
+
+
+def test_git_commit_from_a_worktree_layout_without_git(tmp_path):
+    from bodiff_jax.provenance import git_commit
+
+    sha = "0123456789abcdef0123456789abcdef01234567"
+    main = tmp_path / "main" / ".git"
+    (main / "worktrees" / "wt").mkdir(parents=True)
+    (main / "packed-refs").write_text(f"# pack-refs\n{sha} refs/heads/feature\n")
+    wt_git = main / "worktrees" / "wt"
+    (wt_git / "HEAD").write_text("ref: refs/heads/feature\n")
+    (wt_git / "commondir").write_text("../..\n")
+    checkout = tmp_path / "wt"
+    checkout.mkdir()
+    (checkout / ".git").write_text(f"gitdir: {wt_git}\n")
+    assert git_commit(checkout) == sha
+    (main / "HEAD").write_text(sha[::-1] + "\n")  # detached: a raw (reversed, still hex) sha
+    assert git_commit(tmp_path / "main") == sha[::-1]
+    assert git_commit(tmp_path) is None
+
+
+# ---------------------------------------------------------------------------------------------
+# Packaging
+
+
+def test_declared_dependencies_match_the_imports():
+    meta = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    core = " ".join(meta["dependencies"])
+    extras = meta["optional-dependencies"]
+    assert "tyro" not in core and "matplotlib" not in core and "etils" in core
+    assert {"cuda", "viz", "torch", "tensorboard", "osc"} <= set(extras)
+    assert any(r.startswith("jax[cuda12]") for r in extras["cuda"])
+    assert {r.split(">")[0].split("<")[0] for r in extras["tensorboard"]} == {
+        "tensorboard", "tensorboardX"}
+    sources = "\n".join(p.read_text() for p in (ROOT / "bodiff_jax").rglob("*.py"))
+    assert "import tyro" not in sources and "from etils import" in sources
