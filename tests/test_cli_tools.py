@@ -350,9 +350,58 @@ def test_declared_dependencies_match_the_imports():
     core = " ".join(meta["dependencies"])
     extras = meta["optional-dependencies"]
     assert "tyro" not in core and "matplotlib" not in core and "etils" in core
-    assert {"cuda", "viz", "torch", "tensorboard", "osc"} <= set(extras)
+    assert {"cuda", "viz", "torch", "tensorboard", "osc", "lsl"} <= set(extras)
     assert any(r.startswith("jax[cuda12]") for r in extras["cuda"])
     assert {r.split(">")[0].split("<")[0] for r in extras["tensorboard"]} == {
         "tensorboard", "tensorboardX"}
     sources = "\n".join(p.read_text() for p in (ROOT / "bodiff_jax").rglob("*.py"))
     assert "import tyro" not in sources and "from etils import" in sources
+
+
+def test_lsl_one_sample_a_frame(tmp_path):
+    pylsl = pytest.importorskip("pylsl")  # the lsl extra
+    from bodiff_jax.vr.sinks import LslSender, lsl_channel_labels
+
+    name = f"bodiff-test-{time.monotonic_ns()}"
+    assert len(lsl_channel_labels("6d")) == 204 and len(lsl_channel_labels("aa")) == 138
+    holder: dict = {}
+
+    def receive():  # resolve, then read 4 samples, bounded in time
+        streams = pylsl.resolve_byprop("name", name, timeout=15)
+        if not streams:
+            return
+        inlet = pylsl.StreamInlet(streams[0], max_buflen=10)
+        inlet.open_stream(timeout=10)
+        holder["open"] = True
+        got = []
+        deadline = time.monotonic() + 20
+        while len(got) < 4 and time.monotonic() < deadline:
+            sample, _ = inlet.pull_sample(timeout=0.5)
+            if sample is not None:
+                got.append(sample)
+        holder["got"] = got
+
+    out = tmp_path / "p.jsonl"
+    original = LslSender.__init__
+
+    def init_then_wait(self, *a, **k):  # start the stream only once the inlet is connected
+        original(self, *a, **k)
+        thread.start()
+        deadline = time.monotonic() + 20
+        while "open" not in holder and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(0.3)
+
+    thread = threading.Thread(target=receive, daemon=True)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(LslSender, "__init__", init_then_wait)
+        assert stream.main(["--random-tiny", "--synthetic", "0", "--synthetic-seconds", "0.3",
+                            "--max-frames", "4", "--steps", "2", "--out", str(out), "--quiet",
+                            "--lsl", name, "--rotations", "aa"]) == 0
+    thread.join(timeout=30)
+    records = [json.loads(line) for line in out.read_text().splitlines()]
+    got = holder.get("got", [])
+    assert len(got) == 4, holder.keys()
+    for sample, rec in zip(got, records):
+        assert len(sample) == 138 and sample[0] == rec["frame"]
+        np.testing.assert_allclose(np.reshape(sample[6:72], (22, 3)), rec["rot_aa"], atol=2e-6)

@@ -12,8 +12,9 @@ Tracker records (layouts: `bodiff_jax.vr.records`) in the device convention `--c
 motion (`bodiff_jax.vr.sources`, `.synthetic`), are resampled to `--fps` with dropped devices
 interpolated / held / flagged lost (`.resample`), and go through `.pipeline.StreamPipeline`
 (adapter -> 54-D signal -> Streamer -> FK); one pose record a frame goes to stdout or --out as
-JSON lines or npy-stream (`.sinks`, which documents both), and with --osc as OSC messages
-over UDP, one a frame (layout: docs/STREAM_OUTPUT.md and `bodiff_jax.vr.sinks.OscSender`).
+JSON lines or npy-stream (`.sinks`, which documents both), with --osc as OSC messages over
+UDP and with --lsl as LSL samples, one a frame (layout: docs/STREAM_OUTPUT.md and
+`bodiff_jax.vr.sinks`).
 --checkpoint takes a training workdir, a step folder, or official weights (.pt / .npz). --out is written as the stream goes
 (flushed per record: it can be followed live, and an interrupted run leaves the complete
 records so far), not atomically. Bad input is reported on stderr and skipped; stderr also gets
@@ -158,6 +159,9 @@ def _parser() -> argparse.ArgumentParser:
                         "docs/STREAM_OUTPUT.md); loopback unless --allow-remote")
     o.add_argument("--osc-address", default=sinks.OSC_ADDRESS, metavar="PATH",
                    help="OSC address of the pose messages")
+    o.add_argument("--lsl", metavar="NAME", default=None,
+                   help="also push one LSL sample a frame to an outlet NAME (pylsl; type Mocap, "
+                        "the OSC layout as float32 channels; announced on the local network)")
     o.add_argument("--max-frames", type=int, help="stop after this many poses")
     o.add_argument("--latency-every", type=int, default=60,
                    help="print the running latency every N frames (0: only the summary)")
@@ -270,6 +274,8 @@ def _main(argv: list[str] | None = None) -> int:
         if args.osc:
             osc = sinks.OscSender(args.osc, address=args.osc_address,
                                   allow_remote=args.allow_remote)
+        lsl = (sinks.LslSender(args.lsl, rotations=args.rotations, fps=args.fps)
+               if args.lsl else None)
         udp = (UdpSource(args.udp, allow_remote=args.allow_remote,
                          idle_timeout=args.idle_timeout, on_message=say) if args.udp else None)
     except UserError:
@@ -277,6 +283,7 @@ def _main(argv: list[str] | None = None) -> int:
     except (ValueError, OSError) as err:
         raise UserError(str(err)) from err
     args.osc_sender = osc
+    args.lsl_sender = lsl
 
     params, model_config, diffusion_config, desc = load_model(args)
     streamer = make_streamer(args, params, model_config, diffusion_config)
@@ -293,6 +300,9 @@ def _main(argv: list[str] | None = None) -> int:
         if osc is not None:
             stack.callback(osc.close)
             say(f"sending OSC {args.osc_address} to {osc.host}:{osc.port}")
+        if lsl is not None:
+            stack.callback(lsl.close)
+            say(f"LSL outlet {lsl.name!r}: {lsl.channels} float32 channels at {args.fps:g} Hz")
         return _run(args, adapter, streamer, udp, records.Messages(say), say, stack)
 
 
@@ -360,6 +370,8 @@ def _run(args, adapter, streamer, udp, messages, say, stack) -> int:
             writer.write(rec)
             if args.osc_sender is not None:
                 args.osc_sender.send(rec, conv)
+            if args.lsl_sender is not None:
+                args.lsl_sender.send(rec, conv)
             meter.add(model=rec.compute_ms, pipeline=rec.pipeline_ms)
             count += 1
             if args.gif:

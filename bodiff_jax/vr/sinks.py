@@ -18,6 +18,10 @@ One record a frame:
   lost), compute_ms (float32), rotations (22 x 6 float32 for 6D, or 22 x 3 axis-angle radians,
   joint-major: joint 0's values first), positions (22 x 3 float32, metres, joint-major): 204
   arguments with 6D, 138 with axis-angle. docs/STREAM_OUTPUT.md has the same table.
+* LSL (`LslSender`, pylsl, the `lsl` extra): one sample a frame on an outlet named NAME (type
+  "Mocap", nominal rate --fps, float32 channels): the OSC arguments in the same order, as
+  floats (204 or 138 channels); the LSL timestamp is the local clock when the pose was ready.
+  LSL announces the stream on the local network (multicast discovery).
 
 Writers flush per record (a live stream can be followed; an interrupted run leaves the complete
 records so far), so they write to an open stream, not atomically.
@@ -200,3 +204,44 @@ class OscSender:
         sock = getattr(self._client, "_sock", None)
         if sock is not None:
             sock.close()
+
+
+class LslSender:
+    """One LSL sample a frame (layout in the module docstring). Needs pylsl (`pip install
+    'bodiff-jax[lsl]'`, a wheel that bundles liblsl)."""
+
+    def __init__(self, name: str, *, rotations: str, fps: float, source_id: str = "bodiff"):
+        from bodiff_jax.errors import UserError
+
+        try:
+            import pylsl
+        except (ImportError, RuntimeError, OSError) as err:  # RuntimeError: no liblsl found
+            raise UserError(f"--lsl needs pylsl with its liblsl: pip install 'bodiff-jax[lsl]' "
+                            f"({err})") from None
+        if not name or any(c.isspace() for c in name):
+            raise UserError(f"--lsl {name!r}: a stream name without spaces")
+        self.channels = 6 + (22 * 6 if rotations == "6d" else 22 * 3) + 22 * 3
+        info = pylsl.StreamInfo(name, "Mocap", self.channels, float(fps), "float32", source_id)
+        desc = info.desc().append_child("channels")
+        for label in lsl_channel_labels(rotations):
+            desc.append_child("channel").append_child_value("label", label)
+        self.name = name
+        self._outlet = pylsl.StreamOutlet(info)
+        self.sent = 0
+
+    def send(self, rec: PoseRecord, conv: RecordConverter) -> None:
+        self._outlet.push_sample([float(v) for v in OscSender.arguments(rec, conv)])
+        self.sent += 1
+
+    def close(self) -> None:
+        self._outlet = None
+
+
+def lsl_channel_labels(rotations: str) -> list[str]:
+    """Channel labels of the LSL (and OSC) layout: frame, t, status_head/left/right,
+    compute_ms, <joint>_r0.. (6 or 3 a joint), <joint>_x/_y/_z."""
+    per = 6 if rotations == "6d" else 3
+    labels = ["frame", "t", "status_head", "status_left", "status_right", "compute_ms"]
+    labels += [f"{j}_r{k}" for j in sk.JOINT_NAMES for k in range(per)]
+    labels += [f"{j}_{a}" for j in sk.JOINT_NAMES for a in "xyz"]
+    return labels
