@@ -34,8 +34,8 @@ def _usage() -> str:
     width = max(len(n) for n in COMMANDS)
     for name, desc in COMMANDS.items():
         lines.append(f"  {name:<{width}}  {desc}")
-    lines += ["", "`bodiff <command> --help` shows a command's options; "
-              "`--debug` shows the traceback of an error."]
+    lines += ["", ("`bodiff <command> --help` shows a command's options; "
+                   "`--debug` shows the traceback of an error.")]
     return "\n".join(lines)
 
 

@@ -4,6 +4,7 @@ the one resolver behind sample / evaluate / stream, and the exit codes of user e
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import jax
 import numpy as np
@@ -212,3 +213,23 @@ def test_evaluate_and_stream_use_the_same_resolver(weights, tmp_path, capsys, mo
     assert ecmd.main(["--checkpoint", str(tmp_path / "none.pt"), "--quiet"]) == 2
     assert "none.pt" in capsys.readouterr().err
     assert seen == [str(weights[0]), str(tmp_path / "none.pt")]
+
+
+def test_evaluate_with_official_weights_end_to_end(weights, tmp_path, monkeypatch, capsys):
+    from bodiff_jax.commands import evaluate as ecmd
+    from bodiff_jax.data import synthetic
+    from bodiff_jax.data.prepare import prepare_dataset
+
+    monkeypatch.setenv("BODIFF_CACHE", str(tmp_path / "cache"))
+    raw = synthetic.write_synthetic_set(
+        tmp_path / "raw", num_train=1, num_test=1, seed=0,
+        config=synthetic.SyntheticConfig(min_seconds=1.2, max_seconds=1.4))
+    prepare_dataset(raw, "default", tmp_path / "prep", progress=False)
+    monkeypatch.chdir(tmp_path)
+    assert ecmd.main(["--checkpoint", str(weights[0]), "--data", str(tmp_path / "prep"),
+                      "--no-fid", "--steps", "2", "--max-frames", "60", "--quiet"]) == 0
+    out = tmp_path / "eval_small_test"  # beside the user, not beside the weights
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["checkpoint"] == str(weights[0])
+    assert metrics["config"]["diffusion"]["predict"] == "eps"  # sampled as officially trained
+    assert "MPJPE" in capsys.readouterr().out

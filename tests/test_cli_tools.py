@@ -21,7 +21,6 @@ import numpy as np
 import pytest
 
 from bodiff_jax import export, skeleton, viz
-from bodiff_jax.commands import _common as C
 from bodiff_jax.commands import bench, demo, fk, prepare, sample, signal, stream, train
 from bodiff_jax.commands import evaluate as evaluate_cmd
 from bodiff_jax.diffusion.sampler import SAMPLERS
@@ -81,7 +80,7 @@ def test_train_flags_are_hyphenated_with_the_field_names_accepted():
                                    "--train.num_steps", "7", "--data", "/d", "--quiet"])
     assert cfg.train.time_budget_s == 5.0 and cfg.train.num_steps == 7
     assert cfg.data.root == "/d" and cfg.train.progress_bar is False
-    text = subprocess.run([sys.executable, "-m", "bodiff_jax", "train", "--help"],
+    text = subprocess.run([sys.executable, "-m", "bodiff_jax", "train", "--help"], check=True,
                           capture_output=True, text=True, timeout=120, cwd=ROOT).stdout
     assert "--train.time-budget-s V" in text and "--train.time_budget_s V" not in text
     assert "examples:" in text
@@ -402,6 +401,6 @@ def test_lsl_one_sample_a_frame(tmp_path):
     records = [json.loads(line) for line in out.read_text().splitlines()]
     got = holder.get("got", [])
     assert len(got) == 4, holder.keys()
-    for sample, rec in zip(got, records):
-        assert len(sample) == 138 and sample[0] == rec["frame"]
-        np.testing.assert_allclose(np.reshape(sample[6:72], (22, 3)), rec["rot_aa"], atol=2e-6)
+    for values, rec in zip(got, records):
+        assert len(values) == 138 and values[0] == rec["frame"]
+        np.testing.assert_allclose(np.reshape(values[6:72], (22, 3)), rec["rot_aa"], atol=2e-6)

@@ -22,10 +22,9 @@ import textwrap
 from pathlib import Path
 from typing import Any, NamedTuple
 
-from bodiff_jax.errors import UserError
-
 # The sampler names, from the one place that defines them.
-from bodiff_jax.diffusion.sampler import SAMPLERS  # noqa: E402  (light: numpy + jax only)
+from bodiff_jax.diffusion.sampler import SAMPLERS
+from bodiff_jax.errors import UserError
 
 WEIGHT_SUFFIXES = (".pt", ".pth", ".bin", ".ckpt", ".npz")
 CHECKPOINT_HELP = ("a training workdir, its checkpoints/ folder, one step folder, or official "
@@ -118,7 +117,7 @@ class _Deprecated(argparse.Action):
 
 
 def add_alias(parser, old: str, new: str, dest: str, *, flag: bool = False,
-              const: Any = True, type=None) -> None:  # noqa: A002
+              const: Any = True, type=None) -> None:
     """Accept `old` as a hidden synonym of `new` (both store into `dest`)."""
     if flag:
         parser.add_argument(old, dest=dest, action=_Deprecated, new=new, nargs=0, const=const,

@@ -23,7 +23,6 @@ from pathlib import Path
 
 from bodiff_jax.errors import UserError
 
-
 NOT_FOUND = ("no benchmarks/ folder found: the benchmark scripts are in the source checkout "
              "(git clone the repository and run `bodiff bench` inside it) or in the folder "
              "$BODIFF_BENCHMARKS names")

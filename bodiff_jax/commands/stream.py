@@ -14,10 +14,9 @@ interpolated / held / flagged lost (`.resample`), and go through `.pipeline.Stre
 (adapter -> 54-D signal -> Streamer -> FK); one pose record a frame goes to stdout or --out as
 JSON lines or npy-stream (`.sinks`, which documents both), with --osc as OSC messages over
 UDP and with --lsl as LSL samples, one a frame (layout: docs/STREAM_OUTPUT.md and
-`bodiff_jax.vr.sinks`).
---checkpoint takes a training workdir, a step folder, or official weights (.pt / .npz). --out is written as the stream goes
-(flushed per record: it can be followed live, and an interrupted run leaves the complete
-records so far), not atomically. Bad input is reported on stderr and skipped; stderr also gets
+`bodiff_jax.vr.sinks`). --checkpoint takes a training workdir, a step folder, or official
+weights (.pt / .npz). --out is written as the stream goes (flushed per record: it can be
+followed live, and an interrupted run leaves the complete records so far), not atomically. Bad input is reported on stderr and skipped; stderr also gets
 a running latency line every --latency-every frames and a summary at the end.
 
 This module is the argument parsing and the wiring; the parts live in `bodiff_jax.vr`.
