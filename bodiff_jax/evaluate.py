@@ -46,7 +46,7 @@ import numpy as np
 
 from bodiff_jax import checkpoint as ckpt_lib
 from bodiff_jax import config as config_lib
-from bodiff_jax import fid, models, skeleton
+from bodiff_jax import convert, fid, models, skeleton
 from bodiff_jax import metrics as metrics_lib
 from bodiff_jax.body_model import load_body_model
 from bodiff_jax.data.prepare import body_model_fingerprint, prepare_synthetic_default
@@ -144,7 +144,12 @@ def make_predictor(params, config, options: EvalOptions = EvalOptions(), *,
 
 
 def load_model(checkpoint: str | os.PathLike, *, use_ema: bool = True):
-    """(params, ExperimentConfig, step dir) of a training workdir / checkpoints dir / step dir."""
+    """(params, ExperimentConfig, step dir) of a training workdir / checkpoints dir / step dir
+    (the step actually loaded), or (params, official ExperimentConfig, the file) of official
+    weights (.pt / .npz)."""
+    if Path(checkpoint).is_file():  # official weights: one set of parameters (use_ema moot)
+        params, cfg = convert.load_official_experiment(checkpoint)
+        return params, cfg, Path(checkpoint)
     ck = ckpt_lib.load_inference_checkpoint(checkpoint)  # step_dir: the step loaded
     return (ck.ema_params if use_ema else ck.params), ck.config, ck.step_dir
 

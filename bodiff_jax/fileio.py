@@ -219,7 +219,7 @@ def exclusive_lock(path: str | os.PathLike, what: str = "this folder") -> Iterat
 # ----------------------------------------------------------------------------- array headers
 
 
-class ArrayFileError(ValueError):
+class ArrayFileError(UserError):
     """An .npy / .npz whose header does not fit the file (or holds pickled objects)."""
 
     def __init__(self, path, reason: str, key: str | None = None):
