@@ -45,6 +45,7 @@ from etils import epath
 from bodiff_jax import config as config_lib
 from bodiff_jax import fileio, models
 from bodiff_jax.errors import UserError
+from bodiff_jax.provenance import provenance
 
 __all__ = [
     "CheckpointMismatchError",
@@ -168,8 +169,6 @@ METADATA = "bodiff_meta.json"
 def write_metadata(step_dir: Path, step: int) -> None:
     """`<step>/bodiff_meta.json`: the package version, git commit (None outside a source
     checkout), step and wall time of the save (written before the manifest, which covers it)."""
-    from bodiff_jax.provenance import provenance
-
     now = time.time()
     fileio.write_json(step_dir / METADATA, {
         **provenance(), "step": int(step), "saved_unix": round(now, 3),

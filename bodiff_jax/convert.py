@@ -30,6 +30,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from bodiff_jax import fileio
+from bodiff_jax.config import DataConfig, ExperimentConfig
+from bodiff_jax.diffusion.schedule import DiffusionConfig
 from bodiff_jax.errors import UserError
 from bodiff_jax.models.dit import DiTConfig, param_shapes
 from bodiff_jax.models.layers import sincos_pos_embed
@@ -286,9 +288,6 @@ def official_experiment(model_config: DiTConfig):
     """The ExperimentConfig official weights are sampled with: the DiT read off the tensors,
     the official diffusion (1000 linear steps, eps prediction, learned variance), windows of
     the model's length (41)."""
-    from bodiff_jax.config import DataConfig, ExperimentConfig
-    from bodiff_jax.diffusion.schedule import DiffusionConfig
-
     return ExperimentConfig(name="official-weights", model=model_config,
                             diffusion=DiffusionConfig(predict="eps"),
                             data=DataConfig(window=model_config.window))

@@ -14,6 +14,8 @@ import platform
 import re
 from pathlib import Path
 
+from bodiff_jax import __version__
+
 __all__ = ["git_commit", "provenance"]
 
 _SHA = re.compile(r"^[0-9a-f]{40}([0-9a-f]{24})?$")
@@ -67,8 +69,6 @@ def git_commit(start: str | Path | None = None) -> str | None:
 
 def provenance() -> dict:
     """The package version, git commit (or None), Python and JAX versions."""
-    from bodiff_jax import __version__
-
     try:
         import jax
 

@@ -38,10 +38,12 @@ from typing import Any, BinaryIO, TextIO
 import numpy as np
 
 from bodiff_jax import skeleton as sk
+from bodiff_jax.errors import UserError
 from bodiff_jax.vr.conventions import DEVICES
 from bodiff_jax.vr.geometry import matrix_to_axis_angle_np, sixd_to_matrix_gs
 from bodiff_jax.vr.pipeline import PoseRecord
 from bodiff_jax.vr.resample import STATUS_NAMES
+from bodiff_jax.vr.sources import parse_host_port
 
 NPY_STREAM_MAGIC = b"BDSTRM01"
 OSC_ADDRESS = "/bodiff/pose"
@@ -170,9 +172,6 @@ class OscSender:
     motion over the network). Needs python-osc (`pip install 'bodiff-jax[osc]'`)."""
 
     def __init__(self, spec: str, *, address: str = OSC_ADDRESS, allow_remote: bool = False):
-        from bodiff_jax.errors import UserError
-        from bodiff_jax.vr.sources import parse_host_port
-
         try:
             from pythonosc.udp_client import SimpleUDPClient
         except ImportError:
@@ -211,8 +210,6 @@ class LslSender:
     'bodiff-jax[lsl]'`, a wheel that bundles liblsl)."""
 
     def __init__(self, name: str, *, rotations: str, fps: float, source_id: str = "bodiff"):
-        from bodiff_jax.errors import UserError
-
         try:
             import pylsl
         except (ImportError, RuntimeError, OSError) as err:  # RuntimeError: no liblsl found
