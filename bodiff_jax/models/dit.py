@@ -40,6 +40,7 @@ table, so the official model has exactly 21,942,270 parameters.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any, Literal
 
 import jax
@@ -51,6 +52,7 @@ from bodiff_jax.models.layers import (
     Attention,
     Init,
     Mlp,
+    attention_core,
     bias_init,
     layer_norm,
     linear,
@@ -224,12 +226,77 @@ class DiTBlock(nnx.Module):
 
     def __call__(self, x: jax.Array, mod: jax.Array) -> jax.Array:
         """x (B, W, D), mod (B or 1, 6, D) -> (B, W, D)."""
-        shift_msa, scale_msa, gate_msa, shift_mlp, scale_mlp, gate_mlp = (
-            mod[:, k, None, :] for k in range(BLOCK_CHUNKS)
-        )  # each (B, 1, D)
-        x = x + gate_msa * self.attn(modulate(layer_norm(x), shift_msa, scale_msa))
-        x = x + gate_mlp * self.mlp(modulate(layer_norm(x), shift_mlp, scale_mlp))
-        return x
+        return block_forward(self.weights(), x, mod, self.attn.heads)
+
+    def weights(self) -> dict[str, jax.Array]:
+        """This block's parameters as a flat dict of arrays (the `block_forward` layout)."""
+        return {
+            "qkv_kernel": self.attn.qkv.kernel[...], "qkv_bias": self.attn.qkv.bias[...],
+            "proj_kernel": self.attn.proj.kernel[...], "proj_bias": self.attn.proj.bias[...],
+            "fc1_kernel": self.mlp.fc1.kernel[...], "fc1_bias": self.mlp.fc1.bias[...],
+            "fc2_kernel": self.mlp.fc2.kernel[...], "fc2_bias": self.mlp.fc2.bias[...],
+        }  # fmt: skip
+
+
+def block_forward(p: dict[str, jax.Array], x: jax.Array, mod: jax.Array, heads: int) -> jax.Array:
+    """One DiT block as a pure function: p from `DiTBlock.weights`, x (B, W, D),
+    mod (B or 1, 6, D) -> (B, W, D). Tokens go through 2-D (B * W, D) GEMMs."""
+    b, w, d = x.shape
+    shift_msa, scale_msa, gate_msa, shift_mlp, scale_mlp, gate_mlp = (
+        mod[:, k, None, :] for k in range(BLOCK_CHUNKS)
+    )  # each (B, 1, D)
+    a = modulate(layer_norm(x), shift_msa, scale_msa).reshape(b * w, d)
+    qkv = a @ p["qkv_kernel"] + p["qkv_bias"]  # (B*W, 3D)
+    a = attention_core(qkv.reshape(b, w, 3 * d), heads).reshape(b * w, d)
+    a = a @ p["proj_kernel"] + p["proj_bias"]
+    x = x + gate_msa * a.reshape(b, w, d)
+    u = modulate(layer_norm(x), shift_mlp, scale_mlp).reshape(b * w, d)
+    u = jax.nn.gelu(u @ p["fc1_kernel"] + p["fc1_bias"], approximate=True)
+    u = u @ p["fc2_kernel"] + p["fc2_bias"]
+    return x + gate_mlp * u.reshape(b, w, d)
+
+
+def _blocks_unrolled(stack: dict, h: jax.Array, mods: jax.Array, heads: int) -> jax.Array:
+    """stack: block weights with a leading depth axis; mods (depth, B|1, 6, D)."""
+    for i in range(mods.shape[0]):
+        h = block_forward(jax.tree.map(lambda a, i=i: a[i], stack), h, mods[i], heads)
+    return h
+
+
+def _blocks_scanned(stack: dict, h: jax.Array, mods: jax.Array, heads: int) -> jax.Array:
+    def body(hh, xs):
+        return block_forward(xs[0], hh, xs[1], heads), None
+
+    return jax.lax.scan(body, h, (stack, mods))[0]
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3,))
+def run_blocks(stack: dict, h: jax.Array, mods: jax.Array, heads: int) -> jax.Array:
+    """The block stack: an unrolled loop when only evaluated, a `lax.scan` when differentiated.
+
+    Both compute the same function. The split exists for XLA on CPU: in an unrolled gradient
+    program the residual stream's cotangent is one long chain of elementwise adds (one per
+    block branch) that XLA's fusion duplicates into every consumer instead of materializing
+    it, so each weight-gradient GEMM of block i re-adds the cotangents of all later blocks:
+    O(depth^2) elementwise work that made the official model's gradient cost 6-11x its
+    forward. A scan carries the cotangent across an iteration boundary, which materializes
+    it once a block (`lax.optimization_barrier` is removed by the CPU pipeline and does not).
+    The forward alone stays unrolled: there, a scan's per-block weight slices are copies.
+    """
+    return _blocks_unrolled(stack, h, mods, heads)
+
+
+def _run_blocks_fwd(stack, h, mods, heads):
+    out, vjp = jax.vjp(lambda s, x, m: _blocks_scanned(s, x, m, heads), stack, h, mods)
+    return out, vjp
+
+
+def _run_blocks_bwd(heads, vjp, g):
+    del heads
+    return vjp(g)
+
+
+run_blocks.defvjp(_run_blocks_fwd, _run_blocks_bwd)
 
 
 class DiT(nnx.Module):
@@ -276,8 +343,10 @@ class DiT(nnx.Module):
             h = h + jnp.asarray(sincos_pos_embed(w, cfg.width))  # (W, D) fixed table
         t = jnp.reshape(t, (-1,))  # (B,) or (1,): a shared t computes the adaLN once
         block_mods, final_mods = self.time_conditioning(t)  # (B|1, depth, 6, D)
-        for i in range(cfg.depth):
-            h = self.blocks[str(i)](h, block_mods[:, i])  # (B, W, D)
+        stack = jax.tree.map(
+            lambda *a: jnp.stack(a), *(self.blocks[str(i)].weights() for i in range(cfg.depth))
+        )  # (depth, ...) leaves: a free view when only evaluated (XLA slices it back)
+        h = run_blocks(stack, h, jnp.swapaxes(block_mods, 0, 1), cfg.heads)  # (B, W, D)
         if final_mods is not None:
             h = modulate(layer_norm(h), final_mods[:, None, 0], final_mods[:, None, 1])
         out = self.output_proj(h).reshape(b, w, cfg.num_joints, cfg.in_channels)  # (B, W, J, 24)

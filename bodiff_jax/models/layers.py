@@ -184,6 +184,16 @@ def multi_head_attention(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
     return jax.lax.dot_general(weights, v, dims_wv)  # (Z, Wq, Dh)
 
 
+def attention_core(qkv: jax.Array, heads: int) -> jax.Array:
+    """Fused qkv (B, W, 3D) (q | k | v, heads within each) -> merged heads (B, W, D)."""
+    b, w, d3 = qkv.shape
+    d = d3 // 3
+    qkv = qkv.reshape(b, w, 3, heads, d // heads)  # (B, W, 3, H, Dh)
+    qkv = qkv.transpose(2, 0, 3, 1, 4).reshape(3, b * heads, w, d // heads)  # (3, B*H, W, Dh)
+    out = multi_head_attention(qkv[0], qkv[1], qkv[2])  # (B*H, W, Dh)
+    return out.reshape(b, heads, w, d // heads).transpose(0, 2, 1, 3).reshape(b, w, d)
+
+
 class Attention(nnx.Module):
     """timm-style self-attention: fused qkv (with bias) split q | k | v, heads, output proj."""
 
@@ -196,13 +206,7 @@ class Attention(nnx.Module):
 
     def __call__(self, x: jax.Array) -> jax.Array:
         """(B, W, D) -> (B, W, D)."""
-        b, w, d = x.shape
-        h = self.heads
-        qkv = self.qkv(x).reshape(b, w, 3, h, d // h)  # (B, W, 3, H, Dh)
-        qkv = qkv.transpose(2, 0, 3, 1, 4).reshape(3, b * h, w, d // h)  # (3, B*H, W, Dh)
-        out = multi_head_attention(qkv[0], qkv[1], qkv[2])  # (B*H, W, Dh)
-        out = out.reshape(b, h, w, d // h).transpose(0, 2, 1, 3).reshape(b, w, d)  # (B, W, D)
-        return self.proj(out)
+        return self.proj(attention_core(self.qkv(x), self.heads))
 
 
 class Mlp(nnx.Module):

@@ -1,0 +1,54 @@
+"""The DiT's block stack is an unrolled loop when evaluated and a scan when differentiated
+(models/dit.py `run_blocks`): both must be the same function with the same gradient."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from bodiff_jax.models import DiTConfig, denoise, init_params
+from bodiff_jax.models import dit
+
+
+def _inputs(cfg, b=3, seed=0):
+    rng = np.random.default_rng(seed)
+    x_t = jnp.asarray(rng.normal(size=(b, cfg.window, cfg.num_joints, cfg.feats)), jnp.float32)
+    sparse = jnp.asarray(rng.normal(size=(b, cfg.window, cfg.cond_dim)), jnp.float32)
+    t = jnp.asarray(rng.integers(0, 1000, size=(b,)), jnp.int32)
+    return x_t, t, sparse
+
+
+def test_scanned_gradient_equals_unrolled_gradient():
+    cfg = DiTConfig(width=32, depth=3, heads=4, window=9)
+    params = init_params(jax.random.key(0), cfg)
+    x_t, t, sparse = _inputs(cfg)
+    weights = jnp.asarray(np.random.default_rng(1).normal(size=(3, 9, 22, 12)), jnp.float32)
+
+    def loss(p, run_blocks):
+        orig = dit.run_blocks
+        dit.run_blocks = run_blocks
+        try:
+            return jnp.sum(weights * denoise(p, cfg, x_t, t, sparse))
+        finally:
+            dit.run_blocks = orig
+
+    unrolled = jax.jit(jax.value_and_grad(lambda p: loss(p, dit._blocks_unrolled)))
+    scanned = jax.jit(jax.value_and_grad(lambda p: loss(p, dit.run_blocks)))
+    (v0, g0), (v1, g1) = unrolled(params), scanned(params)
+    np.testing.assert_allclose(float(v1), float(v0), rtol=1e-5)
+    flat0, flat1 = jax.tree.leaves_with_path(g0), jax.tree.leaves(g1)
+    assert len(flat0) == len(flat1)
+    for (path, a), b in zip(flat0, flat1, strict=True):
+        scale = float(jnp.max(jnp.abs(a))) + 1e-12
+        assert float(jnp.max(jnp.abs(a - b))) <= 1e-4 * scale, jax.tree_util.keystr(path)
+    # every block's weights receive a gradient (the scan's stacked cotangent is split back)
+    assert float(jnp.abs(g1["blocks"]["2"]["mlp"]["fc2"]["kernel"]).sum()) > 0
+
+
+def test_forward_equals_scanned_forward():
+    cfg = DiTConfig(width=32, depth=2, heads=2, window=7)
+    params = init_params(jax.random.key(1), cfg)
+    x_t, t, sparse = _inputs(cfg, b=2, seed=3)
+    out = denoise(params, cfg, x_t, t, sparse)
+    # the differentiated path's primal output (the scan) equals the plain forward
+    out_vjp, _ = jax.vjp(lambda p: denoise(p, cfg, x_t, t, sparse), params)
+    np.testing.assert_allclose(np.asarray(out_vjp), np.asarray(out), rtol=1e-5, atol=1e-6)
