@@ -3,6 +3,7 @@
     python benchmarks/train_step.py                    # official DiT (21.9 M), batch 64, W 41
     python benchmarks/train_step.py --model tiny --batch 64 --rounds 5
     python benchmarks/train_step.py --no-torch
+    python benchmarks/train_step.py --model demo --no-torch   # the demo's BoDiffusion (x0)
 
 Times the JAX step that `train_and_evaluate` runs (bodiff_jax.train, donated state, EMA) on
 every JAX device kind present (CPU always; GPU when there is one) and, when torch is
@@ -46,11 +47,13 @@ def make_batch(batch: int, window: int, seed: int = 0):
 
 
 class JaxRunner:
-    def __init__(self, model_config, batch: int, device):
+    def __init__(self, model_config, batch: int, device, predict: str = "eps"):
         from bodiff_jax import train
         from bodiff_jax.config import DataConfig, ExperimentConfig, TrainConfig
+        from bodiff_jax.diffusion.schedule import DiffusionConfig
 
         self.cfg = ExperimentConfig(name="bench", model=model_config,
+                                    diffusion=DiffusionConfig(predict=predict),
                                     data=DataConfig(window=model_config.window),
                                     train=TrainConfig(batch_size=batch))
         mesh = train.make_mesh([device])
@@ -111,7 +114,9 @@ class TorchRunner:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--model", choices=["official", "tiny"], default="official")
+    parser.add_argument("--model", choices=["official", "tiny", "demo"], default="official",
+                        help="demo: the CPU-size BoDiffusion of `bodiff demo` (DiT 160 x 2, "
+                             "4 heads, x0 prediction; JAX only: the PyTorch loss is eps)")
     parser.add_argument("--batch", type=int, default=64)
     parser.add_argument("--steps", type=int, default=5, help="steps a timed round")
     parser.add_argument("--rounds", type=int, default=3)
@@ -120,7 +125,14 @@ def main(argv=None) -> int:
 
     from bodiff_jax.models import DiTConfig, count_params, init_params
 
-    model_config = DiTConfig.official() if args.model == "official" else DiTConfig.tiny()
+    predict = "eps"
+    if args.model == "official":
+        model_config = DiTConfig.official()
+    elif args.model == "tiny":
+        model_config = DiTConfig.tiny()
+    else:
+        model_config, predict = DiTConfig(width=160, depth=2, heads=4), "x0"
+        args.no_torch = True
     n_params = count_params(jax.eval_shape(lambda: init_params(jax.random.key(0),
                                                                model_config)))
     info = machine_info()
@@ -132,7 +144,7 @@ def main(argv=None) -> int:
     platforms = sorted({d.platform for d in jax.devices()} | {"cpu"})
     for plat in platforms:
         device = jax.devices(plat)[0]
-        runners[f"jax-{plat}"] = JaxRunner(model_config, args.batch, device)
+        runners[f"jax-{plat}"] = JaxRunner(model_config, args.batch, device, predict)
         print(f"  jax-{plat}: compiled + first step {runners[f'jax-{plat}'].compile_s:.1f} s")
     torch_version = None
     if not args.no_torch:
@@ -157,12 +169,13 @@ def main(argv=None) -> int:
             times[name].append(runner.run(args.steps) / args.steps)
 
     results = {}
-    print(f"\n{'implementation':<14} {'s/step':>9} {'samples/s':>11}")
+    print(f"\nload average after the rounds: {load_average():.1f}")
+    print(f"{'implementation':<14} {'s/step':>9} {'steps/s':>8} {'samples/s':>11}")
     for name, ts in times.items():
         med = statistics.median(ts)
         results[name] = {"s_per_step": med, "samples_per_s": args.batch / med,
                          "rounds_s_per_step": ts}
-        print(f"{name:<14} {med:>9.4f} {args.batch / med:>11.1f}")
+        print(f"{name:<14} {med:>9.4f} {1 / med:>8.2f} {args.batch / med:>11.1f}")
     for plat in ("cpu", "cuda"):
         jname = "jax-cpu" if plat == "cpu" else "jax-gpu"
         tname = f"torch-{plat}"

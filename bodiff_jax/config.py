@@ -96,8 +96,12 @@ class TrainConfig:
     ema_warmup uses decay min(ema_decay, (1 + step) / (10 + step)) so that a short run's EMA is
     not dominated by the initial weights (the official run uses a constant 0.9999).
     eval_every / ckpt_every of 0 disable them (a final checkpoint is always written).
-    time_budget_s stops training (with a checkpoint) once that much wall time has passed since
-    train_and_evaluate started (start-up and compilation included).
+    time_budget_s: seconds of training (with a checkpoint at the end). The clock starts when
+    the data is ready and the first step has compiled and run, and stops during evaluation
+    and checkpointing; after ~20 timed steps the lr schedule (warm-up shortened to at most a
+    tenth, cosine decay) is laid over the steps the budget fits, capped at num_steps, which
+    is otherwise the schedule's length. The run's last line warns when it ended inside the
+    warm-up or after fewer than 100 steps.
     eval_sample_frames > 0 also samples that many frames of one validation sequence with
     `eval_sample_steps` DDIM steps and logs its MPJPE (needs bodiff_jax.inference).
     """

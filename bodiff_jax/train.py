@@ -134,25 +134,44 @@ def make_init_fn(config: ExperimentConfig) -> Callable[[jax.Array], PyTree]:
 # Optimiser
 
 
-def make_lr_schedule(tc: TrainConfig, num_devices: int = 1) -> optax.Schedule:
-    """Learning rate at each update: linear warmup from 0, then constant or cosine to 0."""
-    peak = tc.lr * (num_devices if tc.lr_scale_by_devices else 1)
+def lr_at(tc: TrainConfig, step, total_steps, warmup_steps, num_devices: int = 1):
+    """Learning rate of update `step` (0-based) of a run of `total_steps` updates whose warm-up
+    lasts `warmup_steps`: linear from 0 to the peak, then constant or cosine to 0 at
+    `total_steps`. step, total_steps and warmup_steps may be traced int arrays, so that a jitted
+    step takes the schedule's length as an argument and changing it does not recompile (what
+    a time budget does once it has estimated its number of steps)."""
+    peak = jnp.float32(tc.lr * (num_devices if tc.lr_scale_by_devices else 1))
+    s = jnp.asarray(step, jnp.float32)
+    warm = jnp.asarray(warmup_steps, jnp.float32)
+    rising = peak * s / jnp.maximum(warm, 1.0)
     if tc.lr_schedule == "cosine":
-        return optax.warmup_cosine_decay_schedule(
-            init_value=0.0, peak_value=peak, warmup_steps=tc.warmup_steps,
-            decay_steps=max(tc.num_steps, tc.warmup_steps + 1), end_value=0.0)
-    if tc.warmup_steps > 0:
-        return optax.join_schedules(
-            [optax.linear_schedule(0.0, peak, tc.warmup_steps), optax.constant_schedule(peak)],
-            [tc.warmup_steps])
-    return optax.constant_schedule(peak)
+        span = jnp.maximum(jnp.asarray(total_steps, jnp.float32), warm + 1.0) - warm
+        frac = jnp.clip((s - warm) / span, 0.0, 1.0)
+        after = 0.5 * peak * (1.0 + jnp.cos(jnp.float32(np.pi) * frac))
+    else:
+        after = peak
+    return jnp.where(s < warm, rising, after)
 
 
-def make_optimizer(tc: TrainConfig, num_devices: int = 1) -> optax.GradientTransformation:
+def make_lr_schedule(tc: TrainConfig, num_devices: int = 1,
+                     total_steps: int | None = None) -> optax.Schedule:
+    """Learning rate at each update over `total_steps` (default tc.num_steps) updates: linear
+    warmup from 0 over tc.warmup_steps, then constant or cosine to 0 (`lr_at`)."""
+    total = tc.num_steps if total_steps is None else total_steps
+    return lambda step: lr_at(tc, step, total, tc.warmup_steps, num_devices)
+
+
+def make_optimizer(tc: TrainConfig, num_devices: int = 1, *,
+                   unit_lr: bool = False) -> optax.GradientTransformation:
     """AdamW (PyTorch defaults b1 .9, b2 .999, eps 1e-8) on make_lr_schedule, with
-    clip_by_global_norm(grad_clip) first when grad_clip is set."""
-    tx = optax.adamw(make_lr_schedule(tc, num_devices), b1=tc.adam_b1, b2=tc.adam_b2,
-                     eps=tc.adam_eps, weight_decay=tc.weight_decay)
+    clip_by_global_norm(grad_clip) first when grad_clip is set.
+
+    unit_lr: learning rate 1 (the state has the same structure): the caller multiplies the
+    updates by the learning rate itself, as `make_train_step(..., lr_fn=...)` does."""
+    lr = (lambda count: jnp.ones((), jnp.float32)) if unit_lr else make_lr_schedule(
+        tc, num_devices)
+    tx = optax.adamw(lr, b1=tc.adam_b1, b2=tc.adam_b2, eps=tc.adam_eps,
+                     weight_decay=tc.weight_decay)
     if tc.grad_clip is not None:
         tx = optax.chain(optax.clip_by_global_norm(tc.grad_clip), tx)
     return tx
@@ -168,17 +187,31 @@ def init_train_state(key: jax.Array, init_fn: Callable[[jax.Array], PyTree],
 
 def make_train_step(loss_fn: LossFn, optimizer: optax.GradientTransformation, *,
                     ema_decay: float, ema_warmup: bool = False,
-                    lr_schedule: optax.Schedule | None = None):
-    """train_step(state, key_train, batch) -> (state, metrics): one AdamW update and EMA
-    (decay ema_decay, or min(ema_decay, (1 + step) / (10 + step)) with ema_warmup).
+                    lr_schedule: optax.Schedule | None = None,
+                    lr_fn: Callable | None = None, default_schedule: tuple[int, int] = (1, 0)):
+    """train_step(state, key_train, batch, schedule=None) -> (state, metrics): one AdamW
+    update and EMA (decay ema_decay, or min(ema_decay, (1 + step) / (10 + step)) with
+    ema_warmup).
 
     The step's key is fold_in(key_train, state.step). metrics is flat: loss, the loss_fn's
-    metrics (mse, vb for diffusion), grad_norm (before clipping), lr (of this update)."""
+    metrics (mse, vb for diffusion), grad_norm (before clipping), lr (of this update).
+    lr_fn(step, total_steps, warmup_steps) -> lr: the optimizer has unit learning rate
+    (make_optimizer(unit_lr=True)) and the updates are scaled by lr_fn here; `schedule` is
+    an int32 array (total_steps, warmup_steps), traced, so a new schedule length does not
+    recompile (default: `default_schedule`). Without lr_fn, lr_schedule(step) only feeds the
+    "lr" metric and the optimizer applies its own schedule."""
 
-    def train_step(state: TrainState, key_train: jax.Array, batch: dict):
+    def train_step(state: TrainState, key_train: jax.Array, batch: dict, schedule=None):
         key = jax.random.fold_in(key_train, state.step)
         (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params, key, batch)
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
+        lr = None
+        if lr_fn is not None:
+            sched = jnp.asarray(default_schedule if schedule is None else schedule, jnp.int32)
+            lr = jnp.asarray(lr_fn(state.step, sched[0], sched[1]), jnp.float32)
+            updates = jax.tree.map(lambda u: u * lr.astype(u.dtype), updates)
+        elif lr_schedule is not None:
+            lr = jnp.asarray(lr_schedule(state.step), jnp.float32)
         params = optax.apply_updates(state.params, updates)
         decay = ema_decay
         if ema_warmup:
@@ -187,8 +220,8 @@ def make_train_step(loss_fn: LossFn, optimizer: optax.GradientTransformation, *,
         ema = optax.incremental_update(params, state.ema_params, step_size=1.0 - decay)
         metrics = {"loss": loss, **{k: jnp.mean(v) for k, v in aux.items() if k != "loss"},
                    "grad_norm": optax.tree.norm(grads)}
-        if lr_schedule is not None:
-            metrics["lr"] = jnp.asarray(lr_schedule(state.step), jnp.float32)
+        if lr is not None:
+            metrics["lr"] = lr
         new_state = TrainState(params=params, opt_state=opt_state, ema_params=ema,
                                step=state.step + 1)
         return new_state, metrics
@@ -298,6 +331,79 @@ def _sample_mpjpe(config: ExperimentConfig, params, split, key, frames: int, ste
 # ---------------------------------------------------------------------------------------------
 
 
+MEASURE_STEPS = 20  # steps a time budget times before it fixes its schedule
+MIN_STEPS = 100  # a run shorter than this is reported as too short to train a model
+
+
+class _BudgetPlan:
+    """The clock of a time-budgeted run (tc.time_budget_s seconds of training).
+
+    The clock starts when the first step of this run has finished (data ready, step
+    compiled) and stops during evaluation and checkpointing. After MEASURE_STEPS steps (or a
+    tenth of the budget, whichever comes first) the measured step time gives the number of
+    steps that fit (capped at num_steps); the lr schedule is then laid over that many steps
+    for the rest of the run, its warm-up shortened to at most a tenth of them. Until then the
+    schedule is the configured one (num_steps, warmup_steps)."""
+
+    def __init__(self, tc: TrainConfig, step: int):
+        self.tc = tc
+        self.budget = float(tc.time_budget_s)
+        self.total_steps = tc.num_steps
+        self.t0: float | None = None
+        self.step0 = step
+        self.paused = 0.0
+        self.step_s: float | None = None
+        self.estimated = False
+
+    def start(self, now: float, step: int) -> None:
+        self.t0, self.step0, self.paused = now, step, 0.0
+
+    def pause(self, seconds: float) -> None:
+        self.paused += seconds
+
+    def elapsed(self, now: float) -> float:
+        return 0.0 if self.t0 is None else now - self.t0 - self.paused
+
+    def out_of_time(self, now: float) -> bool:
+        return self.t0 is not None and self.elapsed(now) >= self.budget
+
+    def wants_estimate(self, now: float, step: int) -> bool:
+        if self.estimated or self.t0 is None or step <= self.step0:
+            return False
+        return (step - self.step0 >= MEASURE_STEPS
+                or self.elapsed(now) >= 0.1 * self.budget)
+
+    def estimate(self, now: float, step: int) -> tuple[int, int]:
+        """(total_steps, warmup_steps) of the schedule, fixed from here on."""
+        self.estimated = True
+        elapsed = self.elapsed(now)
+        self.step_s = elapsed / (step - self.step0)
+        left = max(self.budget - elapsed, 0.0)
+        fits = step + int(0.98 * left / self.step_s)  # 2% slack: the run ends on its schedule
+        self.total_steps = max(step, min(self.tc.num_steps, fits))
+        warmup = min(self.tc.warmup_steps, -(-self.total_steps // 10))
+        return self.total_steps, warmup
+
+
+def _summary_line(tc: TrainConfig, step: int, total_steps: int,
+                  warmup_steps: int, num_devices: int, plan: _BudgetPlan | None) -> str:
+    """The run's last line: where it stopped, the lr it ended with, and any warning."""
+    last_lr = float(lr_at(tc, max(step - 1, 0), total_steps, warmup_steps, num_devices))
+    peak = tc.lr * (num_devices if tc.lr_scale_by_devices else 1)
+    line = f"[train] stopped at step {step}"
+    if plan is not None:
+        line += (f" after {plan.elapsed(time.monotonic()):.0f} s of a {plan.budget:.0f} s "
+                 f"budget (schedule over {total_steps} steps)")
+    line += f"; last lr {last_lr:.3g} (peak {peak:.3g})"
+    warnings = []
+    if step < MIN_STEPS:
+        warnings.append(f"only {step} steps (< {MIN_STEPS}): the model is barely trained")
+    if step < warmup_steps:
+        warnings.append(f"ended inside the warm-up (step {step} of {warmup_steps}: lr still "
+                        "rising)")
+    return line + ("; WARNING: " + "; ".join(warnings) if warnings else "")
+
+
 def _open_splits(config: ExperimentConfig):
     from bodiff_jax.data.prepare import open_split, prepare_synthetic_default
 
@@ -315,10 +421,11 @@ def _open_splits(config: ExperimentConfig):
 def _build_step_fns(loss_fn: LossFn, tc: TrainConfig, mesh: Mesh):
     """(optimizer, jitted train_step, jitted eval_step) for data parallelism over `mesh`."""
     replicated = NamedSharding(mesh, P())
-    optimizer = make_optimizer(tc, mesh.size)
-    train_step = make_train_step(loss_fn, optimizer, ema_decay=tc.ema_decay,
-                                 ema_warmup=tc.ema_warmup,
-                                 lr_schedule=make_lr_schedule(tc, mesh.size))
+    optimizer = make_optimizer(tc, mesh.size, unit_lr=True)
+    train_step = make_train_step(
+        loss_fn, optimizer, ema_decay=tc.ema_decay, ema_warmup=tc.ema_warmup,
+        lr_fn=functools.partial(lr_at, tc, num_devices=mesh.size),
+        default_schedule=(tc.num_steps, tc.warmup_steps))
     step_fn = jax.jit(train_step, donate_argnums=(0,), out_shardings=(replicated, replicated))
     eval_fn = jax.jit(make_eval_step(loss_fn), out_shardings=replicated)
     return optimizer, step_fn, eval_fn
@@ -330,8 +437,7 @@ def _step_key(config: ExperimentConfig) -> ExperimentConfig:
     tc = config.train
     keep = ("lr", "lr_scale_by_devices", "weight_decay", "adam_b1", "adam_b2", "adam_eps",
             "ema_decay", "ema_warmup", "warmup_steps", "lr_schedule", "grad_clip")
-    if tc.lr_schedule == "cosine":
-        keep += ("num_steps",)
+    # num_steps is left out: the schedule's length is a traced argument of the step
     train = TrainConfig(**{k: getattr(tc, k) for k in keep})
     return dataclasses.replace(config, name="", train=train,
                                data=dataclasses.replace(config.data, root=None))
@@ -354,7 +460,6 @@ def train_and_evaluate(config: ExperimentConfig, workdir: str | os.PathLike, *,
     from bodiff_jax.data.windows import WindowSampler
 
     maybe_initialize_distributed()
-    t_start = time.monotonic()
     tc = config.train
     workdir = Path(workdir)
     lead = jax.process_index() == 0
@@ -438,31 +543,57 @@ def train_and_evaluate(config: ExperimentConfig, workdir: str | os.PathLike, *,
     logger = _Logger(workdir, enabled=lead)
     from tqdm.auto import tqdm
 
-    bar = tqdm(total=tc.num_steps, initial=step, disable=not (tc.progress_bar and lead),
-               dynamic_ncols=True, mininterval=1.0, file=sys.stderr, desc=config.name)
+    budget = tc.time_budget_s
+    plan = _BudgetPlan(tc, step) if budget is not None else None
+    total_steps = tc.num_steps if plan is None else plan.total_steps
+    warmup_steps = tc.warmup_steps
+    schedule = jax.device_put(np.asarray([total_steps, warmup_steps], np.int32), replicated)
+    bar = tqdm(total=None if plan is not None else tc.num_steps, initial=step,
+               disable=not (tc.progress_bar and lead), dynamic_ncols=True, mininterval=1.0,
+               file=sys.stderr, desc=config.name, unit="step")
     history: list[dict] = []
     start_step = step
     t_loop = last_time = time.monotonic()
     last_step = step
     paused = 0.0  # seconds spent in evaluation / checkpointing since the last log
     saved_step = step if restored is not None else -1
+    in_flight = None  # the previous step's metrics: at most one step runs ahead of the host
     try:
-        while step < tc.num_steps:
+        while step < total_steps:
             x0, sparse = sampler.next()
             state, metrics = step_fn(state, key_train, shard_batch({"x0": x0, "sparse": sparse},
-                                                                    mesh))
+                                                                    mesh), schedule)
+            if in_flight is not None:
+                jax.block_until_ready(in_flight)  # the clock sees finished steps only
+            in_flight = metrics
             step += 1
             history.append(metrics)
             bar.update(1)
-            if step == start_step + 1:  # keep compilation out of steps/s
+            if step == start_step + 1:  # keep compilation out of steps/s and the budget
                 jax.block_until_ready(metrics)
                 last_time, last_step = time.monotonic(), step
+                if plan is not None:
+                    plan.start(last_time, step)
                 if lead:
                     bar.write(f"[train] first step (with compilation) done "
-                              f"{last_time - t_loop:.1f} s after the loop started")
-            final = step == tc.num_steps
-            out_of_time = (tc.time_budget_s is not None
-                           and time.monotonic() - t_start > tc.time_budget_s)
+                              f"{last_time - t_loop:.1f} s after the loop started"
+                              + (f"; the {budget:.0f} s budget starts now" if plan else ""))
+            out_of_time = False
+            if plan is not None:
+                now = time.monotonic()
+                if plan.wants_estimate(now, step):
+                    jax.block_until_ready(metrics)
+                    total_steps, warmup_steps = plan.estimate(time.monotonic(), step)
+                    schedule = jax.device_put(
+                        np.asarray([total_steps, warmup_steps], np.int32), replicated)
+                    bar.total = total_steps
+                    bar.refresh()
+                    if lead:
+                        bar.write(f"[train] {plan.step_s * 1e3:.0f} ms a step: the budget "
+                                  f"fits ~{total_steps} steps; lr schedule laid over "
+                                  f"{total_steps} steps (warm-up {warmup_steps})")
+                out_of_time = plan.out_of_time(now)
+            final = step == total_steps
             if step % tc.log_every == 0 or final or out_of_time:
                 record = _mean_metrics(history)  # waits for the step: timing is honest
                 now = time.monotonic()
@@ -484,15 +615,16 @@ def train_and_evaluate(config: ExperimentConfig, workdir: str | os.PathLike, *,
                         bar.write(f"[eval] step {step}: " + ", ".join(
                             f"{k} {v:.4f}" for k, v in record.items()))
                 paused += time.monotonic() - t0  # steps/s counts training only
+                if plan is not None:
+                    plan.pause(time.monotonic() - t0)
             if (tc.ckpt_every and step % tc.ckpt_every == 0) or final or out_of_time:
                 t0 = time.monotonic()
                 store.save(step, state, config, sampler.state())
                 saved_step = step
                 paused += time.monotonic() - t0
+                if plan is not None:
+                    plan.pause(time.monotonic() - t0)
             if out_of_time:
-                if lead:
-                    bar.write(f"[train] time budget of {tc.time_budget_s:.0f} s reached at "
-                              f"step {step}")
                 break
         if saved_step != step:  # e.g. num_steps already reached on a resumed run
             store.save(step, state, config, sampler.state())
@@ -500,4 +632,7 @@ def train_and_evaluate(config: ExperimentConfig, workdir: str | os.PathLike, *,
         bar.close()
         logger.close()
         store.close()
+    if lead:
+        print(_summary_line(tc, step, total_steps, warmup_steps, num_devices, plan),
+              flush=True)
     return state

@@ -5,8 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bodiff_jax.models import DiTConfig, denoise, init_params
-from bodiff_jax.models import dit
+from bodiff_jax.models import DiTConfig, denoise, dit, init_params
 
 
 def _inputs(cfg, b=3, seed=0):

@@ -369,3 +369,52 @@ def test_benchmark_torch_reference_is_the_same_network_and_loss():
                                       t=torch.tensor(t), noise=torch.tensor(noise))
     np.testing.assert_allclose(float(jnp.mean(loss_jax)), float(loss_torch.detach()),
                                rtol=1e-5)  # same float32 formulas
+
+
+# ---------------------------------------------------------------------------------------------
+# Time budget
+
+
+def test_time_budget_lays_the_schedule_over_the_steps_it_fits(tmp_path, capsys):
+    # warm-up 50 of num_steps 100,000: the budget's schedule must shorten both to what fits
+    cfg = tiny_config(num_steps=100_000, time_budget_s=3.0, ckpt_every=0, warmup_steps=50,
+                      lr_schedule="cosine", log_every=1, val_batches=0)
+    state = train.train_and_evaluate(cfg, tmp_path, splits=SPLITS)
+    step = int(state.step)
+    assert 1 < step < 100_000
+    records = [r for r in read_jsonl(tmp_path / "metrics.jsonl") if "lr" in r]
+    lrs = [r["lr"] for r in records]
+    assert max(lrs) > 0.5 * cfg.train.lr  # the warm-up ended inside the budget
+    assert lrs[-1] < 0.5 * max(lrs)  # and the cosine decayed before it ran out
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    assert last.startswith(f"[train] stopped at step {step} after")
+    assert "budget (schedule over" in last
+
+
+def test_short_run_says_so_in_its_last_line(tmp_path, capsys):
+    cfg = tiny_config(num_steps=3, warmup_steps=10, ckpt_every=0, val_batches=0)
+    train.train_and_evaluate(cfg, tmp_path, splits=SPLITS)
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    assert "WARNING" in last and "only 3 steps" in last and "inside the warm-up" in last
+
+
+def test_schedule_length_is_an_argument_of_the_compiled_step():
+    tc = TrainConfig(lr=1e-3, warmup_steps=10, lr_schedule="cosine", num_steps=110)
+    # lr_at with traced lengths equals the optax schedule of the same length
+    import optax
+
+    f = jax.jit(lambda s, n, w: train.lr_at(tc, s, n, w))
+    for total, warm in ((110, 10), (40, 4)):
+        ref = optax.warmup_cosine_decay_schedule(0.0, 1e-3, warm, total, 0.0)
+        for s in (0, 3, warm, (warm + total) // 2, total - 1, total + 5):
+            np.testing.assert_allclose(float(f(s, total, warm)), float(ref(s)), rtol=1e-5,
+                                       atol=1e-10)
+    assert f._cache_size() == 1  # one trace for both lengths
+
+
+def test_budget_flag_sets_the_time_budget():
+    from bodiff_jax.commands import train as cmd
+
+    cfg, _ = cmd.resolve_config(["--config", "tiny", "--budget-s", "30"])
+    assert cfg.train.time_budget_s == 30.0
+    assert cmd.main(["--budget-s", "0", "--print-config"]) == 2

@@ -1,6 +1,7 @@
 """`bodiff train`: train a model from a named config with dotted overrides.
 
     bodiff train --config tiny --workdir runs/tiny
+    bodiff train --config tiny --workdir runs/t1 --budget-s 300    # 5 min of training
     bodiff train --config tiny --workdir runs/t2 --train.lr 3e-5 --train.num_steps 200 \\
         --model.width 96 --model.heads 4
     bodiff train --config runs/tiny/config.json --workdir runs/tiny   # a saved config
@@ -38,6 +39,10 @@ def _base_parser(add_help: bool) -> argparse.ArgumentParser:
                              "config.json path (default: tiny)")
     parser.add_argument("--workdir", help="output directory (checkpoints, logs); required to "
                                           "train")
+    parser.add_argument("--budget-s", type=float, default=None, metavar="S",
+                        help="seconds of training (the clock starts after the first step has "
+                             "compiled; the lr schedule is laid over the steps that fit): "
+                             "the same as --train.time_budget_s S")
     parser.add_argument("--print-config", action="store_true",
                         help="print the resolved config as JSON and exit")
     return parser
@@ -90,6 +95,10 @@ def resolve_config(argv: list[str]):
             continue
         key = dest.removeprefix("ovr__").replace("__", ".")
         overrides[key] = config_lib.parse_value(text, tp, where=f"--{key}")
+    if args.budget_s is not None:
+        if not args.budget_s > 0:
+            raise ValueError(f"--budget-s must be > 0, got {args.budget_s}")
+        overrides["train.time_budget_s"] = args.budget_s
     return config_lib.apply_overrides(cfg, overrides), args
 
 
