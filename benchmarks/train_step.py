@@ -47,7 +47,8 @@ def make_batch(batch: int, window: int, seed: int = 0):
 
 
 class JaxRunner:
-    def __init__(self, model_config, batch: int, device, predict: str = "eps"):
+    def __init__(self, model_config, batch: int, device, predict: str = "eps",
+                 compute_dtype: str = "float32"):
         from bodiff_jax import train
         from bodiff_jax.config import DataConfig, ExperimentConfig, TrainConfig
         from bodiff_jax.diffusion.schedule import DiffusionConfig
@@ -55,7 +56,8 @@ class JaxRunner:
         self.cfg = ExperimentConfig(name="bench", model=model_config,
                                     diffusion=DiffusionConfig(predict=predict),
                                     data=DataConfig(window=model_config.window),
-                                    train=TrainConfig(batch_size=batch))
+                                    train=TrainConfig(batch_size=batch,
+                                                      compute_dtype=compute_dtype))
         mesh = train.make_mesh([device])
         optimizer, self.step_fn, _ = train._cached_step_fns(train._step_key(self.cfg), mesh)
         rep = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
@@ -121,6 +123,9 @@ def main(argv=None) -> int:
     parser.add_argument("--steps", type=int, default=5, help="steps a timed round")
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--no-torch", action="store_true")
+    parser.add_argument("--jax-dtypes", nargs="+", default=["float32"],
+                        choices=["float32", "bfloat16"],
+                        help="TrainConfig.compute_dtype of the JAX step(s) timed")
     args = parser.parse_args(argv)
 
     from bodiff_jax.models import DiTConfig, count_params, init_params
@@ -144,8 +149,10 @@ def main(argv=None) -> int:
     platforms = sorted({d.platform for d in jax.devices()} | {"cpu"})
     for plat in platforms:
         device = jax.devices(plat)[0]
-        runners[f"jax-{plat}"] = JaxRunner(model_config, args.batch, device, predict)
-        print(f"  jax-{plat}: compiled + first step {runners[f'jax-{plat}'].compile_s:.1f} s")
+        for dt in args.jax_dtypes:
+            name = f"jax-{plat}" + ("" if dt == "float32" else "-bf16")
+            runners[name] = JaxRunner(model_config, args.batch, device, predict, dt)
+            print(f"  {name}: compiled + first step {runners[name].compile_s:.1f} s")
     torch_version = None
     if not args.no_torch:
         try:
@@ -177,12 +184,13 @@ def main(argv=None) -> int:
                          "rounds_s_per_step": ts}
         print(f"{name:<14} {med:>9.4f} {1 / med:>8.2f} {args.batch / med:>11.1f}")
     for plat in ("cpu", "cuda"):
-        jname = "jax-cpu" if plat == "cpu" else "jax-gpu"
         tname = f"torch-{plat}"
-        if jname in results and tname in results:
-            ratio = results[jname]["samples_per_s"] / results[tname]["samples_per_s"]
-            results[f"ratio_{plat}"] = ratio
-            print(f"JAX / PyTorch on {plat}: {ratio:.2f}x samples/s")
+        for suffix in ("", "-bf16"):
+            jname = ("jax-cpu" if plat == "cpu" else "jax-gpu") + suffix
+            if jname in results and tname in results:
+                ratio = results[jname]["samples_per_s"] / results[tname]["samples_per_s"]
+                results[f"ratio_{plat}{suffix}"] = ratio
+                print(f"JAX{suffix} / PyTorch on {plat}: {ratio:.2f}x samples/s")
     print("JSON " + json.dumps({"machine": info, "model": args.model, "params": n_params,
                                 "batch": args.batch, "torch": torch_version,
                                 "results": results}))

@@ -102,6 +102,11 @@ class TrainConfig:
     tenth, cosine decay) is laid over the steps the budget fits, capped at num_steps, which
     is otherwise the schedule's length. The run's last line warns when it ended inside the
     warm-up or after fewer than 100 steps.
+    compute_dtype "bfloat16": mixed precision. The loss sees a bfloat16 copy of every weight
+    matrix (ndim >= 2; biases stay float32), so the DiT blocks' GEMMs take bfloat16 operands
+    with float32 accumulation; the master weights, gradients, optimizer state, LayerNorm,
+    softmax, the residual stream and the loss stay float32. Fast where the CPU has
+    AVX512-BF16 / AMX and on GPUs; on AVX2-only CPUs it is slower (benchmarks/README.md).
     eval_sample_frames > 0 also samples that many frames of one validation sequence with
     `eval_sample_steps` DDIM steps and logs its MPJPE (needs bodiff_jax.inference).
     """
@@ -129,6 +134,7 @@ class TrainConfig:
     eval_sample_steps: int = 10
     time_budget_s: float | None = None
     progress_bar: bool = True
+    compute_dtype: Literal["float32", "bfloat16"] = "float32"
 
     def __post_init__(self):
         positive = ("lr", "batch_size", "num_steps", "log_every", "keep_checkpoints")
@@ -147,6 +153,9 @@ class TrainConfig:
                 f"train.lr_schedule must be 'constant' or 'cosine', got {self.lr_schedule!r}")
         if self.grad_clip is not None and self.grad_clip <= 0:
             raise ValueError(f"train.grad_clip must be > 0 or None, got {self.grad_clip}")
+        if self.compute_dtype not in ("float32", "bfloat16"):
+            raise ValueError("train.compute_dtype must be 'float32' or 'bfloat16', got "
+                             f"{self.compute_dtype!r}")
         if self.time_budget_s is not None and self.time_budget_s <= 0:
             raise ValueError(f"train.time_budget_s must be > 0 or None, got {self.time_budget_s}")
 

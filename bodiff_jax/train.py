@@ -188,7 +188,8 @@ def init_train_state(key: jax.Array, init_fn: Callable[[jax.Array], PyTree],
 def make_train_step(loss_fn: LossFn, optimizer: optax.GradientTransformation, *,
                     ema_decay: float, ema_warmup: bool = False,
                     lr_schedule: optax.Schedule | None = None,
-                    lr_fn: Callable | None = None, default_schedule: tuple[int, int] = (1, 0)):
+                    lr_fn: Callable | None = None, default_schedule: tuple[int, int] = (1, 0),
+                    compute_dtype: str = "float32"):
     """train_step(state, key_train, batch, schedule=None) -> (state, metrics): one AdamW
     update and EMA (decay ema_decay, or min(ema_decay, (1 + step) / (10 + step)) with
     ema_warmup).
@@ -199,11 +200,23 @@ def make_train_step(loss_fn: LossFn, optimizer: optax.GradientTransformation, *,
     (make_optimizer(unit_lr=True)) and the updates are scaled by lr_fn here; `schedule` is
     an int32 array (total_steps, warmup_steps), traced, so a new schedule length does not
     recompile (default: `default_schedule`). Without lr_fn, lr_schedule(step) only feeds the
-    "lr" metric and the optimizer applies its own schedule."""
+    "lr" metric and the optimizer applies its own schedule. compute_dtype "bfloat16": the
+    loss sees weight matrices (ndim >= 2) cast to bfloat16, the gradient flows back to the
+    float32 master weights (TrainConfig.compute_dtype)."""
+    cast = None
+    if compute_dtype != "float32":
+        dtype = jnp.dtype(compute_dtype)
+
+        def cast(params):
+            return jax.tree.map(lambda a: a.astype(dtype) if a.ndim >= 2 else a, params)
+
+    def grad_loss(params, key, batch):
+        return loss_fn(params if cast is None else cast(params), key, batch)
 
     def train_step(state: TrainState, key_train: jax.Array, batch: dict, schedule=None):
         key = jax.random.fold_in(key_train, state.step)
-        (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params, key, batch)
+        (loss, aux), grads = jax.value_and_grad(grad_loss, has_aux=True)(state.params, key,
+                                                                          batch)
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
         lr = None
         if lr_fn is not None:
@@ -425,7 +438,7 @@ def _build_step_fns(loss_fn: LossFn, tc: TrainConfig, mesh: Mesh):
     train_step = make_train_step(
         loss_fn, optimizer, ema_decay=tc.ema_decay, ema_warmup=tc.ema_warmup,
         lr_fn=functools.partial(lr_at, tc, num_devices=mesh.size),
-        default_schedule=(tc.num_steps, tc.warmup_steps))
+        default_schedule=(tc.num_steps, tc.warmup_steps), compute_dtype=tc.compute_dtype)
     step_fn = jax.jit(train_step, donate_argnums=(0,), out_shardings=(replicated, replicated))
     eval_fn = jax.jit(make_eval_step(loss_fn), out_shardings=replicated)
     return optimizer, step_fn, eval_fn
@@ -436,7 +449,7 @@ def _step_key(config: ExperimentConfig) -> ExperimentConfig:
     (resume, demo, notebooks) reuse the compiled step instead of compiling it again."""
     tc = config.train
     keep = ("lr", "lr_scale_by_devices", "weight_decay", "adam_b1", "adam_b2", "adam_eps",
-            "ema_decay", "ema_warmup", "warmup_steps", "lr_schedule", "grad_clip")
+            "ema_decay", "ema_warmup", "warmup_steps", "lr_schedule", "grad_clip", "compute_dtype")
     # num_steps is left out: the schedule's length is a traced argument of the step
     train = TrainConfig(**{k: getattr(tc, k) for k in keep})
     return dataclasses.replace(config, name="", train=train,

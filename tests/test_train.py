@@ -418,3 +418,26 @@ def test_budget_flag_sets_the_time_budget():
     cfg, _ = cmd.resolve_config(["--config", "tiny", "--budget-s", "30"])
     assert cfg.train.time_budget_s == 30.0
     assert cmd.main(["--budget-s", "0", "--print-config"]) == 2
+
+
+def test_bfloat16_compute_keeps_float32_master_weights():
+    from bodiff_jax.data.windows import WindowSampler
+
+    key = jax.random.key(0)
+    x0, sparse = WindowSampler(SPLITS[0], window=WINDOW, batch_size=8, seed=3).next()
+    out = {}
+    for dtype in ("float32", "bfloat16"):
+        cfg = tiny_config(warmup_steps=0, compute_dtype=dtype)
+        mesh = train.make_mesh(jax.devices()[:1])
+        opt, step_fn, _ = train._cached_step_fns(train._step_key(cfg), mesh)
+        state = train.init_train_state(key, train.make_init_fn(cfg), opt)
+        batch = train.shard_batch({"x0": x0, "sparse": sparse}, mesh)
+        new, metrics = step_fn(state, key, batch)
+        dtypes = {a.dtype for a in jax.tree.leaves((new.params, new.opt_state, new.ema_params))
+                  if jnp.issubdtype(a.dtype, jnp.floating)}
+        assert dtypes == {jnp.dtype(jnp.float32)}, dtype
+        out[dtype] = (float(metrics["loss"]), float(metrics["grad_norm"]))
+    (l32, g32), (l16, g16) = out["float32"], out["bfloat16"]
+    assert np.isfinite(l16) and l16 != l32  # bf16 GEMMs ran, and agree to bf16 precision
+    np.testing.assert_allclose(l16, l32, rtol=3e-2)
+    np.testing.assert_allclose(g16, g32, rtol=1e-1)

@@ -246,14 +246,20 @@ def block_forward(p: dict[str, jax.Array], x: jax.Array, mod: jax.Array, heads: 
         mod[:, k, None, :] for k in range(BLOCK_CHUNKS)
     )  # each (B, 1, D)
     a = modulate(layer_norm(x), shift_msa, scale_msa).reshape(b * w, d)
-    qkv = a @ p["qkv_kernel"] + p["qkv_bias"]  # (B*W, 3D)
+    qkv = _mm(a, p["qkv_kernel"]) + p["qkv_bias"]  # (B*W, 3D)
     a = attention_core(qkv.reshape(b, w, 3 * d), heads).reshape(b * w, d)
-    a = a @ p["proj_kernel"] + p["proj_bias"]
+    a = _mm(a, p["proj_kernel"]) + p["proj_bias"]
     x = x + gate_msa * a.reshape(b, w, d)
     u = modulate(layer_norm(x), shift_mlp, scale_mlp).reshape(b * w, d)
-    u = jax.nn.gelu(u @ p["fc1_kernel"] + p["fc1_bias"], approximate=True)
-    u = u @ p["fc2_kernel"] + p["fc2_bias"]
+    u = jax.nn.gelu(_mm(u, p["fc1_kernel"]) + p["fc1_bias"], approximate=True)
+    u = _mm(u, p["fc2_kernel"]) + p["fc2_bias"]
     return x + gate_mlp * u.reshape(b, w, d)
+
+
+def _mm(x: jax.Array, kernel: jax.Array) -> jax.Array:
+    """x @ kernel with x cast to the kernel's dtype (bfloat16 kernels: mixed-precision
+    training), accumulated and returned in float32; a plain f32 matmul for f32 kernels."""
+    return jnp.dot(x.astype(kernel.dtype), kernel, preferred_element_type=jnp.float32)
 
 
 def _blocks_unrolled(stack: dict, h: jax.Array, mods: jax.Array, heads: int) -> jax.Array:
