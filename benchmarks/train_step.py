@@ -3,6 +3,7 @@
     python benchmarks/train_step.py                    # official DiT (21.9 M), batch 64, W 41
     python benchmarks/train_step.py --model tiny --batch 64 --rounds 5
     python benchmarks/train_step.py --no-torch
+    python benchmarks/train_step.py --model demo --no-torch   # the demo's BoDiffusion (x0)
 
 Times the JAX step that `train_and_evaluate` runs (bodiff_jax.train, donated state, EMA) on
 every JAX device kind present (CPU always; GPU when there is one) and, when torch is
@@ -46,13 +47,17 @@ def make_batch(batch: int, window: int, seed: int = 0):
 
 
 class JaxRunner:
-    def __init__(self, model_config, batch: int, device):
+    def __init__(self, model_config, batch: int, device, predict: str = "eps",
+                 compute_dtype: str = "float32"):
         from bodiff_jax import train
         from bodiff_jax.config import DataConfig, ExperimentConfig, TrainConfig
+        from bodiff_jax.diffusion.schedule import DiffusionConfig
 
         self.cfg = ExperimentConfig(name="bench", model=model_config,
+                                    diffusion=DiffusionConfig(predict=predict),
                                     data=DataConfig(window=model_config.window),
-                                    train=TrainConfig(batch_size=batch))
+                                    train=TrainConfig(batch_size=batch,
+                                                      compute_dtype=compute_dtype))
         mesh = train.make_mesh([device])
         optimizer, self.step_fn, _ = train._cached_step_fns(train._step_key(self.cfg), mesh)
         rep = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
@@ -111,16 +116,28 @@ class TorchRunner:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--model", choices=["official", "tiny"], default="official")
+    parser.add_argument("--model", choices=["official", "tiny", "demo"], default="official",
+                        help="demo: the CPU-size BoDiffusion of `bodiff demo` (DiT 160 x 2, "
+                             "4 heads, x0 prediction; JAX only: the PyTorch loss is eps)")
     parser.add_argument("--batch", type=int, default=64)
     parser.add_argument("--steps", type=int, default=5, help="steps a timed round")
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--no-torch", action="store_true")
+    parser.add_argument("--jax-dtypes", nargs="+", default=["float32"],
+                        choices=["float32", "bfloat16"],
+                        help="TrainConfig.compute_dtype of the JAX step(s) timed")
     args = parser.parse_args(argv)
 
     from bodiff_jax.models import DiTConfig, count_params, init_params
 
-    model_config = DiTConfig.official() if args.model == "official" else DiTConfig.tiny()
+    predict = "eps"
+    if args.model == "official":
+        model_config = DiTConfig.official()
+    elif args.model == "tiny":
+        model_config = DiTConfig.tiny()
+    else:
+        model_config, predict = DiTConfig(width=160, depth=2, heads=4), "x0"
+        args.no_torch = True
     n_params = count_params(jax.eval_shape(lambda: init_params(jax.random.key(0),
                                                                model_config)))
     info = machine_info()
@@ -132,8 +149,10 @@ def main(argv=None) -> int:
     platforms = sorted({d.platform for d in jax.devices()} | {"cpu"})
     for plat in platforms:
         device = jax.devices(plat)[0]
-        runners[f"jax-{plat}"] = JaxRunner(model_config, args.batch, device)
-        print(f"  jax-{plat}: compiled + first step {runners[f'jax-{plat}'].compile_s:.1f} s")
+        for dt in args.jax_dtypes:
+            name = f"jax-{plat}" + ("" if dt == "float32" else "-bf16")
+            runners[name] = JaxRunner(model_config, args.batch, device, predict, dt)
+            print(f"  {name}: compiled + first step {runners[name].compile_s:.1f} s")
     torch_version = None
     if not args.no_torch:
         try:
@@ -157,19 +176,21 @@ def main(argv=None) -> int:
             times[name].append(runner.run(args.steps) / args.steps)
 
     results = {}
-    print(f"\n{'implementation':<14} {'s/step':>9} {'samples/s':>11}")
+    print(f"\nload average after the rounds: {load_average():.1f}")
+    print(f"{'implementation':<14} {'s/step':>9} {'steps/s':>8} {'samples/s':>11}")
     for name, ts in times.items():
         med = statistics.median(ts)
         results[name] = {"s_per_step": med, "samples_per_s": args.batch / med,
                          "rounds_s_per_step": ts}
-        print(f"{name:<14} {med:>9.4f} {args.batch / med:>11.1f}")
+        print(f"{name:<14} {med:>9.4f} {1 / med:>8.2f} {args.batch / med:>11.1f}")
     for plat in ("cpu", "cuda"):
-        jname = "jax-cpu" if plat == "cpu" else "jax-gpu"
         tname = f"torch-{plat}"
-        if jname in results and tname in results:
-            ratio = results[jname]["samples_per_s"] / results[tname]["samples_per_s"]
-            results[f"ratio_{plat}"] = ratio
-            print(f"JAX / PyTorch on {plat}: {ratio:.2f}x samples/s")
+        for suffix in ("", "-bf16"):
+            jname = ("jax-cpu" if plat == "cpu" else "jax-gpu") + suffix
+            if jname in results and tname in results:
+                ratio = results[jname]["samples_per_s"] / results[tname]["samples_per_s"]
+                results[f"ratio_{plat}{suffix}"] = ratio
+                print(f"JAX{suffix} / PyTorch on {plat}: {ratio:.2f}x samples/s")
     print("JSON " + json.dumps({"machine": info, "model": args.model, "params": n_params,
                                 "batch": args.batch, "torch": torch_version,
                                 "results": results}))

@@ -69,8 +69,17 @@ class TrainConfig:
     ema_warmup uses decay min(ema_decay, (1 + step) / (10 + step)) so that a short run's EMA is
     not dominated by the initial weights (the official run uses a constant 0.9999).
     eval_every / ckpt_every of 0 disable them (a final checkpoint is always written).
-    time_budget_s stops training (with a checkpoint) once that much wall time has passed since
-    train_and_evaluate started (start-up and compilation included).
+    time_budget_s: seconds of training (with a checkpoint at the end). The clock starts when
+    the data is ready and the first step has compiled and run, and stops during evaluation
+    and checkpointing; after ~20 timed steps the lr schedule (warm-up shortened to at most a
+    tenth, cosine decay) is laid over the steps the budget fits, capped at num_steps, which
+    is otherwise the schedule's length. The run's last line warns when it ended inside the
+    warm-up or after fewer than 100 steps.
+    compute_dtype "bfloat16": mixed precision. The loss sees a bfloat16 copy of every weight
+    matrix (ndim >= 2; biases stay float32), so the DiT blocks' GEMMs take bfloat16 operands
+    with float32 accumulation; the master weights, gradients, optimizer state, LayerNorm,
+    softmax, the residual stream and the loss stay float32. Fast where the CPU has
+    AVX512-BF16 / AMX and on GPUs; on AVX2-only CPUs it is slower (benchmarks/README.md).
     eval_sample_frames > 0 also samples that many frames of one validation sequence with
     `eval_sample_steps` DDIM steps and logs its MPJPE (needs bodiff_jax.inference).
     """
@@ -98,6 +107,7 @@ class TrainConfig:
     eval_sample_steps: int = 10
     time_budget_s: float | None = None
     progress_bar: bool = True
+    compute_dtype: Literal["float32", "bfloat16"] = "float32"
 
     def __post_init__(self):
         positive = ("lr", "batch_size", "num_steps", "log_every", "keep_checkpoints")
@@ -116,6 +126,9 @@ class TrainConfig:
                 f"train.lr_schedule must be 'constant' or 'cosine', got {self.lr_schedule!r}")
         if self.grad_clip is not None and self.grad_clip <= 0:
             raise ValueError(f"train.grad_clip must be > 0 or None, got {self.grad_clip}")
+        if self.compute_dtype not in ("float32", "bfloat16"):
+            raise ValueError("train.compute_dtype must be 'float32' or 'bfloat16', got "
+                             f"{self.compute_dtype!r}")
         if self.time_budget_s is not None and self.time_budget_s <= 0:
             raise ValueError(f"train.time_budget_s must be > 0 or None, got {self.time_budget_s}")
 
