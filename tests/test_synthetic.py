@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from bodiff_jax import rotations
-from bodiff_jax.data import synthetic
+from bodiff_jax.data import synth_plan, synthetic
 from bodiff_jax.data.amass import load_amass_sequence, read_split_file
 from bodiff_jax.kinematics import forward_kinematics
 from bodiff_jax.skeleton import SMPL_PARENTS, default_rest_offsets
@@ -235,7 +235,10 @@ def test_legs_not_a_function_of_current_trackers():
     )
     change = {"toe_out": 0.35, "clearance": 0.1, "kick": 0.2, "step_thr": 0.16, "width": 1.2}
     legs = [1, 2, 4, 5, 7, 8]
-    for seed in (0, 2):
+    # two seeds that walk most of the time (an idle sequence has few steps to differ in)
+    walking = [s for s in range(8) if (synthetic._generate(s, config)["activity"] == 1).mean() > 0.6]
+    assert len(walking) >= 2, walking
+    for seed in walking[:2]:
         a = synthetic._generate(seed, config)
         b = synthetic._generate(seed, config, style_overrides=change)
         glob_a, glob_b = kinematics(a)[1], kinematics(b)[1]
@@ -281,7 +284,9 @@ def test_single_activity_configs_generate():
         )
         seq = synthetic.generate_sequence(5, cfg)
         assert np.isfinite(seq["poses"]).all()
-        assert (seq["activity"] == ACT[name]).mean() > 0.5 or name == "jump"
+        # those that start from a quiet stance get a calm idle first (about 1 s of the 2)
+        least = 0.3 if ACT[name] in synth_plan.STILL_START else 0.5
+        assert (seq["activity"] == ACT[name]).mean() > least or name == "jump"
 
 
 def test_write_set_layout_and_loader(tmp_path):
@@ -370,3 +375,131 @@ def test_ensure_default_set_generates_once(tmp_path, monkeypatch):
     assert manifest["num_train"] == 1 and manifest["config"]["max_seconds"] == 2.5
     assert len(read_split_file(root / "splits" / "train_split.txt")) == 1
     assert not (root / "SYNTH" / "train" / "seq_0001_poses.npz").exists()
+    # a set made by another generator version or other code is never reused
+    manifest["code_digest"] = "0" * 16
+    (root / "manifest.json").write_text(json.dumps(manifest))
+    with monkeypatch.context() as m:
+        m.setattr(synthetic, "write_synthetic_set", no_work)
+        with pytest.raises(AssertionError, match="generated again"):
+            synthetic.ensure_default_set(1, 1, config=other, progress=False)
+
+
+# ----------------------------------------------------------------------------- VR families
+
+
+@pytest.fixture(scope="module")
+def families():
+    """Three 8 s sequences of each VR family (with some idle between), with their FK."""
+    out = {}
+    for name in ("turn", "sit_stand", "kneel", "lunge", "gesture"):
+        config = synthetic.SyntheticConfig(
+            min_seconds=8.0, max_seconds=8.0, activity_weights=((name, 1.0), ("idle", 0.3))
+        )
+        data = concat([synthetic.generate_sequence(seed, config) for seed in range(3)])
+        data["local"], data["global"], data["pos"] = kinematics(data)
+        out[name] = data
+    return out
+
+
+FAMILIES = ("turn", "sit_stand", "kneel", "lunge", "gesture")
+
+
+@pytest.mark.parametrize("name", FAMILIES)
+def test_vr_families_physical(families, name):
+    data = families[name]
+    assert (data["activity"] == ACT[name]).mean() > 0.5
+    pos, contact = data["pos"], data["foot_contact"]
+    z = pos[..., 2]
+    assert z.min() > -1e-6  # nothing below the floor
+    np.testing.assert_allclose(z[:, [10, 11]][contact], 0.0, atol=1e-9)  # planted: on it
+    assert z[:, [4, 5]].min() > synthetic.KNEE_FLOOR - 1e-3  # knees rest on it at most
+    step, keep = per_seq_diff(data, pos[:, [10, 11], :2])
+    planted = (contact[1:] & contact[:-1])[keep]
+    assert np.linalg.norm(step, axis=-1)[planted].max() < 1e-6  # planted feet do not slide
+    deg = np.degrees(np.linalg.norm(data["poses"][:, :66].reshape(-1, 22, 3), axis=-1))
+    for j, limit in LIMITS.items():
+        assert deg[:, j].max() <= limit, (name, j, deg[:, j].max())
+    bones = np.linalg.norm(pos[:, 1:] - pos[:, list(SMPL_PARENTS[1:])], axis=-1)
+    np.testing.assert_allclose(bones, np.broadcast_to(
+        np.linalg.norm(default_rest_offsets()[1:], axis=-1), bones.shape), atol=1e-9)
+
+
+def test_vr_families_do_what_they_say(families):
+    starts = lambda d: zip(d["start"][:-1], d["start"][1:])  # noqa: E731
+    # sitting: the pelvis comes down to a seat (0.45-0.65 m) with both feet planted
+    d = families["sit_stand"]
+    for s, e in starts(d):
+        low = d["pos"][s:e, 0, 2].argmin() + s
+        assert 0.45 < d["pos"][low, 0, 2] < 0.65 and d["foot_contact"][low].all()
+        assert d["pos"][s:e, 0, 2].max() > 0.85  # and stands up again
+    # kneeling: one knee comes down to the floor (within 2 cm of its resting height)
+    d = families["kneel"]
+    knee_low = [d["pos"][s:e][:, [4, 5], 2].min() for s, e in starts(d)]
+    assert sum(k < synthetic.KNEE_FLOOR + 0.02 for k in knee_low) >= 2, knee_low
+    # lunges: the feet come at least 0.5 m apart and the pelvis sinks below 0.85 m
+    d = families["lunge"]
+    apart = np.linalg.norm(d["pos"][:, 10, :2] - d["pos"][:, 11, :2], axis=-1)
+    assert sum(apart[s:e].max() > 0.5 and d["pos"][s:e, 0, 2].min() < 0.85
+               for s, e in starts(d)) >= 2
+    # turning on the spot: the heading turns by > 1 rad, the pelvis stays within 0.5 m
+    d = families["turn"]
+    fwd = d["global"][:, 0] @ np.array([0.0, 0.0, 1.0])
+    yaw = np.unwrap(np.arctan2(fwd[:, 1], fwd[:, 0]))
+    for s, e in starts(d):
+        assert np.ptp(yaw[s:e]) > 1.0
+        assert np.ptp(d["pos"][s:e, 0, :2], axis=0).max() < 0.5
+    # gestures: a hand rises to chest height (> 1.0 m) in front of the body
+    d = families["gesture"]
+    assert max(d["pos"][s:e][:, [20, 21], 2].max() for s, e in starts(d)) > 1.0
+
+
+def test_family_recorded():
+    seq = synthetic.generate_sequence(1, synthetic.SyntheticConfig(
+        min_seconds=6.0, max_seconds=6.0, activity_weights=(("kneel", 1.0), ("idle", 0.2))))
+    assert str(seq["family"]) == "kneel"
+    assert synthetic.sequence_family(np.zeros(5, np.int8)) == "idle"
+
+
+# ----------------------------------------------------------------------------- held-out family
+
+
+def test_heldout_family_set(tmp_path):
+    config = synthetic.SyntheticConfig(min_seconds=3.0, max_seconds=4.0)
+    root = synthetic.write_synthetic_set(
+        tmp_path / "set", num_train=4, num_test=2, num_heldout=3, seed=1, config=config,
+        workers=1, heldout="sit_stand",
+    )  # fmt: skip
+    lists = {s: read_split_file(root / "splits" / f"{s}_split.txt")
+             for s in ("train", "test", "heldout")}
+    assert [len(v) for v in lists.values()] == [4, 2, 3]
+    sit = ACT["sit_stand"]
+    for split, rels in lists.items():
+        for rel in rels:
+            seq = load_amass_sequence(root / rel)  # an AMASS reader still reads it
+            act = np.load(root / rel)["activity"]
+            if split == "heldout":
+                assert (act == sit).mean() > 0.3 and str(np.load(root / rel)["family"]) == "sit_stand"
+            else:  # not one frame of the family in train or test
+                assert not (act == sit).any(), (split, rel)
+            assert seq.poses.shape[0] == act.shape[0]
+    manifest = synthetic.read_manifest(root)
+    assert manifest["heldout"] == "sit_stand" and manifest["num_heldout"] == 3
+    assert manifest["families"]["heldout"] == ["sit_stand"] * 3
+    assert "sit_stand" not in manifest["activity_frames"]["train"]
+    assert synthetic.split_configs(config, None)["train"] is config  # no family: as before
+    with pytest.raises(ValueError, match="heldout family 'gesture'"):
+        synthetic.write_synthetic_set(tmp_path / "x", num_train=1, num_test=1, heldout="gesture")
+    assert synthetic.default_synthetic_root("kneel").name.endswith("_heldout_kneel")
+
+
+def test_prepare_heldout_default(tmp_path):
+    from bodiff_jax.data.heldout import prepare_heldout_default
+    from bodiff_jax.data.splits import open_split
+
+    config = synthetic.SyntheticConfig(min_seconds=2.0, max_seconds=2.5)
+    out = prepare_heldout_default(
+        "kneel", num_train=2, num_test=1, num_heldout=2, config=config, root=tmp_path / "raw",
+        out_dir=tmp_path / "prep", progress=False,
+    )  # fmt: skip
+    assert [len(open_split(out, s)) for s in ("train", "test", "heldout")] == [2, 1, 2]
+    assert open_split(out, "heldout").sparse.shape[1] == 54

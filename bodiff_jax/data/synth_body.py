@@ -260,10 +260,61 @@ def footsteps(ch, path_p, psi, style, rest_balls, dt, rng):
     }
 
 
+def apply_foot_events(feet, events, psi, dt):
+    """Lunge / kneel steps on top of the planned footsteps (in place) -> False when a foot
+    that should step is not planted on both feet for the whole event (the caller then drops
+    the step). Each event: one foot swings `step` metres forward along the heading it had at
+    lift-off, stays planted there, then swings back onto the spot it left; the other foot
+    stays planted and rolls onto its ball (heel up by `heel` rad times the sink profile)."""
+    n = feet["ball"].shape[0]
+    t = np.arange(n) * dt
+    for ev in events:
+        k = ev["foot"]
+        span = (t >= ev["out0"] - 0.05) & (t <= ev["back1"] + 0.05)
+        if not span.any() or not feet["stance"][span].all():
+            return False
+        i0 = int(np.flatnonzero(span)[0])
+        start = feet["ball"][i0, k].copy()  # (3,) on the floor
+        fwd = np.array([math.sin(psi[i0]), 0.0, math.cos(psi[i0])])
+        goal = start + ev["step"] * fwd
+        u_out = (t - ev["out0"]) / (ev["out1"] - ev["out0"])
+        u_back = (t - ev["back0"]) / (ev["back1"] - ev["back0"])
+        for u, a, b in ((u_out, start, goal), (u_back, goal, start)):
+            swing = (u >= 0.0) & (u < 1.0)
+            uu = u[swing]
+            e = plan.minjerk(uu)[:, None]
+            pos = a + e * (b - a)
+            pos[:, 1] = 0.07 * np.sin(np.pi * uu) ** 2  # toe clearance
+            feet["ball"][swing, k] = pos
+            feet["stance"][swing, k] = False
+            feet["swing_u"][swing, k] = uu
+            feet["stance_p"][swing, k] = np.nan
+        there = (u_out >= 1.0) & (u_back < 0.0)
+        feet["ball"][there, k] = goal
+        feet["stance_p"][there, k] = np.nan
+        rear = 1 - k
+        feet["rho"][:, rear] = np.maximum(feet["rho"][:, rear], ev["heel"] * ev["frac"])
+    return True
+
+
 def _min_filter(x, radius):
     """(N,) running minimum over [i - radius, i + radius], edges padded with the end values."""
     pad = np.pad(x, radius, mode="edge")
     return np.lib.stride_tricks.sliding_window_view(pad, 2 * radius + 1).min(-1)
+
+
+def _max_filter(x, radius):
+    """(N,) running maximum over [i - radius, i + radius], edges padded with the end values."""
+    pad = np.pad(x, radius, mode="edge")
+    return np.lib.stride_tricks.sliding_window_view(pad, 2 * radius + 1).max(-1)
+
+
+def upper_envelope(x, radius):
+    """(N,) -> a smooth curve that is never below x (dilation, then two box blurs)."""
+    if radius < 2 or x.shape[0] < 2:
+        return x.copy()
+    y = _max_filter(x, radius)
+    return _box_filter(_box_filter(y, radius // 2), radius // 2)
 
 
 def _box_filter(x, radius):
@@ -363,6 +414,7 @@ def pose_body(ch, feet, path_p, psi, style, rig_: Rig, dt, rng):
         - style.run_bob * g * bump_st.sum(1)
         + ch["rise"]
     )
+    h_lift = ch.get("h_lift")  # extra pelvis height that keeps the knees off the floor
 
     # --- feet: orientation, ankle targets, the pelvis height they allow
     ball, yaw = feet["ball"].copy(), feet["yaw"]
@@ -385,6 +437,8 @@ def pose_body(ch, feet, path_p, psi, style, rig_: Rig, dt, rng):
     # only planted feet hold the pelvis down; a swing foot out of reach just hangs short
     h_max = np.where(stance, h_max, np.inf).min(1)
     h = lower_envelope(np.minimum(h_des, h_max), max(2, round(0.1 / dt)))  # +-0.1 s
+    if h_lift is not None:
+        h = h + h_lift
     pelvis = pel_xz + h[:, None] * up  # (N, 3); path_p has y = 0
 
     # --- spine, neck, head

@@ -27,16 +27,26 @@ ACTIVITIES: tuple[str, ...] = (
     "look_around",
     "pick_up",
     "jump",
+    # generator version 2: what VR users do beyond walking (appended: old indices keep)
+    "turn",
+    "sit_stand",
+    "kneel",
+    "lunge",
+    "gesture",
 )
 ACT = {name: i for i, name in enumerate(ACTIVITIES)}
 LOCOMOTION = frozenset({ACT["walk"], ACT["run"], ACT["side_step"], ACT["backward"]})
+# activities that start from a quiet stance on both feet (a calm idle is put in before them
+# when the previous segment moves): take-off, sitting down, a lunge or kneel step
+STILL_START = frozenset({ACT["jump"], ACT["sit_stand"], ACT["kneel"], ACT["lunge"]})
 GRAVITY = 9.81
 
 # segment durations in seconds (jump: computed from its own timeline)
 _DURATION = {
     "idle": (1.5, 3.5), "walk": (2.5, 5.5), "run": (2.0, 4.0), "side_step": (1.5, 3.0),
     "backward": (1.5, 3.0), "crouch": (2.2, 3.8), "reach": (2.0, 4.0), "wave": (1.8, 3.2),
-    "look_around": (2.0, 4.0), "pick_up": (2.4, 3.8),
+    "look_around": (2.0, 4.0), "pick_up": (2.4, 3.8), "turn": (1.6, 3.2),
+    "sit_stand": (5.0, 9.0), "kneel": (4.5, 8.0), "lunge": (2.6, 4.2), "gesture": (2.5, 5.0),
 }  # fmt: skip
 
 
@@ -165,10 +175,13 @@ def sample_plan(rng, duration: float, weights, config) -> list[Segment]:
     segs: list[Segment] = []
     t = 0.0
     prev = -1
+    first = getattr(config, "first_activity", None)
     while t < duration:
         exclude = [] if prev in LOCOMOTION or prev < 0 else [prev]
         act = _pick(rng, weights, exclude)
-        if act == ACT["jump"] and (prev in LOCOMOTION or prev < 0):
+        if prev < 0 and first is not None:
+            act = ACT[first]
+        if act in STILL_START and (prev in LOCOMOTION or prev < 0 or prev == ACT["turn"]):
             # a jump takes off from a quiet stance: stand a moment first
             segs.append(Segment(ACT["idle"], t, t + rng.uniform(0.8, 1.3), {}))
             segs[-1].params = _params(rng, ACT["idle"], segs[-1], config, calm=True)
@@ -177,6 +190,8 @@ def sample_plan(rng, duration: float, weights, config) -> list[Segment]:
         if act == ACT["jump"]:
             seg.params = _jump_params(rng, t)
             seg.t1 = t + seg.params["duration"]
+        elif act in (ACT["sit_stand"], ACT["kneel"], ACT["lunge"]):
+            seg.params = _params(rng, act, seg, config)  # its timeline sets seg.t1
         else:
             lo, hi = _DURATION[ACTIVITIES[act]]
             seg.t1 = t + rng.uniform(lo, hi)
@@ -216,7 +231,9 @@ def _path(rng, seg, act):
         return _turn(rng, seg, (0.4, 1.2), (0.6, 1.0))
     if act == ACT["backward"]:
         return {"kind": "curve", "rate": rng.uniform(-0.3, 0.3)}
-    if act in (ACT["idle"], ACT["look_around"]) and r < 0.35:
+    if act == ACT["turn"]:  # on the spot: the feet step round as the heading turns
+        return _turn(rng, seg, (1.0, 3.1), (0.8, 1.8))
+    if act in (ACT["idle"], ACT["look_around"], ACT["gesture"]) and r < 0.35:
         return _turn(rng, seg, (0.4, 1.6), (0.5, 0.9))
     return {"kind": "curve", "rate": 0.0}
 
@@ -280,7 +297,24 @@ def _overlay(rng, seg, kind):
         ov["targets"] = {
             a: _reach_targets(rng, n, 1.0 if a == 0 else -1.0, low=kind == "pick") for a in arms
         }
+    elif kind == "gesture":  # VR interaction: hands among points in front of the chest
+        n = int(rng.integers(3, 8))
+        ov["move"] = rng.uniform(0.3, 0.7)
+        ov["targets"] = {a: _gesture_targets(rng, n, 1.0 if a == 0 else -1.0) for a in arms}
     return ov
+
+
+def _gesture_targets(rng, n, side):
+    """n hand targets in the heading frame (x left, y up, z forward) in front of the chest."""
+    return [
+        (side * rng.uniform(0.05, 0.45), rng.uniform(0.85, 1.5), rng.uniform(0.25, 0.55))
+        for _ in range(n)
+    ]
+
+
+def _sub_segment(seg, t0, t1):
+    """A stand-in segment over [t0, t1] of seg (for an overlay on part of it)."""
+    return Segment(seg.act, t0, t1, {})
 
 
 def _params(rng, act, seg, config, calm=False):
@@ -343,12 +377,33 @@ def _params(rng, act, seg, config, calm=False):
                 }
             )
             p["look_down"] = rng.uniform(0.3, 0.7)
-    elif name in ("reach", "wave", "look_around"):
-        kind = {"reach": "reach", "wave": "wave", "look_around": "look"}[name]
+    elif name in ("reach", "wave", "look_around", "gesture"):
+        kind = {"reach": "reach", "wave": "wave", "look_around": "look"}.get(name, name)
         p["overlays"].append(_overlay(rng, seg, kind))
-    carries = name in ("walk", "side_step", "backward", "idle") and not calm
+    elif name == "turn":
+        p["arm_gain"] *= 0.3
+    elif name == "sit_stand":
+        p["sit"] = _sit_params(rng, seg.t0)
+        seg.t1 = seg.t0 + p["sit"]["duration"]
+        s = p["sit"]
+        if not calm and rng.uniform() < 0.6:  # seated: the arms and head do their own thing
+            sub = _sub_segment(seg, s["seated"], s["stand"])
+            kind = ("gesture", "look", "reach", "wave")[int(rng.choice(4, p=[0.4, 0.3, 0.2, 0.1]))]
+            if sub.t1 - sub.t0 > 1.2:
+                p["overlays"].append(_overlay(rng, sub, kind))
+    elif name in ("kneel", "lunge"):
+        p["lunge"] = _lunge_params(rng, seg.t0, kneel=name == "kneel")
+        seg.t1 = seg.t0 + p["lunge"]["duration"]
+        q = p["lunge"]
+        if name == "kneel" and not calm and rng.uniform() < 0.5:  # kneeling to work low
+            sub = _sub_segment(seg, q["low"], q["rise"])
+            if sub.t1 - sub.t0 > 1.2:
+                kind = ("gesture", "pick", "look")[int(rng.choice(3, p=[0.4, 0.3, 0.3]))]
+                p["overlays"].append(_overlay(rng, sub, kind))
+    carries = name in ("walk", "side_step", "backward", "idle", "turn") and not calm
     if carries and rng.uniform() < config.overlay_prob:
-        kind = ("wave", "look", "reach", "hold")[int(rng.choice(4, p=[0.25, 0.35, 0.2, 0.2]))]
+        kinds = ("wave", "look", "reach", "hold", "gesture")
+        kind = kinds[int(rng.choice(5, p=[0.2, 0.3, 0.15, 0.15, 0.2]))]
         p["overlays"].append(_overlay(rng, seg, kind))
     if name == "idle" and rng.uniform() < 0.5:
         p["shift"] = {
@@ -356,6 +411,76 @@ def _params(rng, act, seg, config, calm=False):
             "start": seg.t0 + rng.uniform(0.0, 0.5),
             "rise": rng.uniform(0.6, 1.2),
         }
+    return p
+
+
+def _sit_params(rng, t0):
+    """Sit down on an unseen chair, stay seated, stand up: a timeline from t0 (seconds).
+
+    The pelvis goes back over the seat and down to it with the trunk leaning forward (the
+    weight stays over the feet until the seat takes it), sits upright, then leans forward
+    again before it rises ("nose over toes")."""
+    lead, down = rng.uniform(0.3, 0.6), rng.uniform(1.0, 1.6)
+    hold, up, tail = rng.uniform(1.5, 4.5), rng.uniform(1.0, 1.6), rng.uniform(0.4, 0.8)
+    seated = t0 + lead + down
+    stand = seated + hold
+    return {
+        "start": t0 + lead,
+        "seated": seated,
+        "stand": stand,
+        "up": up,
+        "down": down,
+        "depth": rng.uniform(0.34, 0.45),  # pelvis drop: seat heights of about 0.42-0.53 m
+        "back": rng.uniform(0.18, 0.3),  # pelvis back over the seat
+        "lean_move": rng.uniform(0.55, 0.85),  # trunk lean while sitting down / rising
+        "lean_seated": rng.uniform(-0.12, 0.12),  # slouch (+) or recline (-)
+        "arms_fwd": rng.uniform(0.1, 0.5),  # hands toward the thighs
+        "duration": lead + down + hold + up + tail,
+    }
+
+
+def _lunge_params(rng, t0, *, kneel: bool):
+    """One foot steps forward, the body sinks (a lunge; kneel: the rear knee to the floor),
+    holds, rises and the foot steps back. Timeline from t0 (seconds)."""
+    lead, out = rng.uniform(0.5, 0.8), rng.uniform(0.45, 0.75)
+    down, up, back = rng.uniform(0.6, 1.1), rng.uniform(0.6, 1.1), rng.uniform(0.45, 0.75)
+    hold = rng.uniform(1.2, 3.5) if kneel else rng.uniform(0.3, 1.5)
+    tail = rng.uniform(0.3, 0.6)
+    out0 = t0 + lead
+    sink = out0 + 0.7 * out  # starts sinking as the foot lands
+    low = sink + down
+    rise = low + hold
+    back0 = rise + up - 0.1
+    step = rng.uniform(0.75, 0.9) if kneel else rng.uniform(0.55, 0.85)
+    return {
+        "foot": int(rng.integers(0, 2)),  # the foot that steps forward (0 left, 1 right)
+        "step": step,
+        "out0": out0,
+        "out1": out0 + out,
+        "sink": sink,
+        "low": low,
+        "rise": rise,
+        "back0": back0,
+        "back1": back0 + back,
+        "down": down,
+        "up": up,
+        # kneel: deeper than the rear knee allows; the generator lifts the pelvis until that
+        # knee rests on the floor (see synthetic._generate)
+        "depth": rng.uniform(0.48, 0.53) if kneel else rng.uniform(0.12, 0.32),
+        "shift": (rng.uniform(0.36, 0.42) if kneel else rng.uniform(0.4, 0.5) * step),
+        "lean": rng.uniform(-0.05, 0.15) if kneel else rng.uniform(0.05, 0.3),
+        "heel": rng.uniform(1.25, 1.45) if kneel else rng.uniform(0.5, 0.9),
+        "kneel": kneel,
+        "duration": lead + (back0 + back - out0) + tail,
+    }
+
+
+def disable_lunge(params: dict) -> dict:
+    """The same timeline without the step (feet stay put), for when a foot is not planted."""
+    p = dict(params)
+    q = dict(p["lunge"])
+    q.update(step=0.0, shift=0.0, depth=min(q["depth"], 0.25), heel=0.0, kneel=False)
+    p["lunge"] = q
     return p
 
 
@@ -460,6 +585,7 @@ def build_channels(rng, segs, t, style, config) -> dict:
     ch["flight_tau"] = np.full(n, np.nan)
     ch["flight_dist"] = z.copy()
     ch["no_step"] = np.zeros(n, dtype=bool)
+    ch["foot_events"] = []
     ch["e_world"], ch["e_thorax"] = np.zeros((n, 2)), np.zeros((n, 2))
     ch["tgt_world"], ch["tgt_thorax"] = np.zeros((n, 2, 3)), np.zeros((n, 2, 3))
     ch["wrist"] = np.zeros((n, 2, 3))
@@ -479,6 +605,10 @@ def build_channels(rng, segs, t, style, config) -> dict:
         ch["lean_seg"] += wk * p["lean"]
         if "crouch" in p:
             _add_crouch(ch, p, t)
+        if "sit" in p:
+            _add_sit(ch, p["sit"], t)
+        if "lunge" in p:
+            _add_lunge(ch, p["lunge"], t)
         if "shift" in p:
             s = p["shift"]
             ch["shift_x"] += s["amp"] * envelope(t, s["start"], seg.t1, s["rise"], s["rise"])
@@ -499,6 +629,43 @@ def _add_crouch(ch, p, t):
     ch["arms_fwd"] += env * c["arms_fwd"] * 1.3 * c["depth"] / 0.45
     if "look_down" in p:
         ch["head_pitch"] += env * p["look_down"]
+
+
+def _add_sit(ch, s, t):
+    t0, t1, t2, t3 = s["start"], s["seated"], s["stand"], s["stand"] + s["up"]
+    frac = keyframes(t, [t0, t1, t2, t3], [0.0, 1.0, 1.0, 0.0])
+    # rising: the pelvis leaves the seat only after the trunk has leant forward
+    rise = keyframes(t, [t2, t2 + 0.35 * s["up"], t3], [1.0, 0.97, 0.0])
+    frac = np.where(t >= t2, rise, frac)
+    ch["drop"] += s["depth"] * frac
+    ch["back"] += s["back"] * frac
+    lean = keyframes(
+        t,
+        [t0, t0 + 0.55 * s["down"], t1, t2, t2 + 0.4 * s["up"], t3],
+        [0.0, s["lean_move"], s["lean_seated"], s["lean_seated"], s["lean_move"], 0.0],
+    )
+    ch["lean_ev"] += lean
+    ch["arms_fwd"] += s["arms_fwd"] * frac
+    ch["no_step"] |= (t >= t0 - 0.2) & (t < t3 + 0.2)
+
+
+def _add_lunge(ch, q, t):
+    frac = keyframes(t, [q["sink"], q["low"], q["rise"], q["rise"] + q["up"]], [0, 1, 1, 0])
+    ch["drop"] += q["depth"] * frac
+    # the pelvis moves forward with the stepping foot (about midway between the feet when it
+    # lands and when it lifts again, so both legs reach the floor), over the front foot while
+    # low, and back over the rear foot as the front one returns
+    mid = 0.4 * q["step"]
+    shift = keyframes(
+        t, [q["out0"], q["out1"], q["low"], q["rise"], q["back0"], q["back1"]],
+        [0.0, mid, q["shift"], q["shift"], mid, 0.0],
+    )  # fmt: skip
+    ch["back"] -= shift
+    ch["lean_ev"] += q["lean"] * frac
+    ch["arms_fwd"] += 0.2 * frac
+    ch["no_step"] |= (t >= q["out0"] - 0.6) & (t < q["back1"] + 0.2)
+    if q["step"] > 0:
+        ch["foot_events"].append(dict(q, frac=frac))
 
 
 def _add_jump(ch, p, t):
@@ -572,8 +739,10 @@ def _add_overlay(ch, ov, seg, t):
             ch["wrist"][:, a, 0] += env * 0.3
         else:  # reach / pick: targets in the heading frame, held in turn
             span = ov["end"] - ov["start"] - 2 * ov["rise"]
-            move = 0.6  # seconds from one target to the next; each is held >= 0.2 s
-            n = min(len(ov["targets"][a]), max(1, int((span + move) // (move + 0.2))))
+            # seconds from one target to the next; each is held >= 0.2 s (gestures 0.1 s)
+            move = ov.get("move", 0.6)
+            dwell = 0.1 if kind == "gesture" else 0.2
+            n = min(len(ov["targets"][a]), max(1, int((span + move) // (move + dwell))))
             tg = np.asarray(ov["targets"][a][:n])
             hold = (span - move * (n - 1)) / n
             keys, vals = [], []
@@ -587,7 +756,7 @@ def _add_overlay(ch, ov, seg, t):
             local = keyframes(t, keys, vals) if n > 1 else np.broadcast_to(tg[0], (t.shape[0], 3))
             ch["e_world"][:, a] += env
             ch["tgt_world"][:, a] += env[:, None] * local
-            ch["wrist"][:, a, 0] += env * (0.4 if kind == "pick" else -0.2)
+            ch["wrist"][:, a, 0] += env * {"pick": 0.4, "gesture": 0.1}.get(kind, -0.2)
             if kind == "reach":
                 horiz = np.hypot(local[:, 0], local[:, 2])
                 far = np.clip(1.1 * (horiz - 0.4), 0.0, 0.4) + np.clip(0.8 - local[:, 1], 0.0, 0.4)

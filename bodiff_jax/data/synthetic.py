@@ -5,7 +5,11 @@ generator of human-like motion on the 22-joint SMPL skeleton with the default re
 (REFERENCE §2): idle with sway and weight shifts, walking and running at varied speeds with
 turns and curved paths, side and backward steps, crouch/squat, reaching to random targets,
 waving, looking around, picking up from the floor and jumping, chained by smooth blends, with
-per-sequence variation of tempo, amplitude, posture and arm swing.
+per-sequence variation of tempo, amplitude, posture and arm swing. Since generator version 2
+also what VR users do standing in a room: turning on the spot (the feet step round), sitting
+down on an unseen chair and standing up again, kneeling on one knee, lunges, and hand
+gestures among points in front of the chest (while standing, walking, seated or kneeling:
+arm motion independent of the gait).
 
 How it stays physical:
 * footsteps are planned on the gait phase: a stance foot is pinned where it was put down
@@ -15,9 +19,19 @@ How it stays physical:
   (they bend one way only, within [0, 150 deg]), other joints come from bounded posture
   angles; heels lift where an ankle would over-bend (deep squats, push-off);
 * bones are rigid (the pose is local rotations on fixed offsets), the feet stand on z = 0
-  (the ground is the foot joints' height at rest), jumps follow ballistic flight.
+  (the ground is the foot joints' height at rest), jumps follow ballistic flight;
+* lunge and kneel steps are planned on planted feet (one foot swings forward, stays, swings
+  back onto the spot it left), the pelvis moves over the front foot; a kneel is planned
+  deeper than the rear leg allows and the pelvis is raised until that knee rests on the
+  floor (no knee centre below KNEE_FLOOR); sitting lowers the pelvis onto a seat height with
+  the trunk leaning forward while the seat does not yet carry the weight.
 
-Cost: about 10-12 s of one CPU core for the default set (280 sequences, 132k frames, 37 min of
+Motion families: every sequence records ``family`` (its most frequent non-idle activity) and
+the per-frame ``activity`` labels; `write_synthetic_set(heldout=...)` keeps one activity out
+of the train and test splits entirely and writes a ``heldout`` split made of it.
+
+Cost (generator version 2): 33 s wall on 2 shared cores of an AMD EPYC (load ~8; version 1:
+24 s under load ~5) for the default set (280 sequences, 137k frames, 38 min of
 motion, 52 MB compressed), generated in two processes on first use.
 
 Why it is worth learning: the legs follow the walking phase, the path and the stepping
@@ -32,7 +46,7 @@ zero), ``trans`` (N, 3) the pelvis position in metres (Z-up, the default body mo
 pelvis rest position at the origin), ``betas`` (16,) zeros, ``dmpls`` (N, 8) zeros,
 ``gender`` "male", ``mocap_framerate`` 60.0; plus ``activity`` (N,) int8 indices into
 ACTIVITIES and ``foot_contact`` (N, 2) bool (left, right foot planted), which AMASS readers
-ignore. A set is ``root/SYNTH/{train,test}/seq_XXXX_poses.npz`` with
+ignore, and ``family`` (0-d str). A set is ``root/SYNTH/{train,test}/seq_XXXX_poses.npz`` with
 ``root/splits/{train,test}_split.txt`` listing relative paths, and ``root/manifest.json``.
 """
 
@@ -59,14 +73,22 @@ from bodiff_jax.skeleton import SMPL_PARENTS, default_rest_offsets
 __all__ = [
     "ACTIVITIES",
     "GENERATOR_VERSION",
+    "HELDOUT",
+    "HELDOUT_FAMILIES",
     "SyntheticConfig",
+    "check_heldout",
     "default_synthetic_root",
     "ensure_default_set",
     "generate_sequence",
+    "sequence_family",
+    "split_configs",
     "write_synthetic_set",
 ]
 
-GENERATOR_VERSION = 1
+# 2: turning on the spot, sitting down / standing up, kneeling, lunges and VR hand gestures
+# (seated and kneeling ones too); a `family` per sequence; held-out-family sets
+GENERATOR_VERSION = 2
+KNEE_FLOOR = 0.05  # m: lowest height of a knee joint centre (a knee resting on the floor)
 SUBSET = "SYNTH"
 MANIFEST = "manifest.json"
 DEFAULT_NUM_TRAIN, DEFAULT_NUM_TEST = 240, 40
@@ -77,7 +99,8 @@ Y_UP_TO_Z_UP = rig.rot_x(np.pi / 2)
 DEFAULT_ACTIVITY_WEIGHTS: tuple[tuple[str, float], ...] = (
     ("idle", 1.0), ("walk", 2.5), ("run", 1.0), ("side_step", 0.6), ("backward", 0.6),
     ("crouch", 0.7), ("reach", 0.9), ("wave", 0.6), ("look_around", 0.7), ("pick_up", 0.7),
-    ("jump", 0.6),
+    ("jump", 0.6), ("turn", 0.7), ("sit_stand", 0.8), ("kneel", 0.6), ("lunge", 0.5),
+    ("gesture", 0.8),
 )  # fmt: skip
 
 
@@ -92,6 +115,9 @@ class SyntheticConfig:
     overlay_prob: chance that a walk / side-step / backward / idle segment carries an
       upper-body action (wave, look around, reach, hold) on top.
     transition_seconds: range of the blend length between two segments.
+    first_activity: None, or the activity every sequence starts with (after a calm moment of
+      idle for those that start from a quiet stance); the heldout split of a held-out set
+      uses it, so that each of its clips shows the family within its first 4 s.
     """
 
     fps: float = 60.0
@@ -102,6 +128,7 @@ class SyntheticConfig:
     run_speed: tuple[float, float] = (2.3, 3.4)
     overlay_prob: float = 0.35
     transition_seconds: tuple[float, float] = (0.3, 0.7)
+    first_activity: str | None = None
 
     def __post_init__(self):
         if not (np.isfinite(self.fps) and 10.0 <= self.fps <= 1000.0):
@@ -112,6 +139,11 @@ class SyntheticConfig:
                 f"max_seconds ({self.max_seconds}) <= 600"
             )
         self.weights()  # validates names and values
+        if self.first_activity is not None and self.first_activity not in ACTIVITIES:
+            raise ValueError(
+                f"SyntheticConfig.first_activity = {self.first_activity!r}: expected one of "
+                f"{ACTIVITIES}"
+            )
         for name, lo_hi, lo, hi in (
             ("walk_speed", self.walk_speed, 0.3, 2.0),
             ("run_speed", self.run_speed, 2.3, 4.0),
@@ -219,22 +251,25 @@ def _generate(seed, config, *, style_overrides: dict | None = None) -> dict:
     psi0 = rng.uniform(-np.pi, np.pi)
     p0 = np.array([rng.uniform(-1, 1), 0.0, rng.uniform(-1, 1)])
     r = _rig()
-    for _attempt in range(2):
+    for _attempt in range(3):
         ch = synth_plan.build_channels(np.random.default_rng(ss_chan), segs, t, style, config)
         path, psi = _controls(ch, psi0, p0, dt, style)
         feet = synth_body.footsteps(
             ch, path, psi, style, r.rest_balls, dt, np.random.default_rng(ss_gait)
         )
-        if feet is not None:
+        if feet is None:
+            for s in segs:  # a jump would take off mid-step: keep its crouch, drop the flight
+                if s.act == synth_plan.ACT["jump"]:
+                    s.params = synth_plan.disable_jump(s.params)
+            continue
+        if synth_body.apply_foot_events(feet, ch["foot_events"], psi, dt):
             break
-        for s in segs:  # a jump would take off mid-step: keep its crouch, drop the flight
-            if s.act == synth_plan.ACT["jump"]:
-                s.params = synth_plan.disable_jump(s.params)
-    else:  # pragma: no cover - a jump-free plan always has feasible steps
+        for s in segs:  # a lunge / kneel step with a foot still moving: sink without it
+            if "lunge" in s.params:
+                s.params = synth_plan.disable_lunge(s.params)
+    else:  # pragma: no cover - a plan without jumps and steps always has feasible steps
         raise RuntimeError(f"synthetic seed {seed}: no feasible footstep plan")
-    loc, pelvis = synth_body.pose_body(
-        ch, feet, path, psi, style, r, dt, np.random.default_rng(ss_body)
-    )
+    loc, pelvis = _pose_clear_of_floor(ch, feet, path, psi, style, r, dt, ss_body)
     aa = rig.matrix_to_axis_angle(loc)  # (N, 22, 3)
     aa[:, 0] = rig.matrix_to_axis_angle(Y_UP_TO_Z_UP @ loc[:, 0])
     poses = np.zeros((n, 156))
@@ -248,17 +283,55 @@ def _generate(seed, config, *, style_overrides: dict | None = None) -> dict:
         "mocap_framerate": np.array(float(config.fps)),
         "activity": ch["label"].astype(np.int8),
         "foot_contact": feet["stance"],
+        "family": np.array(sequence_family(ch["label"])),
     }
+
+
+def sequence_family(labels: np.ndarray) -> str:
+    """The motion family of a sequence: its most frequent activity other than idle (idle
+    when there is nothing else). Held-out sets exclude a family from every frame of the
+    training split, not only from the sequences it names (see `write_synthetic_set`)."""
+    counts = np.bincount(np.asarray(labels, np.int64), minlength=len(ACTIVITIES))
+    counts[ACTIVITIES.index("idle")] = 0
+    return ACTIVITIES[int(counts.argmax())] if counts.any() else "idle"
+
+
+def _pose_clear_of_floor(ch, feet, path, psi, style, r, dt, ss_body, passes: int = 4):
+    """pose_body, with the pelvis raised where a knee would sink below KNEE_FLOOR (a kneel is
+    planned deeper than the rear leg allows: the knee comes to rest on the floor)."""
+    n = path.shape[0]
+    ch["h_lift"] = np.zeros(n)
+    radius = max(2, round(0.1 / dt))
+    for _ in range(passes):
+        loc, pelvis = synth_body.pose_body(
+            ch, feet, path, psi, style, r, dt, np.random.default_rng(ss_body)
+        )
+        if not ch["drop"].max() > 0.3:  # only deep poses bring a knee near the floor
+            break
+        _, pos = rig.forward_kinematics_np(loc, r.offsets, r.parents, pelvis)
+        deficit = np.maximum(KNEE_FLOOR - pos[:, [4, 5], 1].min(1), 0.0)  # (N,) metres
+        if deficit.max() < 1e-4:
+            break
+        ch["h_lift"] += synth_body.upper_envelope(1.1 * deficit, radius)
+    return loc, pelvis
 
 
 # ----------------------------------------------------------------------------- sets on disk
 
 SPLITS = ("train", "test")
+HELDOUT = "heldout"  # the split of a held-out family
+# families that can be held out: activities that occur only as whole segments of a plan (the
+# upper-body ones - reach, wave, gesture, look_around - also ride on other segments as
+# overlays, and idle / walk / turn also occur inside other segments, so none of those could
+# be kept out of training)
+HELDOUT_FAMILIES = (
+    "sit_stand", "kneel", "lunge", "jump", "pick_up", "crouch", "run", "side_step", "backward",
+)  # fmt: skip
 
 
 def sequence_seed(seed: int, split: str, index: int) -> int:
     """The generate_sequence seed of sequence `index` of a split of the set with `seed`."""
-    split_id = SPLITS.index(split)
+    split_id = (*SPLITS, HELDOUT).index(split)
     return int(np.random.SeedSequence([int(seed), split_id, int(index)]).generate_state(1)[0])
 
 
@@ -267,12 +340,41 @@ def relpath(split: str, index: int) -> str:
     return f"{SUBSET}/{split}/seq_{index:04d}_poses.npz"
 
 
-def _write_one(job) -> int:
-    """Worker: generate and write one sequence; returns its frame count."""
+def _write_one(job) -> tuple[int, str, list[int]]:
+    """Worker: generate and write one sequence -> (frames, family, frames per activity)."""
     folder, split, index, seq_seed, config = job
     data = generate_sequence(seq_seed, config)
     fileio.write_npz(Path(folder) / relpath(split, index), data, compressed=True)
-    return int(data["poses"].shape[0])
+    counts = np.bincount(data["activity"].astype(np.int64), minlength=len(ACTIVITIES))
+    return int(data["poses"].shape[0]), str(data["family"]), counts.tolist()
+
+
+def check_heldout(family: str | None) -> str | None:
+    """A valid held-out family name (or None) -> itself; ValueError naming the choices."""
+    if family is not None and family not in HELDOUT_FAMILIES:
+        raise ValueError(
+            f"heldout family {family!r}: expected one of {HELDOUT_FAMILIES} (activities that "
+            "occur only as whole segments, so they can be kept out of training entirely)"
+        )
+    return family
+
+
+def split_configs(config: SyntheticConfig, heldout: str | None) -> dict[str, SyntheticConfig]:
+    """Split -> generator config. With a held-out family: train and test never draw it; the
+    heldout split draws it with half of the total weight (so it alternates with the other
+    activities in their usual mix, and every transition into and out of it is there)."""
+    if heldout is None:
+        return {split: config for split in SPLITS}
+    check_heldout(heldout)
+    others = tuple((n, w) for n, w in config.activity_weights if n != heldout and w > 0)
+    if not others:
+        raise ValueError(f"heldout {heldout!r}: no other activity has a weight")
+    without = dataclasses.replace(config, activity_weights=others)
+    total = sum(w for _, w in others)
+    with_it = dataclasses.replace(
+        config, activity_weights=((heldout, total), *others), first_activity=heldout
+    )
+    return {"train": without, "test": without, HELDOUT: with_it}
 
 
 def code_digest() -> str:
@@ -283,8 +385,8 @@ def code_digest() -> str:
     return h.hexdigest()[:16]
 
 
-def _manifest(num_train, num_test, seed, config) -> dict:
-    return {
+def _manifest(num_train, num_test, seed, config, heldout=None, num_heldout=0) -> dict:
+    out = {
         "generator": "bodiff_jax.data.synthetic",
         "generator_version": GENERATOR_VERSION,
         "code_digest": code_digest(),
@@ -293,7 +395,11 @@ def _manifest(num_train, num_test, seed, config) -> dict:
         "seed": int(seed),
         "config": json.loads(json.dumps(dataclasses.asdict(config))),
         "activities": list(ACTIVITIES),
+        "heldout": heldout,
     }
+    if heldout is not None:
+        out["num_heldout"] = int(num_heldout)
+    return out
 
 
 def read_manifest(root: str | os.PathLike) -> dict | None:
@@ -317,6 +423,8 @@ def write_synthetic_set(
     config: SyntheticConfig | None = None,
     workers: int | None = None,
     progress: bool = False,
+    heldout: str | None = None,
+    num_heldout: int | None = None,
 ) -> Path:
     """Generate a synthetic set and write it at root, atomically -> root.
 
@@ -328,6 +436,11 @@ def write_synthetic_set(
     Raises ValueError when root exists and is neither empty nor a set written here.
 
     workers: processes generating in parallel (None: up to 2 for sets of 16+ sequences).
+    heldout: a family of HELDOUT_FAMILIES kept out of the train and test splits entirely (no
+      frame of them has it) and written as a third split, ``heldout`` (num_heldout
+      sequences, default num_test; list ``splits/heldout_split.txt``), generated like the
+      others but with that activity in every sequence. The manifest records each sequence's
+      family and the frames per activity of each split.
     """
     config = SyntheticConfig() if config is None else config
     if not isinstance(config, SyntheticConfig):
@@ -337,6 +450,12 @@ def write_synthetic_set(
             raise ValueError(f"{name} = {value}: expected a non-negative integer")
     if num_train + num_test == 0:
         raise ValueError("write_synthetic_set: num_train and num_test are both 0")
+    check_heldout(heldout)
+    num_heldout = 0 if heldout is None else int(num_test if num_heldout is None else num_heldout)
+    if num_heldout < 0:
+        raise ValueError(f"num_heldout = {num_heldout}: expected a non-negative integer")
+    configs = split_configs(config, heldout)
+    splits = SPLITS if heldout is None else (*SPLITS, HELDOUT)
     root = Path(root).expanduser()
     if root.exists() and not _replaceable(root):
         raise ValueError(
@@ -345,15 +464,15 @@ def write_synthetic_set(
         )
     root.parent.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
-    counts = {"train": int(num_train), "test": int(num_test)}
+    counts = {"train": int(num_train), "test": int(num_test), HELDOUT: num_heldout}
     tmp = Path(tempfile.mkdtemp(prefix=f".{root.name}.tmp-", dir=root.parent))
     try:
         os.chmod(tmp, fileio.dir_mode())  # mkdtemp makes 0700; the set gets a normal mode
         jobs = []
-        for split in SPLITS:
+        for split in splits:
             (tmp / SUBSET / split).mkdir(parents=True)
             jobs += [
-                (str(tmp), split, i, sequence_seed(seed, split, i), config)
+                (str(tmp), split, i, sequence_seed(seed, split, i), configs[split])
                 for i in range(counts[split])
             ]
         if workers is None:
@@ -371,18 +490,29 @@ def write_synthetic_set(
             # spawn: the parent may hold JAX threads, which fork does not survive
             ctx = multiprocessing.get_context("spawn")
             with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-                frames = list(pool.map(_write_one, jobs, chunksize=8))
+                results = list(pool.map(_write_one, jobs, chunksize=8))
         else:
-            frames = [_write_one(job) for job in jobs]
+            results = [_write_one(job) for job in jobs]
         (tmp / "splits").mkdir()
-        for split in SPLITS:
+        for split in splits:
             lines = "".join(relpath(split, i) + "\n" for i in range(counts[split]))
             (tmp / "splits" / f"{split}_split.txt").write_text(lines, encoding="utf-8")
-        manifest = _manifest(num_train, num_test, seed, config)
-        manifest["frames"] = {
-            "train": int(sum(frames[: counts["train"]])),
-            "test": int(sum(frames[counts["train"] :])),
-        }
+        manifest = _manifest(num_train, num_test, seed, config, heldout, num_heldout)
+        manifest["frames"], manifest["families"], manifest["activity_frames"] = {}, {}, {}
+        first = 0
+        for split in splits:
+            part = results[first : first + counts[split]]
+            first += counts[split]
+            manifest["frames"][split] = int(sum(r[0] for r in part))
+            manifest["families"][split] = [r[1] for r in part]
+            per_act = np.sum([r[2] for r in part], axis=0) if part else np.zeros(len(ACTIVITIES))
+            manifest["activity_frames"][split] = {
+                name: int(c) for name, c in zip(ACTIVITIES, per_act) if c
+            }
+        if heldout is not None:
+            leaked = manifest["activity_frames"]["train"].get(heldout, 0)
+            if leaked:  # pragma: no cover - split_configs gives it zero weight
+                raise RuntimeError(f"heldout {heldout!r}: {leaked} training frames have it")
         manifest["seconds"] = round(time.perf_counter() - start, 2)
         manifest["workers"] = int(workers)
         (tmp / MANIFEST).write_text(json.dumps(manifest, indent=1) + "\n", encoding="utf-8")
@@ -392,7 +522,7 @@ def write_synthetic_set(
         raise
     if progress:
         print(
-            f"bodiff: wrote {manifest['frames']['train'] + manifest['frames']['test']} frames "
+            f"bodiff: wrote {sum(manifest['frames'].values())} frames "
             f"in {manifest['seconds']:.1f} s",
             file=sys.stderr,
             flush=True,
@@ -410,11 +540,13 @@ def _replaceable(root: Path) -> bool:
     return isinstance(manifest, dict) and manifest.get("generator") == "bodiff_jax.data.synthetic"
 
 
-def default_synthetic_root() -> Path:
-    """Where the default set lives: $BODIFF_CACHE (else ~/.cache/bodiff_jax) / synthetic_v1."""
+def default_synthetic_root(heldout: str | None = None) -> Path:
+    """Where the default set lives: $BODIFF_CACHE (else ~/.cache/bodiff_jax) /
+    synthetic_v<GENERATOR_VERSION> (with a held-out family: ..._heldout_<family>)."""
     cache = os.environ.get("BODIFF_CACHE")
     base = Path(cache).expanduser() if cache else Path.home() / ".cache" / "bodiff_jax"
-    return base / f"synthetic_v{GENERATOR_VERSION}"
+    name = f"synthetic_v{GENERATOR_VERSION}"
+    return base / (name if heldout is None else f"{name}_heldout_{check_heldout(heldout)}")
 
 
 def ensure_default_set(
@@ -426,16 +558,21 @@ def ensure_default_set(
     root: str | os.PathLike | None = None,
     workers: int | None = None,
     progress: bool = True,
+    heldout: str | None = None,
+    num_heldout: int | None = None,
 ) -> Path:
     """The default synthetic set -> its root, generated on first use and reused after.
 
     Reused when root/manifest.json records the same generator version and source digest,
-    counts, seed and config; otherwise (absent, stale, different request) it is
-    (re)generated atomically. About 130k frames (37 min of motion) for the defaults.
+    counts, seed, config and held-out family; otherwise (absent, stale, different request)
+    it is (re)generated atomically. About 130k frames (37 min of motion) for the defaults.
+    heldout / num_heldout: see `write_synthetic_set` (default root: ..._heldout_<family>).
     """
     config = SyntheticConfig() if config is None else config
-    root = default_synthetic_root() if root is None else Path(root).expanduser()
-    expected = _manifest(num_train, num_test, seed, config)
+    root = default_synthetic_root(heldout) if root is None else Path(root).expanduser()
+    check_heldout(heldout)
+    num_heldout = 0 if heldout is None else int(num_test if num_heldout is None else num_heldout)
+    expected = _manifest(num_train, num_test, seed, config, heldout, num_heldout)
     if _matches(read_manifest(root), expected):
         return root
     try:
@@ -447,6 +584,8 @@ def ensure_default_set(
             config=config,
             workers=workers,
             progress=progress,
+            heldout=heldout,
+            num_heldout=num_heldout,
         )
     except OSError:
         # another process may have installed the same set meanwhile
