@@ -30,6 +30,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seconds", type=float, default=2.0, help="time per measurement")
     p.add_argument("--batch-sizes", type=int, nargs="+", default=[64, 512])
     p.add_argument("--window", type=int, default=41)
+    p.add_argument("--augment", action="store_true",
+                   help="also time augmented windows (yaw, mirror, stretch, noise, dropouts)")
     args = p.parse_args(argv)
 
     from bodiff_jax.data.prepare import open_split, prepare_synthetic_default
@@ -51,6 +53,22 @@ def main(argv: list[str] | None = None) -> int:
                 f"{bs:>6} {'RAM' if in_memory else 'mmap':>8} {rate:>10.1f} "
                 f"{rate * bs:>11.0f} {1e3 / rate:>9.2f}"
             )
+    if args.augment:
+        from bodiff_jax.data.augment import AugmentConfig
+
+        configs = {
+            "yaw": AugmentConfig(yaw=True),
+            "yaw+mirror": AugmentConfig(yaw=True, mirror_prob=0.5),
+            "all": AugmentConfig(yaw=True, mirror_prob=0.5, stretch=(0.8, 1.25),
+                                 pos_noise_m=0.005, rot_noise_deg=1.0, dropout_prob=0.1),
+        }
+        for bs in args.batch_sizes:
+            for name, aug in configs.items():
+                s = WindowSampler(split, window=args.window, batch_size=bs, seed=0,
+                                  in_memory=True, augment=aug)
+                rate, _ = bench(s, args.seconds)
+                print(f"{bs:>6} {'RAM+' + name:>8} {rate:>10.1f} {rate * bs:>11.0f} "
+                      f"{1e3 / rate:>9.2f}")
     import numpy as np
 
     n = max(args.batch_sizes) * args.window

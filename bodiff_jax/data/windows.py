@@ -12,6 +12,14 @@ identical; any batch can be recomputed on its own (``sampler.batch(k)``).
 
 The gather is index arithmetic: ``rows = starts[:, None] + arange(W)``, then one ``np.take``
 per array, no Python loop per sample.
+
+``augment=AugmentConfig(...)`` (bodiff_jax.data.augment; off by default) augments every window:
+random yaw, left/right mirroring, time stretch, tracker noise and dropouts. Its windows are
+drawn with one frame of context before them (and a longer span for the stretch), so a
+sequence needs ``augment.span(W)`` frames to give one; the fields are then recomputed from
+the augmented motion by FK on the split's own skeleton (estimated from its frames), and the
+augmentation's random numbers come from ``SeedSequence([seed, k, 1])``: still a pure
+function of ``(seed, batch_index)``.
 """
 
 from __future__ import annotations
@@ -20,6 +28,15 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
+
+from bodiff_jax.data.augment import (
+    AugmentConfig,
+    augment_motion,
+    estimate_offsets,
+    matrix_to_sixd,
+)
+from bodiff_jax.data.synth_rig import matrix_to_axis_angle
+from bodiff_jax.skeleton import HEAD
 
 DEFAULT_WINDOW = 41
 FIELDS = ("x0", "sparse", "positions", "pose_aa", "head_global", "trans")
@@ -63,7 +80,11 @@ class WindowSampler:
         fields: Sequence[str] = ("x0", "sparse"),
         mode: str = "sequence",
         in_memory: bool = False,
+        augment: AugmentConfig | None = None,
+        offsets: np.ndarray | None = None,
     ):
+        """offsets: the (22, 3) rest offsets of the split's skeleton, for augmentation
+        (None: estimated from the split's first frames)."""
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         if mode not in MODES:
@@ -71,6 +92,10 @@ class WindowSampler:
         unknown = [f for f in fields if f not in FIELDS]
         if unknown:
             raise ValueError(f"unknown fields {unknown}; expected some of {FIELDS}")
+        rest_offsets = offsets  # (the name is reused below for sequence boundaries)
+        if augment is not None and not isinstance(augment, AugmentConfig):
+            raise TypeError(f"augment must be an AugmentConfig, got {type(augment).__name__}")
+        self.augment = augment if augment is not None and augment.active else None
         self.window = int(window)
         self.batch_size = int(batch_size)
         self.seed = int(seed)
@@ -78,14 +103,17 @@ class WindowSampler:
         self.mode = mode
         self.batch_index = 0
         offsets = np.asarray(split.offsets, dtype=np.int64)
-        counts = sequence_window_counts(offsets, self.window)
+        self._span = self.window if self.augment is None else self.augment.span(self.window)
+        counts = sequence_window_counts(offsets, self._span)
         valid = np.flatnonzero(counts)
         if valid.size == 0:
             lengths = np.diff(offsets)
             longest = int(lengths.max()) if lengths.size else 0
             raise ValueError(
-                f"no sequence of the split has {self.window} frames (longest {longest}, "
+                f"no sequence of the split has {self._span} frames (longest {longest}, "
                 f"{lengths.size} sequences): no training windows"
+                + (" (augmented windows need one frame before them and the stretch's span)"
+                   if self.augment else "")
             )
         self._seq_first = offsets[:-1][valid]  # (S_valid,) first row of each valid sequence
         self._seq_count = counts[valid]  # (S_valid,) starts per valid sequence
@@ -93,10 +121,19 @@ class WindowSampler:
         self.num_sequences = int(valid.size)
         self.num_windows = int(self._cum[-1])
         self._arrays = {}
-        for f in self.fields:
+        needed = set(self.fields) | ({"x0", "trans"} if self.augment else set())
+        for f in needed:
             arr = getattr(split, f)
             self._arrays[f] = np.asarray(arr) if in_memory else arr
-        self._ar = np.arange(self.window, dtype=np.int64)
+        self._ar = np.arange(self._span, dtype=np.int64)
+        self.offsets = None
+        if self.augment is not None:
+            if rest_offsets is None:
+                first = slice(0, min(64, int(offsets[-1])))
+                rest_offsets = estimate_offsets(
+                    split.x0[first], split.positions[first], split.trans[first]
+                )
+            self.offsets = np.asarray(rest_offsets, np.float64).reshape(22, 3)
 
     # ----------------------------------------------------------------- state
     def state(self) -> dict[str, int]:
@@ -122,6 +159,8 @@ class WindowSampler:
 
     def batch(self, batch_index: int) -> tuple[np.ndarray, ...]:
         """The batch with this index (does not move the sampler)."""
+        if self.augment is not None:
+            return self._augmented(batch_index)
         rows = (self.starts(batch_index)[:, None] + self._ar).ravel()  # (B * W,)
         shape = (self.batch_size, self.window)
         return tuple(
@@ -130,6 +169,40 @@ class WindowSampler:
             )  # (B, W, ...)
             for f in self.fields
         )
+
+    def _augmented(self, batch_index: int) -> tuple[np.ndarray, ...]:
+        rows = (self.starts(batch_index)[:, None] + self._ar).ravel()  # (B * S,)
+        shape = (self.batch_size, self._span)
+        x0 = np.asarray(np.take(self._arrays["x0"], rows, axis=0), np.float32)
+        trans = np.asarray(np.take(self._arrays["trans"], rows, axis=0), np.float32)
+        root = trans.reshape(shape + (3,)) + self.offsets[0].astype(np.float32)  # root joint
+        rng = np.random.Generator(
+            np.random.PCG64(np.random.SeedSequence([self.seed, batch_index, 1]))
+        )
+        # FK of the whole body only when its positions (or the head pose) are asked for
+        whole = {"positions", "head_global"} & set(self.fields)
+        m = augment_motion(rng, x0.reshape(shape + (22, 6)), root, self.offsets, self.augment,
+                           self.window, joints=None if whole else ())
+        win = slice(1, None)  # frame 0 is the one before the window
+        out = {}
+        for f in self.fields:
+            if f == "x0":
+                out[f] = matrix_to_sixd(m["local"][:, win])
+            elif f == "sparse":
+                out[f] = m["sparse"]
+            elif f == "positions":
+                out[f] = m["positions"][:, win]
+            elif f == "trans":
+                out[f] = m["root"][:, win] - self.offsets[0]
+            elif f == "pose_aa":
+                out[f] = matrix_to_axis_angle(m["local"][:, win])
+            else:  # head_global
+                head = np.zeros(m["root"][:, win].shape[:2] + (4, 4))
+                head[..., :3, :3] = m["global"][:, win, HEAD]
+                head[..., :3, 3] = m["positions"][:, win, HEAD]
+                head[..., 3, 3] = 1.0
+                out[f] = head
+        return tuple(np.asarray(out[f], dtype=np.float32) for f in self.fields)
 
     def next(self) -> tuple[np.ndarray, ...]:
         out = self.batch(self.batch_index)
