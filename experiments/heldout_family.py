@@ -1,7 +1,7 @@
 """Held-out motion family: how far the demo's two models generalise to motion they never saw.
 
     python -m experiments.heldout_family [--family sit_stand] [--old-data DIR]
-        [--bodiff-steps 800] [--avatarposer-steps 2400]
+        [--bodiff-steps 400] [--avatarposer-steps 1200]
 
 Trains the demo's two CPU models (BoDiffusion, DiT 2 x 160 predicting x0; AvatarPoser single
 frame) on the synthetic set of generator version 2 with one family (default ``sit_stand``)
@@ -13,14 +13,15 @@ own test split, on the new test split and on the same heldout split. The figure 
 the gap between test and heldout.
 
 Each model trains a fixed number of steps (not a time budget: the result should not depend on
-the load of a shared machine); the defaults are about what `bodiff demo` reaches in its
-150 s a model on an idle 2-core CPU. Evaluation as in the demo: the first 240 frames of every
+the load of a shared machine); the defaults (400 / 1200) are about a third of what `bodiff
+demo` reaches in its 150 s a model on an idle 2-core CPU (chosen so that the whole run fits
+in an hour on a heavily shared one). Evaluation as in the demo: the first 240 frames of every
 clip, official sampler, 50 steps, no FID. The old set: the prepared folder of an older
 checkout's default set (`bodiff prepare` there with no --amass-root), e.g.
 ``~/.cache/bodiff_jax/prepared/synthetic_v1``.
 
-Load: 4 trainings (2 without --old-data) of a few minutes each and 5 evaluations of 2 x 40
-clips; about 30 min on 2 shared cores. Writes table.md and results.json to the run
+Load: 4 trainings (2 without --old-data) and 10 evaluations of 40 clips; about 15 min on an
+idle 2-core CPU, an hour at a load average of 14 on 2 cores. Writes table.md and results.json to the run
 directory (default runs/experiments/heldout_family).
 """
 
@@ -61,8 +62,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="the family held out of training (default %(default)s)")
     parser.add_argument("--old-data", default=None, metavar="DIR",
                         help="a prepared older synthetic set to compare with (optional)")
-    parser.add_argument("--bodiff-steps", type=int, default=800, metavar="N")
-    parser.add_argument("--avatarposer-steps", type=int, default=2400, metavar="N")
+    parser.add_argument("--bodiff-steps", type=int, default=400, metavar="N")
+    parser.add_argument("--avatarposer-steps", type=int, default=1200, metavar="N")
     parser.set_defaults(max_frames=240, no_fid=True)
     args = parser.parse_args(argv)
     out = common.run_dir(args, NAME)
