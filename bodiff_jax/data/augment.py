@@ -191,17 +191,28 @@ def forward_kinematics(
     global rotations (..., J, 3, 3), positions (..., J, 3). The root joint sits at
     ``root + offsets[0]`` (the body model's pelvis rest position; 0 for the default model).
     joints: compute only these and their ancestors (the others are left unset)."""
-    glob = np.empty_like(local)
-    pos = np.empty(local.shape[:-1], dtype=local.dtype)
+    batch, nj = local.shape[:-3], local.shape[-3]
     offsets = np.asarray(offsets, local.dtype)
+    # structure of arrays: (J, 3, 3, N) so that each product is 27 vector operations over all
+    # frames (numpy's batched 3 x 3 matmul is several times slower)
+    lo = np.moveaxis(local.reshape(-1, nj, 3, 3), 0, -1)  # (J, 3, 3, N)
+    n = lo.shape[-1]
+    g = np.zeros((nj, 3, 3, n), local.dtype)
+    q = np.zeros((nj, 3, n), local.dtype)
+    rt = np.broadcast_to(root, batch + (3,)).reshape(-1, 3).T  # (3, N)
     for j in range(len(parents)) if joints is None else _chains(joints, parents):
         p = parents[j]
         if p < 0:
-            glob[..., j, :, :] = local[..., j, :, :]
-            pos[..., j, :] = root + offsets[j]
-        else:
-            glob[..., j, :, :] = glob[..., p, :, :] @ local[..., j, :, :]
-            pos[..., j, :] = pos[..., p, :] + glob[..., p, :, :] @ offsets[j]
+            g[j] = lo[j]
+            q[j] = rt + offsets[j][:, None]
+            continue
+        gp, lj, o = g[p], lo[j], offsets[j]
+        for i in range(3):
+            for k in range(3):
+                g[j, i, k] = gp[i, 0] * lj[0, k] + gp[i, 1] * lj[1, k] + gp[i, 2] * lj[2, k]
+            q[j, i] = q[p, i] + gp[i, 0] * o[0] + gp[i, 1] * o[1] + gp[i, 2] * o[2]
+    glob = np.moveaxis(g, -1, 0).reshape(batch + (nj, 3, 3))
+    pos = np.moveaxis(q, -1, 0).reshape(batch + (nj, 3))
     return glob, pos
 
 
