@@ -30,9 +30,9 @@ Motion families: every sequence records ``family`` (its most frequent non-idle a
 the per-frame ``activity`` labels; `write_synthetic_set(heldout=...)` keeps one activity out
 of the train and test splits entirely and writes a ``heldout`` split made of it.
 
-Cost (generator version 2): 33 s wall on 2 shared cores of an AMD EPYC (load ~8; version 1:
-24 s under load ~5) for the default set (280 sequences, 137k frames, 38 min of
-motion, 52 MB compressed), generated in two processes on first use.
+Cost: about 13 s of CPU time for the default set (280 sequences, 137k frames, 38 min of
+motion; 0.094 ms of CPU a frame, generator version 1: 0.087, measured on the same AMD EPYC),
+generated in two processes on first use.
 
 Why it is worth learning: the legs follow the walking phase, the path and the stepping
 history, which the head and hands show only over time (head bob and sway, arm swing with a
