@@ -317,7 +317,7 @@ def augment_motion(
         i0, f = stretch_times(rng, config, b, window, s)
         local, root = resample(sixd, root, i0, f)
     else:
-        local, root = sixd_to_matrix(sixd[:, : window + 1]), root[:, : window + 1]
+        local, root = sixd_to_matrix(sixd[:, : window + 1]), root[:, : window + 1].copy()
     if config.mirror_prob > 0:
         flip = rng.uniform(size=b) < config.mirror_prob
         if flip.any():

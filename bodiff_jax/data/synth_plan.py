@@ -41,12 +41,13 @@ LOCOMOTION = frozenset({ACT["walk"], ACT["run"], ACT["side_step"], ACT["backward
 STILL_START = frozenset({ACT["jump"], ACT["sit_stand"], ACT["kneel"], ACT["lunge"]})
 GRAVITY = 9.81
 
-# segment durations in seconds (jump: computed from its own timeline)
+# segment durations in seconds (jump, sit_stand, kneel, lunge: computed from their own
+# timelines)
 _DURATION = {
     "idle": (1.5, 3.5), "walk": (2.5, 5.5), "run": (2.0, 4.0), "side_step": (1.5, 3.0),
     "backward": (1.5, 3.0), "crouch": (2.2, 3.8), "reach": (2.0, 4.0), "wave": (1.8, 3.2),
     "look_around": (2.0, 4.0), "pick_up": (2.4, 3.8), "turn": (1.6, 3.2),
-    "sit_stand": (5.0, 9.0), "kneel": (4.5, 8.0), "lunge": (2.6, 4.2), "gesture": (2.5, 5.0),
+    "gesture": (2.5, 5.0),
 }  # fmt: skip
 
 
