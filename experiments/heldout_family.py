@@ -20,8 +20,10 @@ clip, official sampler, 50 steps, no FID. The old set: the prepared folder of an
 checkout's default set (`bodiff prepare` there with no --amass-root), e.g.
 ``~/.cache/bodiff_jax/prepared/synthetic_v1``.
 
-Load: 4 trainings (2 without --old-data) and 10 evaluations of 40 clips; about 15 min on an
-idle 2-core CPU, an hour at a load average of 14 on 2 cores. Writes table.md and results.json to the run
+Load: 4 trainings (2 without --old-data) and 10 evaluations of 40 clips (6 without). Measured
+with --bodiff-steps 250 --avatarposer-steps 750 on 2 cores of an AMD EPYC shared at a load
+average of about 20: 30 min wall for the new set alone (peak RSS 1.6 GB), the old set's part
+about as long again. Writes table.md and results.json to the run
 directory (default runs/experiments/heldout_family).
 """
 
