@@ -79,6 +79,8 @@ class EvalOptions:
     steps / stride / sampler: BoDiffusion sampling (`inference.sample_sequence`); stride None =
       20 at W = 41 (the paper), else max(1, W // 2).
     ik_steps: AvatarPoser's optional hand IK refinement steps (0 = off, the paper's table).
+    fit_trackers: after prediction, wrists onto the tracked controllers and head / wrists at the
+      tracked orientations (`tracker_fit`); off = the raw model output (the paper's protocol).
     max_sequences: evaluate the first N sequences of the split (None: all).
     max_frames: crop each sequence to its first N frames (None: whole sequences).
     fid: also compute the FID; fid_steps: extractor training steps (cached);
@@ -91,6 +93,7 @@ class EvalOptions:
     stride: int | None = None
     sampler: str = "official"
     ik_steps: int = 0
+    fit_trackers: bool = False
     max_sequences: int | None = None
     max_frames: int | None = None
     fid: bool = True
@@ -138,7 +141,8 @@ def make_predictor(params, config, options: EvalOptions = EvalOptions(), *,
     def predict(seq, key):
         return predict_sequence(params, config, seq["sparse"], key, steps=options.steps,
                                 stride=options.stride, sampler=options.sampler,
-                                ik_steps=options.ik_steps, rest_offsets=rest_offsets)
+                                ik_steps=options.ik_steps, rest_offsets=rest_offsets,
+                                fit_trackers=options.fit_trackers)
 
     return predict
 

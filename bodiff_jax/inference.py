@@ -46,6 +46,7 @@ from bodiff_jax import kinematics, models, rotations, skeleton, tracking
 from bodiff_jax.diffusion import sampler as sampler_lib
 from bodiff_jax.diffusion.gaussian import q_sample
 from bodiff_jax.diffusion.schedule import DiffusionConfig, Schedule, sampling_schedule
+from bodiff_jax.tracker_fit import fit_to_trackers
 
 DEFAULT_WINDOW_CHUNK = 256  # windows per network call on CPU (10k-row GEMMs; ~0.5 GB live)
 DEFAULT_WINDOW_CHUNK_ACCELERATOR = 2048  # GPU / TPU: bigger batches fill the device
@@ -233,12 +234,13 @@ def compiled_count() -> int:
 
 def step_options(apply_fn, sampler: str, steps: int, *, eta: float, clip_x0: bool,
                  diffusion_config: DiffusionConfig, window: int,
-                 chunk: int) -> sampler_lib.StepOptions:
+                 chunk: int, final_estimate: bool = False) -> sampler_lib.StepOptions:
     """The sampler's static StepOptions for one run of `apply_fn` (shared_t when the apply_fn
-    says it takes one () timestep for the whole batch)."""
+    says it takes one () timestep for the whole batch; final_estimate: see StepOptions)."""
+    num_reverse = sampler_lib.num_reverse_steps(sampler, steps)
     return sampler_lib.StepOptions(
         rule=sampler,
-        num_reverse=sampler_lib.num_reverse_steps(sampler, steps),
+        num_reverse=num_reverse,
         eta=float(eta),
         clip_x0=bool(clip_x0),
         learn_sigma=diffusion_config.learn_sigma,
@@ -246,6 +248,7 @@ def step_options(apply_fn, sampler: str, steps: int, *, eta: float, clip_x0: boo
         window=window,
         chunk=chunk,
         shared_t=bool(getattr(apply_fn, "shared_t", False)),
+        final_estimate=bool(final_estimate and num_reverse >= 2),
     )
 
 
@@ -287,7 +290,8 @@ def sample_with_apply(
     num_frames = sparse.shape[0]
     plan = plan_windows(num_frames, window, stride, window_chunk=window_chunk)
     opts = step_options(apply_fn, sampler, steps, eta=eta, clip_x0=clip_x0,
-                        diffusion_config=dc, window=window, chunk=plan.chunk)
+                        diffusion_config=dc, window=window, chunk=plan.chunk,
+                        final_estimate=dc.predict == "x0")
     shape = (num_frames, joints, feats)
     init = None
     if init_noise is not None:
@@ -535,6 +539,7 @@ def predict_sequence(
     sampler: str = "official",
     ik_steps: int = 0,
     rest_offsets=None,
+    fit_trackers: bool = False,
 ) -> jax.Array:
     """Local 6D rotations (T, 22, 6) for a sparse signal (T, 54), whatever the model.
 
@@ -542,7 +547,8 @@ def predict_sequence(
     Denoisers: `sample_sequence(..., steps, stride, sampler)` (key drives the noise; stride
     None = default_stride(W)). Regressors: `regress_sequence` (deterministic; key unused),
     then `ik_steps` steps of hand IK refinement when > 0 (with `rest_offsets`, default
-    skeleton if None).
+    skeleton if None). fit_trackers: afterwards put the wrists on the tracked controllers and
+    the head and wrists at the tracked orientations (`tracker_fit.fit_to_trackers`).
     """
     model = getattr(config, "model", config)
     diffusion = getattr(config, "diffusion", None) if model is not config else None
@@ -551,11 +557,14 @@ def predict_sequence(
         out = regress_sequence(params, model, sparse)
         if ik_steps:
             out = ik_refine(out, sparse, rest_offsets, steps=ik_steps)
-        return out
-    return sample_sequence(
-        params, model, sparse, key, steps=steps,
-        stride=default_stride(model.window) if stride is None else stride,
-        sampler=sampler, diffusion_config=diffusion)
+    else:
+        out = sample_sequence(
+            params, model, sparse, key, steps=steps,
+            stride=default_stride(model.window) if stride is None else stride,
+            sampler=sampler, diffusion_config=diffusion)
+    if fit_trackers:
+        out = fit_to_trackers(out, sparse, rest_offsets)
+    return out
 
 
 # --------------------------------------------------------------------------- streaming

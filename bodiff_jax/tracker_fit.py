@@ -161,3 +161,22 @@ def fit_to_trackers(local_6d, sparse, rest_offsets=None, *,
     idx = np.minimum(np.arange(size), t - 1)  # pad by repeating the last frame
     out = fit_frames(local_6d[idx], sparse[idx], offsets, options)
     return out[:t]
+
+
+class FittedStreamer:
+    """Wraps anything with push(sparse (54,)) -> (22, 6) and reset(): every pushed pose is
+    put on the trackers by `fit_to_trackers` (one frame, so one compile for the stream)."""
+
+    def __init__(self, streamer, rest_offsets=None, *, options: TrackerFit = TrackerFit()):
+        self.streamer = streamer
+        self.rest_offsets = rest_offsets
+        self.options = options
+
+    def reset(self) -> None:
+        self.streamer.reset()
+
+    def push(self, sparse_frame) -> jax.Array:
+        pose = np.asarray(self.streamer.push(sparse_frame), np.float32)
+        frame = np.asarray(sparse_frame, np.float32)
+        return fit_to_trackers(pose[None], frame[None], self.rest_offsets,
+                               options=self.options)[0]

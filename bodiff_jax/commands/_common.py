@@ -157,7 +157,21 @@ def sampling_options(*, steps: int = 50, stride: bool = True) -> argparse.Argume
         g.add_argument("--stride", type=int, default=None, metavar="N",
                        help="frames between window starts (default 20 at W = 41, else W // 2)")
     g.add_argument("--seed", type=int, default=0, help="sampling seed")
+    g.add_argument("--fit-trackers", choices=("auto", "on", "off"), default="auto",
+                   help="after sampling, put the wrists on the tracked controllers and the head "
+                        "and wrists at the tracked orientations (bodiff_jax.tracker_fit); auto: "
+                        "on for diffusion models trained here, off for official weights (the "
+                        "official test script's output) and regressors")
     return p
+
+
+def fit_trackers_for(choice: str, model) -> bool:
+    """--fit-trackers auto|on|off for a resolved model (see sampling_options)."""
+    if choice != "auto":
+        return choice == "on"
+    from bodiff_jax import models
+
+    return model.kind != "official" and models.is_denoiser(model.config.model)
 
 
 def progress_options() -> argparse.ArgumentParser:

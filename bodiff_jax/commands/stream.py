@@ -31,11 +31,12 @@ import math
 import os
 import sys
 from collections.abc import Callable, Iterable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from bodiff_jax import vr
+from bodiff_jax import tracker_fit, vr
 from bodiff_jax.commands import _common as C
 from bodiff_jax.errors import UserError
 from bodiff_jax.vr import records, sinks, sources
@@ -286,10 +287,15 @@ def _main(argv: list[str] | None = None) -> int:
 
     params, model_config, diffusion_config, desc = load_model(args)
     streamer = make_streamer(args, params, model_config, diffusion_config)
+    fit = args.fit_trackers == "on" or (args.fit_trackers == "auto"
+                                       and not (args.checkpoint and Path(args.checkpoint).is_file()))
+    if fit:  # wrists on the controllers, head and wrists at the tracked orientations
+        streamer = tracker_fit.FittedStreamer(streamer)
     say(f"model: {desc}; sampler {args.sampler}, steps {args.steps}"
         + (f", warm start {args.warm_start_frac:g}" if args.warm_start else "")
         + (f", {args.compute_dtype}" if args.compute_dtype != "float32" else "")
-        + (f" (mode {args.mode})" if args.mode else ""))
+        + (f" (mode {args.mode})" if args.mode else "")
+        + ("; tracker fit on" if fit else ""))
     if not args.no_warmup:
         say(f"compiled in {warm_up(streamer, 2 if args.warm_start else 1):.1f} s")
 

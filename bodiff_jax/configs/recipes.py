@@ -38,12 +38,14 @@ def bodiffusion_model(*, size: str = "cpu", window: int = 41, tiny_test: bool = 
     stream must carry the frame's 22 x 6 = 132 noise values to predict them; at width 64 the
     eps MSE floors near 1 - 64/132 = 0.52 at every t and sampling never improves (measured).
     Width 160 trains to an MSE of 0.03 in 800 steps.
+    The CPU and tiny-test sizes have no learned variance (learn_sigma=False, 6 output channels):
+    see diffusion_config.
     """
     if tiny_test:
-        return DiTConfig(width=32, depth=1, heads=2, window=window)
+        return DiTConfig(width=32, depth=1, heads=2, window=window, learn_sigma=False)
     if size == "paper":
         return dataclasses.replace(DiTConfig.official(), window=window)
-    return DiTConfig(width=CPU_DIT_WIDTH, depth=2, heads=4, window=window)
+    return DiTConfig(width=CPU_DIT_WIDTH, depth=2, heads=4, window=window, learn_sigma=False)
 
 
 AVATARPOSER_VARIANTS = ("single_frame", "sequence", "large")
@@ -78,11 +80,29 @@ def avatarposer_model(variant: str = "single_frame", *, size: str = "cpu", windo
 
 
 def diffusion_config(*, size: str = "cpu", predict: str | None = None):
-    """The diffusion process: official (eps prediction) at the paper size; at the CPU size
-    the network predicts x0 (`DiffusionConfig(predict="x0")`, as MDM / AGRoL do), which gives
-    usable samples after minutes of training where eps prediction needs hours (its x0
-    estimate at large t amplifies the eps error by 1 / sqrt(abar) ~ 156)."""
-    return DiffusionConfig(predict=predict or ("eps" if size == "paper" else "x0"))
+    """The diffusion process: official (eps prediction, learned variance) at the paper size.
+
+    CPU size: x0 prediction with a FIXED variance (MSE only, no vb term). Measured on the
+    synthetic set (demo DiT 160 x 2, 600 steps of batch 64, 8 test clips of 240 frames, official
+    50-step sampler; 2-core AMD EPYC):
+    - x0 + learned variance (the previous recipe): MPJPE 7.74 cm, MPJRE 4.98 deg, H-PE 12.6 cm,
+      jitter 0.18 km/s^3; x0 MSE 0.0111 at t = 0 against 0.0067 at t = 100: the vb term's KL
+      at small t (posterior variance ~1e-4) amplifies the x0 error by coef1^2 / var and its
+      gradient through the learned-variance channels swamps the shared trunk there, so the
+      sampler's last network call (t = 0) was the model's worst; more training made it worse;
+    - x0, fixed variance: 4.91 cm, 3.22 deg, H-PE 8.28 cm, jitter 0.23; x0 MSE flat in t
+      (0.0052 at every t), 2x lower than above at t >= 20 and at t = 0;
+    - v prediction, fixed variance: 13.29 cm, 8.23 deg, jitter 1.35 (exact at small t, but
+      its large-t estimates (MSE 0.014 at t = 999) lead the chain astray at this budget);
+    - eps (official): 47-69 cm at this budget (its x0 estimate at t = 999 amplifies the eps
+      error by 1 / sqrt(abar) ~ 156).
+    The official 50-step sampler adds no noise, so the learned variance is never used by the
+    default sampler anyway. With x0 prediction the samplers end on the x0 estimate of the
+    last step before t = 0 (StepOptions.final_estimate).
+    """
+    if size == "paper":
+        return DiffusionConfig(predict=predict or "eps")
+    return DiffusionConfig(predict=predict or "x0", learn_sigma=False)
 
 
 def experiment_config(model, *, name: str, data_root: str | os.PathLike | None,
@@ -91,8 +111,10 @@ def experiment_config(model, *, name: str, data_root: str | os.PathLike | None,
                       predict: str | None = None, train_steps: int | None = None):
     """A training config for a short, time-budgeted run.
 
-    cpu: AdamW lr 1e-3, batch 64, 100 warmup steps, constant lr, clip 1, EMA 0.99 (a short
-    run: the EMA must forget its initialisation within a few hundred steps); paper size:
+    cpu: AdamW lr 1e-3, batch 64, warm-up (100 steps, at most a tenth of the budget's steps),
+    cosine decay to 0 over the steps the time budget fits (see train: the schedule is laid
+    over the budget once the step time is measured), clip 1, EMA 0.99 (a short run: the EMA
+    must forget its initialisation within a few hundred steps); paper size:
     lr 1e-4, batch 256. No periodic evaluation; one checkpoint at the end.
     tiny_test: TINY_TEST_STEPS steps of batch 4. train_steps: exactly that many steps, no
     time budget.
@@ -108,7 +130,7 @@ def experiment_config(model, *, name: str, data_root: str | os.PathLike | None,
         train = TrainConfig(
             lr=lr or (1e-4 if paper else 1e-3), lr_scale_by_devices=False,
             batch_size=batch_size or (256 if paper else 64), ema_decay=0.99,
-            warmup_steps=100, lr_schedule="constant", grad_clip=1.0,
+            warmup_steps=100, lr_schedule="constant" if paper else "cosine", grad_clip=1.0,
             num_steps=train_steps or 1_000_000, log_every=50, eval_every=0, ckpt_every=0,
             keep_checkpoints=1, val_batches=0, seed=seed,
             time_budget_s=None if train_steps else budget_s)

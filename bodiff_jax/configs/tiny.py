@@ -8,7 +8,9 @@ must carry the 132 noise values (22 joints x 6) it predicts, and below ~132 the 
     bodiff train --config tiny --workdir runs/tiny
     bodiff train --config tiny --workdir runs/tiny_short --train.time_budget_s 120
 
-Prediction target: x0 (DiffusionConfig(predict="x0")), not the official eps. With eps, the
+Prediction target: x0 with a fixed variance (DiffusionConfig(predict="x0", learn_sigma=False);
+the learned-variance vb term made the t = 0 prediction the worst, see
+bodiff_jax.configs.recipes.diffusion_config), not the official eps. With eps, the
 x0 estimate at large t amplifies the eps error by 1 / sqrt(abar_t) (~156 at t = 999), and a
 few minutes of CPU training leave samples unusable: measured on the synthetic set, eps
 prediction gave a sampled MPJPE (10 DDIM steps, one validation clip) of 69 cm after 846
@@ -26,8 +28,8 @@ from bodiff_jax.models import DiTConfig
 
 CONFIG = ExperimentConfig(
     name="tiny",
-    model=DiTConfig(width=128, depth=2, heads=4),
-    diffusion=DiffusionConfig(predict="x0"),
+    model=DiTConfig(width=128, depth=2, heads=4, learn_sigma=False),
+    diffusion=DiffusionConfig(predict="x0", learn_sigma=False),
     data=DataConfig(root=None, window=41),
     train=TrainConfig(
         lr=1e-3,

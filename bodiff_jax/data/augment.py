@@ -36,11 +36,11 @@ from collections.abc import Sequence
 import numpy as np
 
 from bodiff_jax.data import synth_rig as rig
-from bodiff_jax.skeleton import HEAD, LEFT_WRIST, RIGHT_WRIST, NUM_JOINTS, SMPL_PARENTS
+from bodiff_jax.skeleton import HEAD, LEFT_WRIST, NUM_JOINTS, RIGHT_WRIST, SMPL_PARENTS
 
 __all__ = [
-    "AugmentConfig",
     "MIRROR_JOINTS",
+    "AugmentConfig",
     "augment_motion",
     "estimate_offsets",
     "forward_kinematics",
@@ -112,7 +112,7 @@ class AugmentConfig:
         velocities, and the longest stretched span."""
         if self.stretch is None:
             return window + 1
-        return int(math.ceil(window * self.stretch[1] - 1e-9)) + 2
+        return math.ceil(window * self.stretch[1] - 1e-9) + 2
 
 
 # ----------------------------------------------------------------------------- rotations

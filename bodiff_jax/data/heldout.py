@@ -19,7 +19,7 @@ from pathlib import Path
 
 from bodiff_jax.data import synthetic
 
-__all__ = ["prepare_heldout_default", "heldout_split_lists"]
+__all__ = ["heldout_split_lists", "prepare_heldout_default"]
 
 
 def heldout_split_lists(root: str | os.PathLike) -> dict[str, list[str]]:

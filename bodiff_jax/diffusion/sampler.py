@@ -88,7 +88,12 @@ class StepOptions:
     window: int = 41
     chunk: int = 1  # windows per network call
     shared_t: bool = False  # pass t as one () scalar for the whole chunk instead of (B,)
-    predict: str = "eps"  # channels 0-5 of the network: "eps" (official) or "x0"
+    predict: str = "eps"  # channels 0-5 of the network: "eps" (official), "x0" or "v"
+    # End on the x0 estimate of respaced index 1 instead of calling the network at index 0
+    # (t = 0): for x0 prediction, where an undertrained model's t = 0 output is no better than
+    # its t = 1 one and the call only adds its error (see docs/REFERENCE.md and the x0-path
+    # test). Off for the official eps path.
+    final_estimate: bool = False
 
     def __post_init__(self):
         if self.rule not in SAMPLERS:
@@ -97,6 +102,8 @@ class StepOptions:
             raise ValueError(f"num_reverse must be >= 1, got {self.num_reverse}")
         if self.eta < 0:
             raise ValueError(f"eta must be >= 0, got {self.eta}")
+        if self.final_estimate and self.num_reverse < 2:
+            raise ValueError("final_estimate needs num_reverse >= 2")
 
     @property
     def may_add_noise(self) -> bool:
@@ -118,6 +125,14 @@ def step_proposal(sched: Schedule, x_w: jax.Array, i: jax.Array, out: jax.Array,
         # interpolation to variances ~1e3 x beta_t, and the ancestral chain explodes.
         v = jnp.clip(v, -1.0, 1.0)
     pmv = p_mean_variance(sched, x_w, i, eps, v, clip_x0=opts.clip_x0, predict=opts.predict)
+    if opts.final_estimate:  # the last step (index 1) lands on its x0 estimate, noise-free
+        last = i == 1
+        mean, var = _proposal(sched, x_w, i, pmv, opts)
+        return jnp.where(last, pmv["pred_x0"], mean), jnp.where(last, 0.0, var)
+    return _proposal(sched, x_w, i, pmv, opts)
+
+
+def _proposal(sched: Schedule, x_w: jax.Array, i: jax.Array, pmv: dict, opts: StepOptions):
     if opts.rule in ("official", "ddpm"):
         return pmv["mean"], pmv["variance"]
     # DDIM (improved-diffusion ddim_sample), eps re-derived from the processed x0.
@@ -135,7 +150,7 @@ def noise_gate(opts: StepOptions, position: jax.Array, i: jax.Array) -> jax.Arra
     if opts.rule == "official":
         on = position <= opts.num_reverse - OFFICIAL_NOISE_OFFSET
     else:
-        on = i != 0
+        on = i > (1 if opts.final_estimate else 0)
     return on.astype(jnp.float32)
 
 
@@ -145,8 +160,10 @@ def step_noise(key: jax.Array, position, shape, dtype=jnp.float32) -> jax.Array:
 
 
 def reverse_schedule(opts: StepOptions):
-    """(positions (N,), respaced indices (N,)): p = 0 .. N-1 visits i = N-1 .. 0."""
-    positions = jnp.arange(opts.num_reverse, dtype=jnp.int32)
+    """(positions (N,), respaced indices (N,)): p = 0 .. N-1 visits i = N-1 .. 0 (with
+    final_estimate, p = 0 .. N-2 visits i = N-1 .. 1: index 0 is never run)."""
+    count = opts.num_reverse - (1 if opts.final_estimate else 0)
+    positions = jnp.arange(count, dtype=jnp.int32)
     return positions, opts.num_reverse - 1 - positions
 
 
