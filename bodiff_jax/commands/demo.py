@@ -30,6 +30,7 @@ of compute (for the test suite; its numbers mean nothing).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -58,6 +59,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--eval-sequences", type=int, default=None, metavar="N",
                    help="evaluate the first N test sequences (default: all)")
     p.add_argument("--steps", type=int, default=50, help="BoDiffusion sampling steps")
+    p.add_argument("--no-fit-trackers", action="store_true",
+                   help="evaluate BoDiffusion's raw samples (default: wrists put on the tracked "
+                        "controllers, head and wrists at the tracked orientations)")
     p.add_argument("--fid-steps", type=int, default=DEFAULT_FID_STEPS, metavar="N",
                    help="FID extractor training steps (cached; default %(default)s)")
     p.add_argument("--no-fid", action="store_true", help="skip the FID")
@@ -177,7 +181,6 @@ def _main(argv: list[str] | None = None) -> int:
                                        str(data), budget_s=args.budget_s, tiny_test=tiny,
                                        seed=args.seed)
         if tiny:  # the tiny set lives in the cache, not at the default synthetic root
-            import dataclasses
 
             cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, root=str(data)))
         n_params = models.count_params(jax.eval_shape(
@@ -210,7 +213,11 @@ def _main(argv: list[str] | None = None) -> int:
     for key in ("bodiffusion", "avatarposer"):
         label, params, cfg, _ = trained[key]
         t0 = time.monotonic()
-        result = runs.evaluate_model(params, cfg, data, options, method=label,
+        fit = key == "bodiffusion" and not args.no_fit_trackers
+        if fit:
+            label = f"{label} + tracker fit"
+        result = runs.evaluate_model(params, cfg, data,
+                                     dataclasses.replace(options, fit_trackers=fit), method=label,
                                        extractor=extractor, keep_predictions=True)
         results.append(result)
         clock.log(f"{label}: MPJPE {result.overall['mpjpe_cm']:.2f} cm, jitter "
@@ -219,7 +226,9 @@ def _main(argv: list[str] | None = None) -> int:
     trained_for = (f"{recipes.TINY_TEST_STEPS} steps" if tiny
                    else f"up to {args.budget_s:.0f} s")
     note = (f"Data `{data}`, test split, {count} sequence(s){crop}; BoDiffusion: official "
-            f"sampler, {options.steps} steps; models trained {trained_for} each "
+            f"sampler, {options.steps} steps"
+            + ("" if args.no_fit_trackers else ", then the tracker fit (bodiff_jax.tracker_fit)")
+            + f"; AvatarPoser without IK; models trained {trained_for} each "
             f"(`bodiff demo`, {jax.devices()[0].platform}).")
     notes = [note]
     json_path, md_path = write_results(out, results, title="bodiff demo", notes=notes,
