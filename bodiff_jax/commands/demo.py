@@ -181,7 +181,6 @@ def _main(argv: list[str] | None = None) -> int:
                                        str(data), budget_s=args.budget_s, tiny_test=tiny,
                                        seed=args.seed)
         if tiny:  # the tiny set lives in the cache, not at the default synthetic root
-
             cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, root=str(data)))
         n_params = models.count_params(jax.eval_shape(
             lambda k, m=model: models.init_params(k, m), jax.random.key(0)))
