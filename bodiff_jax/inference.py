@@ -350,6 +350,9 @@ def sample_sequence(
         1.6x faster on AVX512-BF16 CPUs, ~1e-3 relative error per forward).
     """
     sparse = _check_sparse(sparse, model_config.cond_dim)  # before the model lookup
+    if diffusion_config is None:  # the official process, with the model's own output layout
+        diffusion_config = DiffusionConfig(
+            learn_sigma=bool(getattr(model_config, "learn_sigma", True)))
     return sample_with_apply(
         models.sampler_apply(model_config, fast=fast, compute_dtype=compute_dtype),
         params,

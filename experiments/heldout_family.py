@@ -33,6 +33,8 @@ import dataclasses
 import sys
 from pathlib import Path
 
+from bodiff_jax import runs
+from bodiff_jax.configs import recipes
 from bodiff_jax.data import synthetic
 from experiments import common
 
@@ -43,15 +45,15 @@ METRICS = ("mpjpe_cm", "mpjre_deg", "jitter_km_s3")
 def _train(args, out: Path, data: Path, tag: str) -> dict:
     models = {}
     for key, label, model, steps in (
-        ("bodiffusion", "BoDiffusion", common.bodiffusion_model(tiny_test=args.tiny_test),
+        ("bodiffusion", "BoDiffusion", recipes.bodiffusion_model(tiny_test=args.tiny_test),
          args.bodiff_steps),
         ("avatarposer", "AvatarPoser",
-         common.avatarposer_model("single_frame", tiny_test=args.tiny_test), args.avatarposer_steps),
+         recipes.avatarposer_model("single_frame", tiny_test=args.tiny_test), args.avatarposer_steps),
     ):  # fmt: skip
-        cfg = common.experiment_config(model, name=f"{NAME}_{tag}_{key}", data_root=str(data),
+        cfg = recipes.experiment_config(model, name=f"{NAME}_{tag}_{key}", data_root=str(data),
                                        budget_s=None, tiny_test=args.tiny_test, seed=args.seed,
                                        train_steps=steps)
-        params, cfg, info = common.train_or_load(cfg, out / tag / key, retrain=args.retrain,
+        params, cfg, info = runs.train_or_load(cfg, out / tag / key, retrain=args.retrain,
                                                  label=f"{label} ({tag} set)",
                                                  progress=not args.quiet)
         models[label] = (params, cfg, info)
@@ -91,20 +93,20 @@ def main(argv: list[str] | None = None) -> int:
         for label, (params, cfg, info) in _train(args, out, data, tag).items():
             res = {"train": info}
             for name, where, split in evals:
-                r = common.evaluate_model(params, cfg, where, options, method=label,
+                r = runs.evaluate_model(params, cfg, where, options, method=label,
                                           split=split, progress=not args.quiet)
                 res[name] = {k: r.overall[k] for k in (*METRICS, "num_sequences")}
-                common.say(f"[{tag}] {label} on {name}: MPJPE {r.overall['mpjpe_cm']:.2f} cm, "
+                runs.say(f"[{tag}] {label} on {name}: MPJPE {r.overall['mpjpe_cm']:.2f} cm, "
                            f"MPJRE {r.overall['mpjre_deg']:.2f} deg", args)
             gap = {k: res["heldout"][k] - res["test"][k] for k in METRICS}
             res["gap_heldout_minus_test"] = gap
             results[f"{tag}/{label}"] = res
             old_test = res.get("old test", {})
             rows.append([f"{label}, {tag} set ({info['steps']} steps)",
-                         common.fmt(old_test.get("mpjpe_cm")) if old_test else "",
-                         common.fmt(res["test"]["mpjpe_cm"]), common.fmt(res["heldout"]["mpjpe_cm"]),
-                         common.fmt(gap["mpjpe_cm"]), common.fmt(res["test"]["mpjre_deg"]),
-                         common.fmt(res["heldout"]["mpjre_deg"]), common.fmt(gap["mpjre_deg"])])
+                         runs.fmt(old_test.get("mpjpe_cm")) if old_test else "",
+                         runs.fmt(res["test"]["mpjpe_cm"]), runs.fmt(res["heldout"]["mpjpe_cm"]),
+                         runs.fmt(gap["mpjpe_cm"]), runs.fmt(res["test"]["mpjre_deg"]),
+                         runs.fmt(res["heldout"]["mpjre_deg"]), runs.fmt(gap["mpjre_deg"])])
     headers = ["model, training set", "MPJPE own test [cm] (old set)", "MPJPE test [cm]",
                f"MPJPE heldout {args.family} [cm]", "gap [cm]", "MPJRE test [deg]",
                "MPJRE heldout [deg]", "gap [deg]"]
@@ -112,9 +114,9 @@ def main(argv: list[str] | None = None) -> int:
     sections = [
         f"Held-out family `{args.family}` (never in training); test = the new set's test split, "
         f"heldout = its `heldout` split ({crop}; BoDiffusion: {options.sampler} sampler, "
-        f"{options.steps} steps). Machine: {common.machine_info()}."
+        f"{options.steps} steps). Machine: {runs.machine_info()}."
         + (" (TINY TEST: numbers mean nothing)" if args.tiny_test else ""),
-        common.simple_table(headers, rows),
+        runs.simple_table(headers, rows),
     ]
     common.write_table(out, title=f"Held-out family: {args.family}", sections=sections,
                        results={"run": common.describe_run(args, new), "family": args.family,

@@ -298,10 +298,9 @@ def _save_step(workdir: Path, cfg, step=3) -> Path:
 
 
 def test_checkpoint_metadata_and_resume_preflight(tmp_path, capsys):
-    from experiments.configs import get_config
-
     from bodiff_jax import __version__
     from bodiff_jax.checkpoint import verify_step_dir
+    from bodiff_jax.configs import get_config
     from bodiff_jax.provenance import git_commit
 
     cfg = get_config("tiny")

@@ -143,9 +143,11 @@ def test_evaluate_checkpoint_writes_metrics(checkpoint, data, tmp_path):
     cached = list((E.cache_dir() / "fid").glob("extractor_*.npz"))
     assert len(cached) == 1
     result = E.evaluate_checkpoint(checkpoint, data, options=E.EvalOptions(
-        steps=2, max_sequences=1, max_frames=60, fid_steps=2), out_dir=tmp_path / "e2",
+        steps=2, max_sequences=1, max_frames=60, fid_steps=2, fit_trackers=True),
+        out_dir=tmp_path / "e2",
         progress=False)
-    assert result.overall["fid"] == pytest.approx(overall["fid"], rel=1e-5)  # same extractor
+    # same extractor; the command fits the trackers by default for a model trained here
+    assert result.overall["fid"] == pytest.approx(overall["fid"], rel=1e-5)
 
 
 def test_sample_command_amass_file_and_sparse_array(checkpoint, data, tmp_path, capsys):

@@ -151,7 +151,7 @@ def test_a_mismatched_resume_is_refused_before_config_json_is_written(tmp_path):
 
 
 def test_cli_mismatched_resume_is_one_line_rc_2(tmp_path, capsys, monkeypatch):
-    from experiments.configs import get_config
+    from bodiff_jax.configs import get_config
 
     cfg = get_config("tiny")
     other = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, depth=cfg.model.depth + 1))

@@ -287,8 +287,9 @@ def _main(argv: list[str] | None = None) -> int:
 
     params, model_config, diffusion_config, desc = load_model(args)
     streamer = make_streamer(args, params, model_config, diffusion_config)
-    fit = args.fit_trackers == "on" or (args.fit_trackers == "auto"
-                                       and not (args.checkpoint and Path(args.checkpoint).is_file()))
+    fit = args.fit_trackers == "on" or (  # auto: a training checkpoint (not official weights)
+        args.fit_trackers == "auto" and args.checkpoint is not None
+        and not Path(args.checkpoint).is_file())
     if fit:  # wrists on the controllers, head and wrists at the tracked orientations
         streamer = tracker_fit.FittedStreamer(streamer)
     say(f"model: {desc}; sampler {args.sampler}, steps {args.steps}"

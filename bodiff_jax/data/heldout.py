@@ -17,7 +17,10 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+from bodiff_jax.body_model import load_body_model
 from bodiff_jax.data import synthetic
+from bodiff_jax.data.amass import read_split_file
+from bodiff_jax.data.prepare import default_prepared_dir, prepare_dataset
 
 __all__ = ["heldout_split_lists", "prepare_heldout_default"]
 
@@ -26,7 +29,6 @@ def heldout_split_lists(root: str | os.PathLike) -> dict[str, list[str]]:
     """Split -> relative paths of a set written with a held-out family (train, test, heldout).
 
     Raises ValueError when root has no ``splits/heldout_split.txt`` (not a held-out set)."""
-    from bodiff_jax.data.amass import read_split_file
 
     folder = Path(root) / "splits"
     if not (folder / f"{synthetic.HELDOUT}_split.txt").is_file():
@@ -53,8 +55,6 @@ def prepare_heldout_default(
     resumable: unchanged sequences are never redone). family: one of
     synthetic.HELDOUT_FAMILIES (ValueError otherwise).
     """
-    from bodiff_jax.body_model import load_body_model
-    from bodiff_jax.data.prepare import default_prepared_dir, prepare_dataset
 
     synthetic.check_heldout(family)
     raw = Path(
