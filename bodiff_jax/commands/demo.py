@@ -186,8 +186,8 @@ def _main(argv: list[str] | None = None) -> int:
             lambda k, m=model: models.init_params(k, m), jax.random.key(0)))
         clock.log(f"step {2 + i}/5: training {label} ({type(model).__name__}, {n_params:,} "
                   f"parameters) for up to {args.budget_s:.0f} s "
-                  + ("" if tiny else "(the bar counts steps toward a large cap; the time "
-                     "budget stops it)"))
+                  + ("" if tiny else "(the bar counts toward the steps the budget fits, "
+                     "estimated after the first steps)"))
         params, cfg, info = runs.train_or_load(cfg, workdir, retrain=not args.reuse,
                                                  label=label)
         info["params"] = n_params
