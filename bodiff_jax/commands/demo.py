@@ -212,9 +212,7 @@ def _main(argv: list[str] | None = None) -> int:
     for key in ("bodiffusion", "avatarposer"):
         label, params, cfg, _ = trained[key]
         t0 = time.monotonic()
-        fit = key == "bodiffusion" and not args.no_fit_trackers
-        if fit:
-            label = f"{label} + tracker fit"
+        fit = key == "bodiffusion" and not args.no_fit_trackers  # (the table's note says so)
         result = runs.evaluate_model(params, cfg, data,
                                      dataclasses.replace(options, fit_trackers=fit), method=label,
                                        extractor=extractor, keep_predictions=True)
