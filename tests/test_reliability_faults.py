@@ -98,7 +98,8 @@ def test_prepare_killed_at_random_points_gives_the_uninterrupted_output(tmp_path
     assert _split_bytes(out) == _split_bytes(straight)
     cached = sorted(p.name for p in (out / "cache").rglob("*") if p.is_file())
     assert cached == sorted(p.name for p in (straight / "cache").rglob("*") if p.is_file())
-    assert not list((out / prepare.SCRATCH).iterdir())
+    scratch = out / prepare.SCRATCH  # absent when the last run had nothing left to write
+    assert not scratch.exists() or not list(scratch.iterdir())
 
 
 # ----------------------------------------------------------------------------- train
