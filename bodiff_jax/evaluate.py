@@ -81,6 +81,8 @@ class EvalOptions:
     ik_steps: AvatarPoser's optional hand IK refinement steps (0 = off, the paper's table).
     fit_trackers: after prediction, wrists onto the tracked controllers and head / wrists at the
       tracked orientations (`tracker_fit`); off = the raw model output (the paper's protocol).
+    smooth_sigma: before the fit, a Gaussian filter over frames of this width (frames; 0 = off,
+      the paper's protocol; `smoothing`).
     max_sequences: evaluate the first N sequences of the split (None: all).
     max_frames: crop each sequence to its first N frames (None: whole sequences).
     fid: also compute the FID; fid_steps: extractor training steps (cached);
@@ -94,6 +96,7 @@ class EvalOptions:
     sampler: str = "official"
     ik_steps: int = 0
     fit_trackers: bool = False
+    smooth_sigma: float = 0.0
     max_sequences: int | None = None
     max_frames: int | None = None
     fid: bool = True
@@ -142,7 +145,8 @@ def make_predictor(params, config, options: EvalOptions = EvalOptions(), *,
         return predict_sequence(params, config, seq["sparse"], key, steps=options.steps,
                                 stride=options.stride, sampler=options.sampler,
                                 ik_steps=options.ik_steps, rest_offsets=rest_offsets,
-                                fit_trackers=options.fit_trackers)
+                                fit_trackers=options.fit_trackers,
+                                smooth_sigma=options.smooth_sigma)
 
     return predict
 

@@ -47,6 +47,7 @@ from bodiff_jax.diffusion import sampler as sampler_lib
 from bodiff_jax.diffusion.gaussian import q_sample
 from bodiff_jax.diffusion.schedule import DiffusionConfig, Schedule, sampling_schedule
 from bodiff_jax.tracker_fit import fit_to_trackers
+from bodiff_jax.smoothing import smooth_rotations
 
 DEFAULT_WINDOW_CHUNK = 256  # windows per network call on CPU (10k-row GEMMs; ~0.5 GB live)
 DEFAULT_WINDOW_CHUNK_ACCELERATOR = 2048  # GPU / TPU: bigger batches fill the device
@@ -543,6 +544,7 @@ def predict_sequence(
     ik_steps: int = 0,
     rest_offsets=None,
     fit_trackers: bool = False,
+    smooth_sigma: float = 0.0,
 ) -> jax.Array:
     """Local 6D rotations (T, 22, 6) for a sparse signal (T, 54), whatever the model.
 
@@ -552,6 +554,8 @@ def predict_sequence(
     then `ik_steps` steps of hand IK refinement when > 0 (with `rest_offsets`, default
     skeleton if None). fit_trackers: afterwards put the wrists on the tracked controllers and
     the head and wrists at the tracked orientations (`tracker_fit.fit_to_trackers`).
+    smooth_sigma: before the fit, a Gaussian filter over frames of this width (frames; 0 =
+    off; `smoothing.smooth_rotations`).
     """
     model = getattr(config, "model", config)
     diffusion = getattr(config, "diffusion", None) if model is not config else None
@@ -565,6 +569,8 @@ def predict_sequence(
             params, model, sparse, key, steps=steps,
             stride=default_stride(model.window) if stride is None else stride,
             sampler=sampler, diffusion_config=diffusion)
+    if smooth_sigma:
+        out = smooth_rotations(out, smooth_sigma)
     if fit_trackers:
         out = fit_to_trackers(out, sparse, rest_offsets)
     return out

@@ -163,7 +163,7 @@ GROUPS: dict[str, tuple[str, ...]] = {
         "bodiff_jax", "bodiff_jax.errors", "bodiff_jax.fileio", "bodiff_jax.machine",
         "bodiff_jax.provenance",
         "bodiff_jax.rotations", "bodiff_jax.geometry_np", "bodiff_jax.skeleton",
-        "bodiff_jax.kinematics", "bodiff_jax.tracking", "bodiff_jax.tracker_fit",
+        "bodiff_jax.kinematics", "bodiff_jax.tracking", "bodiff_jax.tracker_fit", "bodiff_jax.smoothing",
         "bodiff_jax.body_model",
         "bodiff_jax.metrics", "bodiff_jax.published"),
     "io": ("bodiff_jax.data", "bodiff_jax.vr", "bodiff_jax.viz", "bodiff_jax.export",

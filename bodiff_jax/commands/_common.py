@@ -162,6 +162,11 @@ def sampling_options(*, steps: int = 50, stride: bool = True) -> argparse.Argume
                         "and wrists at the tracked orientations (bodiff_jax.tracker_fit); auto: "
                         "on for diffusion models trained here, off for official weights (the "
                         "official test script's output) and regressors")
+    if stride:  # offline only: the filter is centred (non-causal)
+        g.add_argument("--smooth", default="auto", metavar="SIGMA",
+                       help="before the tracker fit, a Gaussian filter over frames of width "
+                            "SIGMA frames (0 = off; bodiff_jax.smoothing); auto: 1 for "
+                            f"diffusion models trained here, 0 otherwise (default: %(default)s)")
     return p
 
 
@@ -172,6 +177,24 @@ def fit_trackers_for(choice: str, model) -> bool:
     from bodiff_jax import models
 
     return model.kind != "official" and models.is_denoiser(model.config.model)
+
+
+DEFAULT_SMOOTH_SIGMA = 1.0  # frames; measured in bodiff_jax/smoothing.py's docstring
+
+
+def smooth_sigma_for(choice: str, model) -> float:
+    """--smooth auto|SIGMA for a resolved model (see sampling_options): the filter width in
+    frames; auto follows the --fit-trackers auto rule (diffusion models trained here)."""
+    if choice == "auto":
+        return DEFAULT_SMOOTH_SIGMA if fit_trackers_for("auto", model) else 0.0
+    try:
+        sigma = float(choice)
+    except ValueError:
+        raise UserError(f"--smooth must be 'auto' or a number of frames >= 0, got {choice!r}"
+                        ) from None
+    if not (sigma >= 0 and sigma < float("inf")):
+        raise UserError(f"--smooth must be 'auto' or a number of frames >= 0, got {choice!r}")
+    return sigma
 
 
 def progress_options() -> argparse.ArgumentParser:

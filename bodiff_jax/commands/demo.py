@@ -62,6 +62,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-fit-trackers", action="store_true",
                    help="evaluate BoDiffusion's raw samples (default: wrists put on the tracked "
                         "controllers, head and wrists at the tracked orientations)")
+    p.add_argument("--smooth", type=float, default=C.DEFAULT_SMOOTH_SIGMA, metavar="SIGMA",
+                   help="BoDiffusion: a Gaussian filter over frames of width SIGMA frames before "
+                        "the tracker fit (0 = off; default %(default)s)")
     p.add_argument("--fid-steps", type=int, default=DEFAULT_FID_STEPS, metavar="N",
                    help="FID extractor training steps (cached; default %(default)s)")
     p.add_argument("--no-fid", action="store_true", help="skip the FID")
@@ -129,6 +132,8 @@ def _main(argv: list[str] | None = None) -> int:
 
     if args.budget_s <= 0:
         raise UserError(f"--budget-s must be > 0, got {args.budget_s}")
+    if not 0 <= args.smooth < float("inf"):
+        raise UserError(f"--smooth must be a number of frames >= 0, got {args.smooth}")
     if args.data is not None and not Path(args.data).expanduser().is_dir():
         raise UserError(f"--data {args.data}: no such directory (expected the --out of "
                         "`bodiff prepare`)")
@@ -212,9 +217,12 @@ def _main(argv: list[str] | None = None) -> int:
     for key in ("bodiffusion", "avatarposer"):
         label, params, cfg, _ = trained[key]
         t0 = time.monotonic()
-        fit = key == "bodiffusion" and not args.no_fit_trackers  # (the table's note says so)
+        ours = key == "bodiffusion"  # the table's note says what is applied
+        fit = ours and not args.no_fit_trackers
+        smooth = args.smooth if ours else 0.0
         result = runs.evaluate_model(params, cfg, data,
-                                     dataclasses.replace(options, fit_trackers=fit), method=label,
+                                     dataclasses.replace(options, fit_trackers=fit,
+                                                         smooth_sigma=smooth), method=label,
                                        extractor=extractor, keep_predictions=True)
         results.append(result)
         clock.log(f"{label}: MPJPE {result.overall['mpjpe_cm']:.2f} cm, jitter "
@@ -224,6 +232,8 @@ def _main(argv: list[str] | None = None) -> int:
                    else f"up to {args.budget_s:.0f} s")
     note = (f"Data `{data}`, test split, {count} sequence(s){crop}; BoDiffusion: official "
             f"sampler, {options.steps} steps"
+            + (f", a {args.smooth:g}-frame Gaussian filter (bodiff_jax.smoothing)"
+               if args.smooth else "")
             + ("" if args.no_fit_trackers else ", then the tracker fit (bodiff_jax.tracker_fit)")
             + f"; AvatarPoser without IK; models trained {trained_for} each "
             f"(`bodiff demo`, {jax.devices()[0].platform}).")

@@ -82,6 +82,7 @@ def _main(argv: list[str] | None = None) -> int:
     options = E.EvalOptions(steps=args.steps, stride=args.stride, sampler=args.sampler,
                             ik_steps=args.ik_steps, max_sequences=args.max_sequences,
                             fit_trackers=C.fit_trackers_for(args.fit_trackers, model),
+                            smooth_sigma=C.smooth_sigma_for(args.smooth, model),
                             max_frames=args.max_frames, fid=not args.no_fid,
                             fid_steps=args.fid_steps, seed=args.seed)
     try:

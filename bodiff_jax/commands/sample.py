@@ -184,7 +184,8 @@ def _main(argv: list[str] | None = None) -> int:
     pred6d = predict_sequence(params, cfg, sparse, jax.random.key(args.seed),
                               steps=args.steps, stride=args.stride, sampler=args.sampler,
                               ik_steps=args.ik_steps, rest_offsets=offsets,
-                              fit_trackers=C.fit_trackers_for(args.fit_trackers, model))
+                              fit_trackers=C.fit_trackers_for(args.fit_trackers, model),
+                              smooth_sigma=C.smooth_sigma_for(args.smooth, model))
     placed = place_prediction(np.asarray(pred6d), sparse, offsets)
 
     fileio.write_npz(out, {**placed, "sparse": sparse, "fps": np.asarray(60.0),

@@ -1,0 +1,66 @@
+"""Temporal smoothing of predicted rotations: a Gaussian filter over frames in 6D space.
+
+A diffusion model trained for minutes leaves frame-to-frame noise in its samples that the
+jitter metric (the third difference of joint positions, times fps^3) amplifies: measured on
+the demo's BoDiffusion (549 steps; 12 test clips of 240 frames, 60 fps), the raw samples had
+jitter 0.22 km/s^3 against the ground truth's 0.16, and the pelvis alone 3.9x the ground
+truth's. A centred Gaussian of sigma = 1 frame (16.7 ms, a cut-off near 10 Hz) took it to 0.09
+with MPJPE and MPJRE unchanged to 0.01 (7.33 cm, 3.64 deg); sigma 2 gave 0.05, stride 10
+instead of 20 (more window overlap) nothing (0.23). See docs/ARCHITECTURE.md for where it sits:
+after sampling, before the tracker fit (so the fitted wrists stay on the controllers).
+
+The filter averages the 6D vectors of neighbouring frames (edges padded with the first / last
+frame) and maps the result back onto rotations with the 6D Gram-Schmidt (the first two
+columns of the matrix, `rotations.sixd_to_matrix`): for the small frame-to-frame angles of
+motion at 60 fps this is the rotation mean to second order. It is offline (non-causal): the
+online `Streamer` does not use it.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from bodiff_jax import rotations
+
+__all__ = ["gaussian_kernel", "smooth_rotations"]
+
+
+def gaussian_kernel(sigma: float) -> np.ndarray:
+    """Normalized Gaussian taps over [-r, r] frames, r = ceil(3 sigma); [1.0] for sigma 0."""
+    if not (isinstance(sigma, (int, float)) and math.isfinite(sigma) and sigma >= 0):
+        raise ValueError(f"smoothing sigma must be a finite number of frames >= 0, got {sigma!r}")
+    if sigma == 0:
+        return np.ones(1)
+    r = int(math.ceil(3.0 * sigma))
+    taps = np.exp(-0.5 * (np.arange(-r, r + 1) / sigma) ** 2)
+    return taps / taps.sum()
+
+
+@functools.partial(jax.jit, static_argnames=("sigma",))
+def _smooth(local_6d: jax.Array, sigma: float) -> jax.Array:
+    taps = gaussian_kernel(sigma)
+    r = taps.size // 2
+    t = local_6d.shape[0]
+    padded = jnp.concatenate([jnp.repeat(local_6d[:1], r, axis=0), local_6d,
+                              jnp.repeat(local_6d[-1:], r, axis=0)], axis=0)
+    mean = sum(float(w) * padded[i:i + t] for i, w in enumerate(taps))
+    return rotations.matrix_to_sixd(rotations.sixd_to_matrix(mean))
+
+
+def smooth_rotations(local_6d: jax.typing.ArrayLike, sigma: float) -> jax.Array:
+    """(T, J, 6) local 6D rotations -> the same, Gaussian-filtered over T (sigma in frames).
+
+    sigma 0 returns the input unchanged (as float32). Compiled once per (T, J, sigma).
+    """
+    x = jnp.asarray(local_6d, jnp.float32)
+    if x.ndim != 3 or x.shape[-1] != 6 or x.shape[0] < 1:
+        raise ValueError(f"local_6d must have shape (T, J, 6) with T >= 1, got {x.shape}")
+    taps = gaussian_kernel(float(sigma))  # validates sigma
+    if taps.size == 1:
+        return x
+    return _smooth(x, float(sigma))
