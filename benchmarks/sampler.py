@@ -219,6 +219,20 @@ def child_jax(args) -> dict:
         )  # fmt: skip
         res["bf16_vs_f32_max_abs"] = float(np.abs(out - np.asarray(f32)).max())
         res["bf16_vs_f32_mean_deg"] = _mean_angle_deg(out, f32)
+    if args.child == "fast" and not args.no_post:
+        # what `bodiff sample` adds for a model trained here: the 1-frame smoothing and the
+        # tracker fit (bodiff_jax.smoothing, bodiff_jax.tracker_fit), on this sample
+        from bodiff_jax.smoothing import smooth_rotations
+        from bodiff_jax.tracker_fit import fit_to_trackers
+
+        sparse_j = jax.numpy.asarray(sparse)
+
+        def post(r):
+            fit_to_trackers(smooth_rotations(out, 1.0), sparse_j, None).block_until_ready()
+
+        _, post_times, _ = _timed(post, max(args.repeats, 1))
+        res["post_s"] = min(post_times)
+        res["post_ms_per_frame"] = 1e3 * min(post_times) / T
     stats = getattr(jax.devices()[0], "memory_stats", lambda: None)() or {}  # None on CPU
     if "peak_bytes_in_use" in stats:
         res["device_peak_mib"] = stats["peak_bytes_in_use"] / 2**20
@@ -353,6 +367,8 @@ def _run_child(args, impl: str, T: int, steps: int, *, checks: bool = True) -> d
         cmd += ["--window-chunk", str(args.window_chunk)]
     if args.no_bucket_check or not checks:
         cmd += ["--no-bucket-check"]
+    if args.no_post or not checks:
+        cmd += ["--no-post"]
     proc = subprocess.run(cmd, check=False, capture_output=True, text=True)
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
     if proc.returncode or not lines:
@@ -388,6 +404,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--compile-check", action="store_true", help="compile time vs steps")
     p.add_argument("--accuracy-max-T", type=int, default=1600, help=argparse.SUPPRESS)
     p.add_argument("--no-bucket-check", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument("--no-post", action="store_true",
+                   help="skip timing the smoothing + tracker fit after the fast sample")
     p.add_argument("--child", default=None, help=argparse.SUPPRESS)
     p.add_argument("--T", type=int, default=None, help=argparse.SUPPRESS)
     p.add_argument("--json", action="store_true", help="print one JSON line per row")
@@ -464,6 +482,12 @@ def main(argv: list[str] | None = None) -> int:
                 extra += (
                     f"  T={r['bucket_check_T']} same bucket: "
                     f"{'RECOMPILED' if r['recompiled_in_bucket'] else 'no recompile'}"
+                )
+            if "post_s" in r:
+                extra += (
+                    f"  smoothing + tracker fit: {r['post_s']:.2f} s = "
+                    f"{r['post_ms_per_frame']:.3f} ms a frame ({100 * r['post_s'] / r['min_s']:.1f}% "
+                    "of sampling)"
                 )
             if "bf16_vs_f32_max_abs" in r:
                 extra += (

@@ -114,6 +114,17 @@ def bench_latency(frames: int, modes) -> None:
             f"  {mode:10s} {fmt_ms(ms)}  [setup+compile+run {time.perf_counter() - t0:.0f} s]",
             flush=True,
         )
+    if "fast" in modes:  # what `bodiff stream` runs for a model trained here
+        from bodiff_jax.tracker_fit import FittedStreamer
+
+        t0 = time.perf_counter()
+        st = FittedStreamer(make_streamer(params, config, "fast"))
+        _, ms = stream(st, sparse[: frames + 1])
+        print(
+            f"  {'fast + fit':10s} {fmt_ms(ms)}  [setup+compile+run {time.perf_counter() - t0:.0f} s]"
+            "  (tracker fit per frame: bodiff_jax.tracker_fit.FittedStreamer)",
+            flush=True,
+        )
     print(f"  load average now {load_average():.1f}")
 
 
