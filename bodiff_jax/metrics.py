@@ -33,7 +33,8 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-from bodiff_jax.skeleton import (  # numpy-only module: metrics stay free of jax
+from bodiff_jax.geometry_np import axis_angle_to_matrix, geodesic_angle
+from bodiff_jax.skeleton import (  # numpy-only modules: metrics stay free of jax
     HAND_JOINTS,
     LOWER_JOINTS,
     LOWER_JOINTS_NO_PELVIS,
@@ -125,50 +126,6 @@ def wrap_angle(x: np.ndarray) -> np.ndarray:
     return np.pi - np.mod(np.pi - x, 2.0 * np.pi)
 
 
-def axis_angle_to_matrix_np(aa: np.ndarray) -> np.ndarray:
-    """Rodrigues' formula in numpy. (..., 3) radians -> (..., 3, 3); exact near angle 0."""
-    aa = np.asarray(aa, dtype=np.float64)
-    theta2 = np.sum(aa * aa, axis=-1)[..., None, None]  # (..., 1, 1)
-    theta = np.sqrt(theta2)
-    small = theta2 < 1e-12
-    safe = np.where(small, 1.0, theta)
-    # sin(t)/t and (1-cos(t))/t^2 with their Taylor series near 0
-    a = np.where(small, 1.0 - theta2 / 6.0, np.sin(safe) / safe)
-    b = np.where(small, 0.5 - theta2 / 24.0, (1.0 - np.cos(safe)) / (safe * safe))
-    x, y, z = aa[..., 0], aa[..., 1], aa[..., 2]
-    zero = np.zeros_like(x)
-    k = np.stack(
-        [
-            np.stack([zero, -z, y], axis=-1),
-            np.stack([z, zero, -x], axis=-1),
-            np.stack([-y, x, zero], axis=-1),
-        ],
-        axis=-2,
-    )  # (..., 3, 3) cross-product matrix
-    eye = np.broadcast_to(np.eye(3), k.shape)
-    return eye + a * k + b * (k @ k)
-
-
-def geodesic_angle_np(r1: np.ndarray, r2: np.ndarray) -> np.ndarray:
-    """Angle of r1^T r2 in radians, (..., 3, 3) x2 -> (...), accurate at 0 and at pi.
-
-    Uses atan2(|skew part|, (trace - 1) / 2) instead of arccos of the trace alone, which loses
-    half the digits near 0.
-    """
-    rel = np.swapaxes(r1, -1, -2) @ r2  # (..., 3, 3)
-    cos = (np.trace(rel, axis1=-2, axis2=-1) - 1.0) / 2.0
-    skew = np.stack(
-        [
-            rel[..., 2, 1] - rel[..., 1, 2],
-            rel[..., 0, 2] - rel[..., 2, 0],
-            rel[..., 1, 0] - rel[..., 0, 1],
-        ],
-        axis=-1,
-    )
-    sin = np.linalg.norm(skew, axis=-1) / 2.0
-    return np.arctan2(sin, cos)
-
-
 def jerk(positions: np.ndarray, fps: float) -> np.ndarray:
     """Third finite difference times fps^3. (T, J, 3) m -> (T-3, J, 3) m/s^3."""
     p = positions
@@ -257,8 +214,8 @@ def motion_metrics(
     mpjre = float(np.abs(aa_diff).mean() * 180.0 / math.pi)
 
     # Geodesic angle between the local rotations of the non-root joints.
-    geo = geodesic_angle_np(
-        axis_angle_to_matrix_np(gt_a[:, 1:]), axis_angle_to_matrix_np(pred_a[:, 1:])
+    geo = geodesic_angle(
+        axis_angle_to_matrix(gt_a[:, 1:]), axis_angle_to_matrix(pred_a[:, 1:])
     )  # (T, 21)
     geodesic = float(geo.mean() * 180.0 / math.pi)
 

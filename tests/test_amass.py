@@ -202,15 +202,6 @@ def test_other_rates(tmp_path, fps, n, expected):
         np.testing.assert_array_equal(seq.poses, np.load(path)["poses"][::4])
 
 
-def test_slerp_endpoints_and_midpoint():
-    q0 = np.array([1.0, 0.0, 0.0, 0.0])
-    q1 = -np.array([np.cos(0.5), np.sin(0.5), 0.0, 0.0])  # 1 rad about x, other sign
-    np.testing.assert_allclose(amass.slerp(q0, q1, np.array([0.0])), q0, atol=1e-12)
-    mid = amass.slerp(q0, q1, np.array([0.5]))
-    # shortest arc: 0.5 rad about x; float64 trig, 1e-12
-    np.testing.assert_allclose(mid, [np.cos(0.25), np.sin(0.25), 0, 0], atol=1e-12)
-
-
 @pytest.mark.parametrize(
     "rel,reason",
     [("CMU/22_23_Rory/shape.npz", "shape.npz"), ("CMU/142/142_22_poses.npz", "no 'poses'")],

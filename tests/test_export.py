@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from bodiff_jax import export
+from bodiff_jax.geometry_np import axis_angle_to_matrix
 from bodiff_jax.kinematics import forward_kinematics
-from bodiff_jax.metrics import axis_angle_to_matrix_np
 from bodiff_jax.skeleton import JOINT_NAMES, SMPL_PARENTS, default_rest_offsets
 
 ORDERS = ("XYZ", "XZY", "YXZ", "YZX", "ZXY", "ZYX")
@@ -17,7 +17,7 @@ ORDERS = ("XYZ", "XZY", "YXZ", "YZX", "ZXY", "ZYX")
 
 def random_rotmats(shape, seed=0, scale=1.5):
     aa = np.random.default_rng(seed).normal(scale=scale, size=shape + (3,))
-    return axis_angle_to_matrix_np(aa)
+    return axis_angle_to_matrix(aa)
 
 
 def fk_positions(rotmats, offsets, trans, parents=SMPL_PARENTS):

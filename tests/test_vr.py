@@ -1,6 +1,7 @@
 """VR adapters, calibration, the frame-by-frame signal, resampling/dropouts, session files.
 
-Pure NumPy (float64) apart from the comparisons with rotations.py / kinematics.py / tracking.py.
+Pure NumPy (float64) apart from the comparison with tracking.py (the host geometry itself:
+tests/test_geometry_np.py).
 """
 
 import json
@@ -10,8 +11,9 @@ import jax
 import numpy as np
 import pytest
 
-from bodiff_jax import kinematics, rotations, tracking, vr
+from bodiff_jax import geometry_np as gnp
 from bodiff_jax import skeleton as sk
+from bodiff_jax import tracking, vr
 from bodiff_jax.vr import records, session
 from bodiff_jax.vr import synthetic as vsyn
 
@@ -40,41 +42,8 @@ def _xr_to_ros(p, q_wxyz):
     """OpenXR (X right, Y up, Z back) -> ROS-like (X forward, Y left, Z up): a proper
     rotation C with C @ (0,0,-1) = (1,0,0), C @ (0,1,0) = (0,0,1), C @ (1,0,0) = (0,-1,0)."""
     C = np.array([[0.0, 0, -1], [-1, 0, 0], [0, 1, 0]])
-    R = vr.quat_to_matrix(q_wxyz)
-    return p @ C.T, vr.matrix_to_quat(C @ R @ C.T)
-
-
-# ----------------------------------------------------------------------------- quaternions
-
-
-def test_quaternion_helpers_match_rotations_module():
-    rng = np.random.default_rng(0)
-    q = rng.normal(size=(20, 4))
-    q /= np.linalg.norm(q, axis=-1, keepdims=True)
-    with jax.enable_x64(True):  # one jitted call: op-by-op dispatch compiles every op
-        R_ref, q_ref, s_ref = map(np.asarray, jax.jit(lambda q: (
-            rotations.quaternion_to_matrix(q),
-            rotations.matrix_to_quaternion(rotations.quaternion_to_matrix(q)),
-            rotations.quaternion_slerp(q[:10], q[10:], 0.3)))(q))
-    np.testing.assert_allclose(vr.quat_to_matrix(q), R_ref, atol=TIGHT)
-    np.testing.assert_allclose(vr.matrix_to_quat(R_ref), q_ref, atol=TIGHT)
-    got = vr.quat_slerp(q[:10], q[10:], 0.3)
-    # q and -q are one rotation: compare as matrices
-    np.testing.assert_allclose(vr.quat_to_matrix(got), vr.quat_to_matrix(s_ref), atol=1e-9)
-    assert np.allclose(vr.reorder_quat(vr.quat_to_order(q, "xyzw"), "xyzw"), q)
-
-
-def test_numpy_fk_matches_kinematics():
-    rng = np.random.default_rng(1)
-    aa = rng.normal(scale=0.5, size=(3, 22, 3))
-    trans = rng.normal(size=(3, 3))
-    with jax.enable_x64(True):
-        local = np.asarray(jax.jit(rotations.axis_angle_to_matrix)(aa))
-        R_ref, p_ref = kinematics.forward_kinematics(local, sk.default_rest_offsets(),
-                                                     root_translation=trans)
-    R, p = vr.forward_kinematics_np(local, None, trans)
-    np.testing.assert_allclose(R, R_ref, atol=TIGHT)
-    np.testing.assert_allclose(p, p_ref, atol=TIGHT)
+    R = gnp.quaternion_to_matrix(q_wxyz)
+    return p @ C.T, gnp.matrix_to_quaternion(C @ R @ C.T)
 
 
 # ----------------------------------------------------------------------------- conventions
@@ -129,7 +98,7 @@ def test_device_to_joint_semantics_in_a_canonical_t_pose():
     xr = vr.DeviceAdapter(vr.convention("openxr"))
     rot, pos = vr.reference_pose("T")
     p, q = xr.devices_from_joints(rot[TRACKED], pos[TRACKED])
-    np.testing.assert_allclose(vr.quat_to_matrix(q[0]), np.eye(3), atol=TIGHT)
+    np.testing.assert_allclose(gnp.quaternion_to_matrix(q[0]), np.eye(3), atol=TIGHT)
     R, _ = xr.joints_from_devices(p, q)
     head_forward = R[0] @ np.array([0.0, 0, 1])  # SMPL +Z forward
     np.testing.assert_allclose(head_forward, vr.M_XR_TO_TRAIN @ np.array([0.0, 0, -1]), atol=TIGHT)
@@ -146,7 +115,7 @@ def test_devices_from_joints_inverts_joints_from_devices(name):
                          rot_offsets=((0.9, 0.1, 0.2, 0.3), (1, 0, 0, 0), (0.5, 0.5, 0.5, 0.5)))
     ad = vr.DeviceAdapter(vr.convention(name, **kw), calibration=cal)
     rng = np.random.default_rng(4)
-    R = vr.quat_to_matrix(rng.normal(size=(10, 3, 4)))
+    R = gnp.quaternion_to_matrix(rng.normal(size=(10, 3, 4)))
     pos = rng.normal(size=(10, 3, 3))
     p, q = ad.devices_from_joints(R, pos)
     R2, pos2 = ad.joints_from_devices(p, q)
@@ -379,19 +348,3 @@ def test_malformed_lines_nan_poses_and_silent_devices_are_reported(tmp_path):
     st = np.stack([f.status for f in frames])
     assert st[-1, 1] == vr.HELD and st[-1, 0] == vr.OK
     assert "malformed lines" in msgs.summary()
-
-
-def test_sixd_decoding_and_axis_angle_match_rotations_module_and_survive_degenerate_input():
-    rng = np.random.default_rng(7)
-    d6 = rng.normal(size=(30, 6))
-    with jax.enable_x64(True):
-        R_ref, aa_ref = map(np.asarray, jax.jit(lambda d: (
-            rotations.sixd_to_matrix(d),
-            rotations.matrix_to_axis_angle(rotations.sixd_to_matrix(d))))(d6))
-    np.testing.assert_allclose(vr.sixd_to_matrix_gs(d6), R_ref, atol=TIGHT)
-    np.testing.assert_allclose(vr.matrix_to_axis_angle_np(R_ref), aa_ref, atol=1e-8)
-    bad = np.array([[-1.0, -1, -1, -1, -1, -1], [0, 0, 0, 0, 1, 0], [0] * 6])
-    R = vr.sixd_to_matrix_gs(bad)
-    np.testing.assert_allclose(R @ np.swapaxes(R, -1, -2), np.broadcast_to(np.eye(3), R.shape),
-                               atol=TIGHT)
-    np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=TIGHT)

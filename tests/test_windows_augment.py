@@ -11,6 +11,7 @@ import jax
 import numpy as np
 import pytest
 
+from bodiff_jax import geometry_np as gnp
 from bodiff_jax import kinematics, rotations, tracking
 from bodiff_jax.body_model import load_body_model
 from bodiff_jax.data import augment as A
@@ -45,7 +46,7 @@ def span_of(split, start, n):
 def local_of(split, start, n):
     """As span_of, with (1, n, 22, 3, 3) rotation matrices."""
     sixd, root = span_of(split, start, n)
-    return A.sixd_to_matrix(sixd), root
+    return gnp.sixd_to_matrix(sixd), root
 
 
 def jax_fields(x0, trans):
@@ -70,7 +71,7 @@ def test_no_augmentation_reproduces_the_prepared_window(split):
                          A.AugmentConfig(), W)
     np.testing.assert_allclose(m["positions"][0, 1:], split.positions[11:11 + W], atol=F32)
     np.testing.assert_allclose(m["sparse"][0], split.sparse[11:11 + W], atol=F32)
-    np.testing.assert_allclose(A.matrix_to_sixd(m["local"][0, 1:]), split.x0[11:11 + W],
+    np.testing.assert_allclose(gnp.matrix_to_sixd(m["local"][0, 1:]), split.x0[11:11 + W],
                                atol=F32)
 
 
@@ -91,7 +92,7 @@ def test_augmented_fields_are_fk_consistent(split, aug):
     np.testing.assert_allclose(sparse[:, 1:], want_sparse, atol=5 * F32)  # 6D of products
     np.testing.assert_allclose(head[..., :3, 3], pos[:, :, 15], atol=0)
     # valid rotations: orthonormal, det +1
-    r = A.sixd_to_matrix(x0.astype(np.float64))
+    r = gnp.sixd_to_matrix(x0.astype(np.float64))
     np.testing.assert_allclose(np.linalg.det(r), 1.0, atol=1e-5)
     # the augmentation is a pure function of (seed, batch index)
     for a, b in zip(sampler.batch(0), (x0, sparse, pos, trans, head)):
@@ -107,7 +108,7 @@ def test_yaw_rotates_about_the_up_axis_only(split):
                              A.AugmentConfig(yaw=True), W)
     # heights, distances from the vertical axis and every non-root local rotation unchanged
     np.testing.assert_allclose(yawed["positions"][..., 2], plain["positions"][..., 2], atol=1e-9)
-    radius = lambda p: np.linalg.norm(p[..., :2], axis=-1)  # noqa: E731
+    radius = lambda p: np.linalg.norm(p[..., :2], axis=-1)
     np.testing.assert_allclose(radius(yawed["positions"]), radius(plain["positions"]), atol=1e-9)
     np.testing.assert_allclose(yawed["local"][:, :, 1:], plain["local"][:, :, 1:], atol=1e-12)
     # the rotation velocity inv(R_{t-1}) R_t of the trackers is invariant under a yaw
@@ -134,13 +135,13 @@ def test_mirrored_fk_is_the_mirror_of_the_fk(split):
     off = default_rest_offsets()
     sym = 0.5 * (off + off[list(A.MIRROR_JOINTS)] * flip)  # a left/right symmetric skeleton
     sym[0] = 0.0
-    _, pos = A.forward_kinematics(local, sym, root)
+    _, pos = gnp.forward_kinematics(local, sym, root)
     m_local, m_root = A.mirror_motion(local, root)
-    _, m_pos = A.forward_kinematics(m_local, sym, m_root)
+    _, m_pos = gnp.forward_kinematics(m_local, sym, m_root)
     np.testing.assert_allclose(m_pos, pos[..., list(A.MIRROR_JOINTS), :] * flip, atol=1e-12)
     # on the SMPL skeleton itself, within its left/right asymmetry (about 1 cm)
-    _, pos = A.forward_kinematics(local, off, root)
-    _, m_pos = A.forward_kinematics(m_local, off, m_root)
+    _, pos = gnp.forward_kinematics(local, off, root)
+    _, m_pos = gnp.forward_kinematics(m_local, off, m_root)
     assert np.abs(m_pos - pos[..., list(A.MIRROR_JOINTS), :] * flip).max() < 0.03
     np.testing.assert_allclose(np.linalg.det(m_local), 1.0, atol=1e-9)  # still rotations
 
@@ -150,7 +151,7 @@ def test_stretch_by_two_picks_every_other_frame(split):
     off = default_rest_offsets()
     m = A.augment_motion(np.random.default_rng(0), local, root, off,
                          A.AugmentConfig(stretch=(2.0, 2.0)), W)
-    _, pos = A.forward_kinematics(A.sixd_to_matrix(local), off, root)
+    _, pos = gnp.forward_kinematics(gnp.sixd_to_matrix(local), off, root)
     np.testing.assert_allclose(m["positions"][0], pos[0, : 2 * W + 1 : 2], atol=1e-9)
     # a non-integer factor lies between its neighbours (slerp): 1.5 -> frame 1 at source 1.5
     m = A.augment_motion(np.random.default_rng(0), local, root, off,
@@ -166,7 +167,7 @@ def test_stretch_by_two_picks_every_other_frame(split):
     cos = (np.einsum("...ij,...ij->...", fast, exact) - 1.0) / 2.0  # (trace(A^T B) - 1) / 2
     assert np.degrees(np.arccos(np.clip(cos, -1, 1))).max() < 0.1
     # and lies between its neighbours: halfway in time is halfway in angle
-    r0, r1 = A.sixd_to_matrix(local[0, 1]), A.sixd_to_matrix(local[0, 2])
+    r0, r1 = gnp.sixd_to_matrix(local[0, 1]), gnp.sixd_to_matrix(local[0, 2])
     ang = lambda a, b: np.arccos(np.clip((np.einsum("...ij,...ij->...", a, b) - 1) / 2, -1, 1))  # noqa: E731
     # (to 1e-4 rad: the 6D interpolation, see above)
     np.testing.assert_allclose(ang(m["local"][0, 1], r0), ang(m["local"][0, 1], r1), atol=1e-4)

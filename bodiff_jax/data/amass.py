@@ -28,6 +28,11 @@ from pathlib import Path
 import numpy as np
 
 from bodiff_jax import fileio
+from bodiff_jax.geometry_np import (
+    axis_angle_to_quaternion,
+    quaternion_slerp,
+    quaternion_to_axis_angle,
+)
 
 TARGET_FPS = 60.0
 
@@ -271,44 +276,6 @@ def load_amass_sequence(path: str | os.PathLike) -> AmassSequence:
 # ----------------------------------------------------------------------------- resampling
 
 
-def _aa_to_quat(aa: np.ndarray) -> np.ndarray:
-    """(..., 3) axis-angle -> (..., 4) unit quaternion (w, x, y, z)."""
-    angle = np.linalg.norm(aa, axis=-1, keepdims=True)
-    half = 0.5 * angle
-    # sin(half) / angle = 0.5 * sinc(half / pi), smooth at angle 0
-    xyz = aa * (0.5 * np.sinc(half / np.pi))
-    return np.concatenate([np.cos(half), xyz], axis=-1)
-
-
-def _quat_to_aa(q: np.ndarray) -> np.ndarray:
-    """(..., 4) unit quaternion (w, x, y, z) -> (..., 3) axis-angle with angle in [0, pi]."""
-    q = np.where(q[..., :1] < 0, -q, q)
-    w, xyz = q[..., :1], q[..., 1:]
-    sin_half = np.linalg.norm(xyz, axis=-1, keepdims=True)
-    angle = 2.0 * np.arctan2(sin_half, w)
-    small = sin_half < 1e-12
-    scale = np.where(small, 2.0 / np.maximum(w, 1e-12), angle / np.where(small, 1.0, sin_half))
-    return xyz * scale
-
-
-def slerp(q0: np.ndarray, q1: np.ndarray, frac: np.ndarray) -> np.ndarray:
-    """Shortest-arc spherical interpolation of unit quaternions.
-
-    q0, q1: (..., 4) wxyz; frac: broadcastable to (..., 1) in [0, 1]. Returns (..., 4).
-    """
-    dot = np.sum(q0 * q1, axis=-1, keepdims=True)
-    q1 = np.where(dot < 0, -q1, q1)
-    dot = np.clip(np.abs(dot), 0.0, 1.0)
-    theta = np.arccos(dot)
-    sin_theta = np.sin(theta)
-    near = sin_theta < 1e-6  # nearly equal: linear blend is exact to O(theta^2)
-    safe = np.where(near, 1.0, sin_theta)
-    w0 = np.where(near, 1.0 - frac, np.sin((1.0 - frac) * theta) / safe)
-    w1 = np.where(near, frac, np.sin(frac * theta) / safe)
-    out = w0 * q0 + w1 * q1
-    return out / np.linalg.norm(out, axis=-1, keepdims=True)
-
-
 def resample_poses(
     poses: np.ndarray, trans: np.ndarray, source_fps: float, target_fps: float = TARGET_FPS
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -326,9 +293,9 @@ def resample_poses(
     lo = np.minimum(np.floor(src).astype(np.int64), n - 2)
     frac = (src - lo)[:, None]  # (M, 1)
     trans_out = (1.0 - frac) * trans[lo] + frac * trans[lo + 1]
-    q = _aa_to_quat(poses.reshape(n, -1, 3))  # (N, J, 4)
-    q_out = slerp(q[lo], q[lo + 1], frac[:, :, None])  # (M, J, 4)
-    return _quat_to_aa(q_out).reshape(m, -1), trans_out
+    q = axis_angle_to_quaternion(poses.reshape(n, -1, 3))  # (N, J, 4)
+    q_out = quaternion_slerp(q[lo], q[lo + 1], frac)  # (M, J, 4)
+    return quaternion_to_axis_angle(q_out).reshape(m, -1), trans_out
 
 
 def to_60fps(poses: np.ndarray, trans: np.ndarray, fps: float) -> tuple[np.ndarray, np.ndarray]:

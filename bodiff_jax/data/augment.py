@@ -35,7 +35,16 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from bodiff_jax.data import synth_rig as rig
+from bodiff_jax.geometry_np import (
+    axis_angle_to_matrix,
+    forward_kinematics,
+    matrix_to_quaternion,
+    matrix_to_sixd,
+    quaternion_slerp,
+    quaternion_to_matrix,
+    rot_axis,
+    sixd_to_matrix,
+)
 from bodiff_jax.skeleton import HEAD, LEFT_WRIST, NUM_JOINTS, RIGHT_WRIST, SMPL_PARENTS
 
 __all__ = [
@@ -43,10 +52,7 @@ __all__ = [
     "AugmentConfig",
     "augment_motion",
     "estimate_offsets",
-    "forward_kinematics",
-    "matrix_to_sixd",
     "mirror_motion",
-    "sixd_to_matrix",
     "sparse_from_tracked",
 ]
 
@@ -115,105 +121,7 @@ class AugmentConfig:
         return math.ceil(window * self.stretch[1] - 1e-9) + 2
 
 
-# ----------------------------------------------------------------------------- rotations
-
-
-def sixd_to_matrix(d6: np.ndarray) -> np.ndarray:
-    """(..., 6) -> (..., 3, 3), the 6D holding the first two columns (Gram-Schmidt)."""
-    out = np.empty(d6.shape[:-1] + (3, 3), dtype=d6.dtype)
-    a1, a2 = d6[..., :3], d6[..., 3:]
-    b1 = a1 / np.sqrt(np.einsum("...i,...i->...", a1, a1))[..., None]
-    b2 = a2 - np.einsum("...i,...i->...", b1, a2)[..., None] * b1
-    b2 /= np.sqrt(np.einsum("...i,...i->...", b2, b2))[..., None]
-    out[..., :, 0], out[..., :, 1] = b1, b2
-    x1, y1, z1 = b1[..., 0], b1[..., 1], b1[..., 2]
-    x2, y2, z2 = b2[..., 0], b2[..., 1], b2[..., 2]
-    out[..., 0, 2] = y1 * z2 - z1 * y2
-    out[..., 1, 2] = z1 * x2 - x1 * z2
-    out[..., 2, 2] = x1 * y2 - y1 * x2
-    return out
-
-
-def matrix_to_sixd(rot: np.ndarray) -> np.ndarray:
-    """(..., 3, 3) -> (..., 6) ``[R00, R10, R20, R01, R11, R21]`` (the first two columns)."""
-    return np.concatenate([rot[..., :, 0], rot[..., :, 1]], axis=-1)
-
-
-def _quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    """(..., 4) unit wxyz -> (..., 3, 3)."""
-    w, x, y, z = (q[..., i] for i in range(4))
-    return np.stack(
-        [
-            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-        ],
-        axis=-1,
-    ).reshape(q.shape[:-1] + (3, 3))  # fmt: skip
-
-
-def _slerp(q0: np.ndarray, q1: np.ndarray, f: np.ndarray) -> np.ndarray:
-    """(..., 4) x2, (...) fractions -> (..., 4) slerp along the shorter arc."""
-    dot = np.sum(q0 * q1, axis=-1)
-    q1 = np.where(dot[..., None] < 0, -q1, q1)
-    dot = np.abs(dot)
-    theta = np.arccos(np.clip(dot, -1.0, 1.0))
-    small = theta < 1e-6
-    sin = np.where(small, 1.0, np.sin(theta))
-    w0 = np.where(small, 1.0 - f, np.sin((1.0 - f) * theta) / sin)
-    w1 = np.where(small, f, np.sin(f * theta) / sin)
-    q = w0[..., None] * q0 + w1[..., None] * q1
-    return q / np.linalg.norm(q, axis=-1, keepdims=True)
-
-
-def _axis_rotation(axis: int, angle: np.ndarray) -> np.ndarray:
-    return [rig.rot_x, rig.rot_y, rig.rot_z][axis](angle)
-
-
 # ----------------------------------------------------------------------------- kinematics
-
-
-def _chains(targets: Sequence[int], parents: Sequence[int]) -> list[int]:
-    """The joints on the paths from the root to targets, in tree order."""
-    need = set()
-    for j in targets:
-        while j >= 0 and j not in need:
-            need.add(j)
-            j = parents[j]
-    return sorted(need)
-
-
-def forward_kinematics(
-    local: np.ndarray, offsets: np.ndarray, root: np.ndarray,
-    parents: Sequence[int] = SMPL_PARENTS, joints: Sequence[int] | None = None,
-) -> tuple[np.ndarray, np.ndarray]:
-    """(..., J, 3, 3) local rotations, (J, 3) rest offsets, (..., 3) root translation ->
-    global rotations (..., J, 3, 3), positions (..., J, 3). The root joint sits at
-    ``root + offsets[0]`` (the body model's pelvis rest position; 0 for the default model).
-    joints: compute only these and their ancestors (the others are left unset)."""
-    batch, nj = local.shape[:-3], local.shape[-3]
-    offsets = np.asarray(offsets, local.dtype)
-    # structure of arrays: (J, 3, 3, N) so that each product is 27 vector operations over all
-    # frames (numpy's batched 3 x 3 matmul is several times slower)
-    lo = np.moveaxis(local.reshape(-1, nj, 3, 3), 0, -1)  # (J, 3, 3, N)
-    n = lo.shape[-1]
-    g = np.zeros((nj, 3, 3, n), local.dtype)
-    q = np.zeros((nj, 3, n), local.dtype)
-    rt = np.broadcast_to(root, batch + (3,)).reshape(-1, 3).T  # (3, N)
-    for j in range(len(parents)) if joints is None else _chains(joints, parents):
-        p = parents[j]
-        if p < 0:
-            g[j] = lo[j]
-            q[j] = rt + offsets[j][:, None]
-            continue
-        gp, lj, o = g[p], lo[j], offsets[j]
-        for i in range(3):
-            for k in range(3):
-                g[j, i, k] = gp[i, 0] * lj[0, k] + gp[i, 1] * lj[1, k] + gp[i, 2] * lj[2, k]
-            q[j, i] = q[p, i] + gp[i, 0] * o[0] + gp[i, 1] * o[1] + gp[i, 2] * o[2]
-    glob = np.moveaxis(g, -1, 0).reshape(batch + (nj, 3, 3))
-    pos = np.moveaxis(q, -1, 0).reshape(batch + (nj, 3))
-    return glob, pos
 
 
 def estimate_offsets(x0: np.ndarray, positions: np.ndarray, trans: np.ndarray) -> np.ndarray:
@@ -279,9 +187,8 @@ def resample(sixd: np.ndarray, root: np.ndarray, i0: np.ndarray, f: np.ndarray,
     fr = f[..., None, None].astype(sixd.dtype)
     a, b = sixd[bi, i0], sixd[bi, i0 + 1]  # (B, K, J, 6)
     if exact:
-        qa, qb = rig.matrix_to_quaternion(sixd_to_matrix(a)), rig.matrix_to_quaternion(
-            sixd_to_matrix(b))
-        local = _quat_to_matrix(_slerp(qa, qb, np.broadcast_to(f[..., None], qa.shape[:-1])))
+        qa, qb = matrix_to_quaternion(sixd_to_matrix(a)), matrix_to_quaternion(sixd_to_matrix(b))
+        local = quaternion_to_matrix(quaternion_slerp(qa, qb, f[..., None]))
         local = local.astype(sixd.dtype)
     else:
         local = sixd_to_matrix(a + fr * (b - a))
@@ -323,7 +230,7 @@ def augment_motion(
         if flip.any():
             local[flip], root[flip] = mirror_motion(local[flip], root[flip])
     if config.yaw:
-        rz = _axis_rotation(config.up_axis, rng.uniform(-np.pi, np.pi, b)).astype(local.dtype)
+        rz = rot_axis(config.up_axis, rng.uniform(-np.pi, np.pi, b)).astype(local.dtype)
         local[:, :, 0] = rz[:, None] @ local[:, :, 0]
         root = np.einsum("bij,btj->bti", rz, root)
     off = np.array(offsets, local.dtype)
@@ -335,7 +242,7 @@ def augment_motion(
         t_pos = t_pos + rng.normal(0.0, config.pos_noise_m, t_pos.shape)
     if config.rot_noise_deg > 0:
         omega = rng.normal(0.0, math.radians(config.rot_noise_deg), t_pos.shape)
-        t_rot = rig.axis_angle_to_matrix(omega).astype(t_rot.dtype) @ t_rot
+        t_rot = axis_angle_to_matrix(omega).astype(t_rot.dtype) @ t_rot
     if config.dropout_prob > 0:
         t_rot, t_pos = _dropouts(rng, t_rot, t_pos, config)
     return {

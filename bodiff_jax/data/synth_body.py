@@ -14,6 +14,7 @@ import math
 
 import numpy as np
 
+from bodiff_jax import geometry_np as gnp
 from bodiff_jax.data import synth_plan as plan
 from bodiff_jax.data import synth_rig as rig
 
@@ -391,7 +392,7 @@ def pose_body(ch, feet, path_p, psi, style, rig_: Rig, dt, rng):
     gait_c = np.cos(2 * np.pi * (phase - 0.4))
     pel_yaw = -style.pelvis_yaw * m * gait_c
     pel_roll = style.pelvis_roll * walk * side_bias + 1.5 * ch["shift_x"]
-    r_pelvis = rig.rot_y(psi + pel_yaw) @ rig.rot_x(0.4 * lean) @ rig.rot_z(pel_roll)
+    r_pelvis = gnp.rot_y(psi + pel_yaw) @ gnp.rot_x(0.4 * lean) @ gnp.rot_z(pel_roll)
     head_yaw = (
         ch["head_yaw"]
         + 0.3 * np.interp(t + 0.3, t, ch["yaw_rate"])
@@ -423,7 +424,7 @@ def pose_body(ch, feet, path_p, psi, style, rig_: Rig, dt, rng):
     hip_off = np.stack([r_pelvis @ off[h] for h in _HIPS], 1)  # (N, 2, 3)
 
     def ankle_targets(rho_):
-        r_foot = rig.rot_y(yaw) @ rig.rot_x(rho_)  # (N, 2, 3, 3)
+        r_foot = gnp.rot_y(yaw) @ gnp.rot_x(rho_)  # (N, 2, 3, 3)
         ball_off = np.stack([off[b] for b in _BALLS])  # (2, 3)
         return r_foot, ball - (r_foot @ ball_off[None, :, :, None])[..., 0]
 
@@ -444,10 +445,10 @@ def pose_body(ch, feet, path_p, psi, style, rig_: Rig, dt, rng):
     # --- spine, neck, head
     loc = np.broadcast_to(np.eye(3), (n, 22, 3, 3)).copy()
     loc[:, 0] = r_pelvis
-    spine = rig.rot_y(twist / 3) @ rig.rot_x(0.2 * lean) @ rig.rot_z(bend / 3)
+    spine = gnp.rot_y(twist / 3) @ gnp.rot_x(0.2 * lean) @ gnp.rot_z(bend / 3)
     for j in (3, 6, 9):
         loc[:, j] = spine
-    glob, _ = rig.forward_kinematics_np(loc[:, :10], off[:10], rig_.parents[:10], pelvis)
+    glob, _ = gnp.forward_kinematics(loc[:, :10], off[:10], pelvis, rig_.parents[:10])
     r_s3 = glob[:, 9]
     pitch = (
         style.head_pitch
@@ -456,17 +457,17 @@ def pose_body(ch, feet, path_p, psi, style, rig_: Rig, dt, rng):
         + 0.08 * ch["drop"]
     )
     roll = plan.smooth_noise(rng, t, 0.03, 0.1, 0.5)
-    r_head = rig.rot_y(psi + head_yaw) @ rig.rot_x(pitch) @ rig.rot_z(roll)
-    aa = rig.matrix_to_axis_angle(np.swapaxes(r_s3, -1, -2) @ r_head)
+    r_head = gnp.rot_y(psi + head_yaw) @ gnp.rot_x(pitch) @ gnp.rot_z(roll)
+    aa = gnp.matrix_to_axis_angle(np.swapaxes(r_s3, -1, -2) @ r_head)
     ang = np.linalg.norm(aa, axis=-1, keepdims=True)
     aa = aa * np.minimum(1.0, 1.4 / np.maximum(ang, 1e-9))
-    loc[:, 12] = rig.axis_angle_to_matrix(0.4 * aa)
-    loc[:, 15] = rig.axis_angle_to_matrix(0.6 * aa)
+    loc[:, 12] = gnp.axis_angle_to_matrix(0.4 * aa)
+    loc[:, 15] = gnp.axis_angle_to_matrix(0.6 * aa)
 
     # --- arms: hand targets (swing / events), collars, two-bone IK, wrists
     for a, side in enumerate(SIDES):
-        loc[:, 13 + a] = rig.rot_z(side * style.droop)
-    glob, pos = rig.forward_kinematics_np(loc, off, rig_.parents, pelvis)
+        loc[:, 13 + a] = gnp.rot_z(side * style.droop)
+    glob, pos = gnp.forward_kinematics(loc, off, pelvis, rig_.parents)
     swing_amp = style.arm_amp * ch["arm_gain"] * np.clip(speed / 1.3, 0.0, 1.2) * (1 + 0.2 * g)
     arm_c = np.cos(2 * np.pi * (phase - 0.4 - style.arm_phase))
     heading = np.stack([left, np.broadcast_to(up, left.shape), fwd], -1)  # columns x, y, z
@@ -520,10 +521,10 @@ def pose_body(ch, feet, path_p, psi, style, rig_: Rig, dt, rng):
             (np.swapaxes(r_s3, -1, -2) @ (targets[:, a] - shoulder)[..., None])[..., 0]
         )
         elev = np.clip(d[:, 1] + 0.2, 0.0, 1.2)
-        loc[:, 13 + a] = rig.rot_y(-side * 0.2 * np.clip(d[:, 2], 0.0, 1.0)) @ rig.rot_z(
+        loc[:, 13 + a] = gnp.rot_y(-side * 0.2 * np.clip(d[:, 2], 0.0, 1.0)) @ gnp.rot_z(
             side * (style.droop + 0.3 * elev)
         )
-    glob, pos = rig.forward_kinematics_np(loc, off, rig_.parents, pelvis)
+    glob, pos = gnp.forward_kinematics(loc, off, pelvis, rig_.parents)
     wrist_noise = np.stack([plan.smooth_noise(rng, t, 0.1, 0.1, 0.7) for _ in range(6)], -1)
     for a, side in enumerate(SIDES):
         # the elbow points out and back (away from where forearms bend to), a direction no
@@ -539,7 +540,7 @@ def pose_body(ch, feet, path_p, psi, style, rig_: Rig, dt, rng):
             + ch["wrist"][:, a]
             + wrist_noise[:, 3 * a : 3 * a + 3]
         )
-        loc[:, 20 + a] = rig.axis_angle_to_matrix(w)
+        loc[:, 20 + a] = gnp.axis_angle_to_matrix(w)
 
     # --- legs: two-bone IK to the ankle targets; lift heels where the ankle would over-bend
     hips = pelvis[:, None] + hip_off
@@ -584,19 +585,19 @@ def pose_body(ch, feet, path_p, psi, style, rig_: Rig, dt, rng):
             ankle_loc = np.swapaxes(hip_glob @ knee_loc, -1, -2) @ r_foot[:, k]
             loc[:, _ANKLES[k]] = ankle_loc
             if it < 2:
-                dorsi = -rig.matrix_to_axis_angle(ankle_loc)[:, 0]
+                dorsi = -gnp.matrix_to_axis_angle(ankle_loc)[:, 0]
                 rho[:, k] += np.maximum(dorsi - 0.5, 0.0)  # (a planted foot rolls onto its ball)
         r_foot, ankle = ankle_targets(rho)
     for k in (0, 1):
         # a swinging foot points along the shin rather than staying level: ease the ankle
         # back toward 20 deg of dorsiflexion at most (weighted by the swing bump, so the
         # pose is unchanged at lift-off and touch-down)
-        aa = rig.matrix_to_axis_angle(loc[:, _ANKLES[k]])
+        aa = gnp.matrix_to_axis_angle(loc[:, _ANKLES[k]])
         toes_down = bump_sw[:, k] * (np.maximum(aa[:, 0], -0.35) - aa[:, 0])
         # the toes drop by at most |ankle->ball| per radian: keep the ball above the ground
         reach_down = np.linalg.norm(off[_BALLS[k]])
         aa[:, 0] += np.minimum(toes_down, np.maximum(ball[:, k, 1], 0.0) / reach_down)
-        loc[:, _ANKLES[k]] = rig.axis_angle_to_matrix(aa)
+        loc[:, _ANKLES[k]] = gnp.axis_angle_to_matrix(aa)
         # toes stay flat on the floor while the heel is up; they relax mid-swing
-        loc[:, _BALLS[k]] = rig.rot_x(-np.clip(rho[:, k], 0.0, 0.8) * (1.0 - bump_sw[:, k]))
+        loc[:, _BALLS[k]] = gnp.rot_x(-np.clip(rho[:, k], 0.0, 0.8) * (1.0 - bump_sw[:, k]))
     return loc, pelvis

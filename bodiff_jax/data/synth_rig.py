@@ -1,16 +1,17 @@
 """NumPy rigging helpers for the synthetic motion generator (private to `synthetic.py`).
 
-Rotations, forward kinematics and closed-form two-bone inverse kinematics over any number of
-leading axes, in float64 NumPy (generation runs on the host; JAX is not needed here).
+Orthonormal frames and closed-form two-bone inverse kinematics over any number of leading
+axes, in float64 NumPy (generation runs on the host; JAX is not needed here); rotations and
+forward kinematics are `bodiff_jax.geometry_np`.
 Conventions: matrices act on column vectors, axis-angle = unit axis times angle (radians),
 SMPL frame (Y up, +Z forward, +X the body's left).
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-
 import numpy as np
+
+from bodiff_jax.geometry_np import axis_angle_to_matrix
 
 _EPS = 1e-9
 
@@ -19,97 +20,6 @@ def normalize(v: np.ndarray) -> np.ndarray:
     """(..., 3) -> unit vectors (zero vectors stay zero)."""
     n = np.linalg.norm(v, axis=-1, keepdims=True)
     return v / np.maximum(n, _EPS)
-
-
-def _axis_rot(axis: int, angle) -> np.ndarray:
-    angle = np.asarray(angle, dtype=np.float64)
-    c, s = np.cos(angle), np.sin(angle)
-    out = np.zeros(angle.shape + (3, 3))
-    i, j = [(1, 2), (2, 0), (0, 1)][axis]
-    out[..., axis, axis] = 1.0
-    out[..., i, i] = c
-    out[..., j, j] = c
-    out[..., i, j] = -s
-    out[..., j, i] = s
-    return out
-
-
-def rot_x(angle) -> np.ndarray:
-    """(...,) radians -> (..., 3, 3) rotation about +X."""
-    return _axis_rot(0, angle)
-
-
-def rot_y(angle) -> np.ndarray:
-    """(...,) radians -> (..., 3, 3) rotation about +Y."""
-    return _axis_rot(1, angle)
-
-
-def rot_z(angle) -> np.ndarray:
-    """(...,) radians -> (..., 3, 3) rotation about +Z."""
-    return _axis_rot(2, angle)
-
-
-def axis_angle_to_matrix(aa: np.ndarray) -> np.ndarray:
-    """(..., 3) rotation vectors -> (..., 3, 3) (Rodrigues)."""
-    aa = np.asarray(aa, dtype=np.float64)
-    theta = np.linalg.norm(aa, axis=-1)
-    k = aa / np.maximum(theta, _EPS)[..., None]
-    kx, ky, kz = k[..., 0], k[..., 1], k[..., 2]
-    zero = np.zeros_like(kx)
-    kmat = np.stack([zero, -kz, ky, kz, zero, -kx, -ky, kx, zero], axis=-1)
-    kmat = kmat.reshape(k.shape[:-1] + (3, 3))
-    s = np.sin(theta)[..., None, None]
-    c = (1.0 - np.cos(theta))[..., None, None]
-    return np.eye(3) + s * kmat + c * (kmat @ kmat)
-
-
-def matrix_to_quaternion(rot: np.ndarray) -> np.ndarray:
-    """(..., 3, 3) -> (..., 4) wxyz with w >= 0 (Shepperd's method, stable at any angle)."""
-    r = np.asarray(rot, dtype=np.float64)
-    m00, m11, m22 = r[..., 0, 0], r[..., 1, 1], r[..., 2, 2]
-    tr = m00 + m11 + m22
-    d21, d02, d10 = (
-        r[..., 2, 1] - r[..., 1, 2],
-        r[..., 0, 2] - r[..., 2, 0],
-        r[..., 1, 0] - r[..., 0, 1],
-    )
-    s01, s02, s12 = (
-        r[..., 0, 1] + r[..., 1, 0],
-        r[..., 0, 2] + r[..., 2, 0],
-        r[..., 1, 2] + r[..., 2, 1],
-    )
-    cand = np.stack(
-        [
-            np.stack([1.0 + tr, d21, d02, d10], -1),
-            np.stack([d21, 1.0 + m00 - m11 - m22, s01, s02], -1),
-            np.stack([d02, s01, 1.0 - m00 + m11 - m22, s12], -1),
-            np.stack([d10, s02, s12, 1.0 - m00 - m11 + m22], -1),
-        ],
-        axis=-2,
-    )  # (..., 4, 4): row i is 4*q_i*q (unnormalized)
-    best = np.argmax(np.stack([tr, m00, m11, m22], -1), axis=-1)
-    q = np.take_along_axis(cand, best[..., None, None], axis=-2)[..., 0, :]
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    return np.where(q[..., :1] < 0, -q, q)
-
-
-def matrix_to_axis_angle(rot: np.ndarray) -> np.ndarray:
-    """(..., 3, 3) -> (..., 3) rotation vectors, angle in [0, pi]."""
-    q = matrix_to_quaternion(rot)
-    v = q[..., 1:]
-    sin_half = np.linalg.norm(v, axis=-1)
-    angle = 2.0 * np.arctan2(sin_half, q[..., 0])
-    # angle / sin(angle/2) -> 2 / w as the angle -> 0
-    scale = np.where(
-        sin_half > 1e-8, angle / np.maximum(sin_half, 1e-12), 2.0 / np.maximum(q[..., 0], 1e-12)
-    )
-    return v * scale[..., None]
-
-
-def rotation_angle(rot: np.ndarray) -> np.ndarray:
-    """(..., 3, 3) -> (...,) rotation angle in [0, pi]."""
-    cos = (np.trace(rot, axis1=-2, axis2=-1) - 1.0) / 2.0
-    return np.arccos(np.clip(cos, -1.0, 1.0))
 
 
 def frame_from(primary: np.ndarray, hint: np.ndarray) -> np.ndarray:
@@ -127,27 +37,6 @@ def frame_from(primary: np.ndarray, hint: np.ndarray) -> np.ndarray:
         h = np.where(bad, alt, h)
     h = normalize(h)
     return np.stack([p, h, np.cross(p, h)], axis=-1)
-
-
-def forward_kinematics_np(
-    local_rotmats: np.ndarray,
-    offsets: np.ndarray,
-    parents: Sequence[int],
-    root_translation: np.ndarray | None = None,
-) -> tuple[np.ndarray, np.ndarray]:
-    """NumPy FK. local_rotmats (T, J, 3, 3), offsets (J, 3), parents topologically ordered
-    (parent index < child index). Returns global_rotmats (T, J, 3, 3), positions (T, J, 3)."""
-    t, j = local_rotmats.shape[:2]
-    glob = np.empty_like(local_rotmats)
-    pos = np.empty((t, j, 3))
-    for k, p in enumerate(parents):
-        if p < 0:
-            glob[:, k] = local_rotmats[:, k]
-            pos[:, k] = offsets[k] + (0.0 if root_translation is None else root_translation)
-        else:
-            glob[:, k] = glob[:, p] @ local_rotmats[:, k]
-            pos[:, k] = pos[:, p] + glob[:, p] @ offsets[k]
-    return glob, pos
 
 
 class Hinge:

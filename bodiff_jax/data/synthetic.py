@@ -65,8 +65,8 @@ from pathlib import Path
 import numpy as np
 
 from bodiff_jax import fileio
+from bodiff_jax import geometry_np as gnp
 from bodiff_jax.data import synth_body, synth_plan
-from bodiff_jax.data import synth_rig as rig
 from bodiff_jax.data.synth_plan import ACTIVITIES
 from bodiff_jax.skeleton import SMPL_PARENTS, default_rest_offsets
 
@@ -94,7 +94,7 @@ MANIFEST = "manifest.json"
 DEFAULT_NUM_TRAIN, DEFAULT_NUM_TEST = 240, 40
 
 # SMPL (Y up, +Z forward) -> AMASS world (Z up): +90 degrees about X, as real AMASS files hold
-Y_UP_TO_Z_UP = rig.rot_x(np.pi / 2)
+Y_UP_TO_Z_UP = gnp.rot_x(np.pi / 2)
 
 DEFAULT_ACTIVITY_WEIGHTS: tuple[tuple[str, float], ...] = (
     ("idle", 1.0), ("walk", 2.5), ("run", 1.0), ("side_step", 0.6), ("backward", 0.6),
@@ -270,8 +270,8 @@ def _generate(seed, config, *, style_overrides: dict | None = None) -> dict:
     else:  # pragma: no cover - a plan without jumps and steps always has feasible steps
         raise RuntimeError(f"synthetic seed {seed}: no feasible footstep plan")
     loc, pelvis = _pose_clear_of_floor(ch, feet, path, psi, style, r, dt, ss_body)
-    aa = rig.matrix_to_axis_angle(loc)  # (N, 22, 3)
-    aa[:, 0] = rig.matrix_to_axis_angle(Y_UP_TO_Z_UP @ loc[:, 0])
+    aa = gnp.matrix_to_axis_angle(loc)  # (N, 22, 3)
+    aa[:, 0] = gnp.matrix_to_axis_angle(Y_UP_TO_Z_UP @ loc[:, 0])
     poses = np.zeros((n, 156))
     poses[:, :66] = aa.reshape(n, 66)
     return {
@@ -308,7 +308,7 @@ def _pose_clear_of_floor(ch, feet, path, psi, style, r, dt, ss_body, passes: int
         )
         if not ch["drop"].max() > 0.3:  # only deep poses bring a knee near the floor
             break
-        _, pos = rig.forward_kinematics_np(loc, r.offsets, r.parents, pelvis)
+        _, pos = gnp.forward_kinematics(loc, r.offsets, pelvis, r.parents)
         deficit = np.maximum(KNEE_FLOOR - pos[:, [4, 5], 1].min(1), 0.0)  # (N,) metres
         if deficit.max() < 1e-4:
             break
@@ -380,8 +380,10 @@ def split_configs(config: SyntheticConfig, heldout: str | None) -> dict[str, Syn
 def code_digest() -> str:
     """Digest of the generator's source: a cached set made by other code is made again."""
     h = hashlib.sha256()
-    for name in ("synthetic.py", "synth_plan.py", "synth_body.py", "synth_rig.py"):
-        h.update((Path(__file__).parent / name).read_bytes())
+    here = Path(__file__).parent
+    for name in ("synthetic.py", "synth_plan.py", "synth_body.py", "synth_rig.py",
+                 "../geometry_np.py"):
+        h.update((here / name).read_bytes())
     return h.hexdigest()[:16]
 
 

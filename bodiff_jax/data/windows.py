@@ -29,13 +29,8 @@ from typing import Any
 
 import numpy as np
 
-from bodiff_jax.data.augment import (
-    AugmentConfig,
-    augment_motion,
-    estimate_offsets,
-    matrix_to_sixd,
-)
-from bodiff_jax.data.synth_rig import matrix_to_axis_angle
+from bodiff_jax.data.augment import AugmentConfig, augment_motion, estimate_offsets
+from bodiff_jax.geometry_np import matrix_to_axis_angle, matrix_to_sixd
 from bodiff_jax.skeleton import HEAD
 
 DEFAULT_WINDOW = 41

@@ -4,7 +4,7 @@ Everything here is NumPy float64 on the host (a handful of 3x3 matrices a frame:
 dispatch on the per-frame path). One concept a module:
 
 =================  ==========================================================================
-geometry           quaternions (wxyz), 6D, axis-angle, forward kinematics in NumPy
+geometry           quaternion orders of device conventions (the rest: bodiff_jax.geometry_np)
 conventions        the training frame; OpenXR / Unity / generic / smpl device conventions
 adapter            device-to-joint mapping; `DeviceAdapter`: device poses <-> joint poses
 calibration        `Calibration` (scale, yaw, floor, rotational offsets); `calibrate`
@@ -52,23 +52,7 @@ from bodiff_jax.vr.conventions import (
     convention,
     parse_axis,
 )
-from bodiff_jax.vr.geometry import (
-    QUAT_ORDERS,
-    axis_angle_to_matrix_np,
-    forward_kinematics_np,
-    matrix_to_axis_angle_np,
-    matrix_to_quat,
-    quat_normalize,
-    quat_slerp,
-    quat_to_matrix,
-    quat_to_order,
-    reorder_quat,
-    rot_axis,
-    rot_z,
-    rotation_mean,
-    sixd,
-    sixd_to_matrix_gs,
-)
+from bodiff_jax.vr.geometry import QUAT_ORDERS, quat_to_order, reorder_quat
 from bodiff_jax.vr.resample import (
     HELD,
     INTERPOLATED,
@@ -87,9 +71,6 @@ __all__ = [
     "LOST", "M_XR_TO_TRAIN", "NOMINAL_DEVICE_TO_JOINT", "NOMINAL_OFFSETS", "NUM_DEVICES", "OK",
     "QUAT_ORDERS", "STATUS_NAMES", "Y_UP_TO_Z_UP", "Calibration", "CalibrationError", "Convention",
     "DeviceAdapter", "DeviceFrame", "DeviceToJoint", "Resampler", "TrackerSignal",
-    "axis_angle_to_matrix_np", "calibrate", "convention", "forward_kinematics_np",
-    "matrix_to_axis_angle_np", "matrix_to_quat", "parse_axis", "quat_normalize", "quat_slerp",
-    "quat_to_matrix", "quat_to_order", "reference_head_height", "reference_pose", "reorder_quat",
-    "resample_arrays", "rot_axis", "rot_z", "rotation_mean", "scale_for_height", "sixd",
-    "sixd_to_matrix_gs", "status_counts"
+    "calibrate", "convention", "parse_axis", "quat_to_order", "reference_head_height",
+    "reference_pose", "reorder_quat", "resample_arrays", "scale_for_height", "status_counts",
 ]

@@ -23,9 +23,9 @@ import dataclasses
 
 import numpy as np
 
+from bodiff_jax.geometry_np import matrix_to_quaternion, quaternion_to_matrix, rot_z
 from bodiff_jax.vr.calibration import Calibration
 from bodiff_jax.vr.conventions import DEVICES, M_XR_TO_TRAIN, Convention
-from bodiff_jax.vr.geometry import matrix_to_quat, quat_to_matrix, rot_z
 
 # Joint axes (columns) in the device's OpenXR-convention axes, head / left / right.
 NOMINAL_DEVICE_TO_JOINT = (
@@ -109,13 +109,13 @@ class DeviceAdapter:
     def to_xr(self, positions, quats) -> tuple[np.ndarray, np.ndarray]:
         """Source poses -> OpenXR-frame (positions (..., 3, 3), rotations (..., 3, 3, 3))."""
         A = self._A
-        R = quat_to_matrix(quats)
+        R = quaternion_to_matrix(quats)
         return np.asarray(positions, np.float64) @ A.T, A @ R @ A.T
 
     def from_xr(self, p_xr, R_xr) -> tuple[np.ndarray, np.ndarray]:
         """Inverse of to_xr: (positions, wxyz quaternions) in the source convention."""
         A = self._A
-        return np.asarray(p_xr) @ A, matrix_to_quat(A.T @ np.asarray(R_xr) @ A)
+        return np.asarray(p_xr) @ A, matrix_to_quaternion(A.T @ np.asarray(R_xr) @ A)
 
     # -- source -> joints
 
@@ -128,7 +128,7 @@ class DeviceAdapter:
             raise ValueError(f"positions (..., 3, 3) and quats (..., 3, 4) expected, got "
                              f"{positions.shape} and {quats.shape}")
         if self.convention.joint_frames:
-            return quat_to_matrix(quats), positions
+            return quaternion_to_matrix(quats), positions
         p_xr, R_xr = self.to_xr(positions, quats)
         p = p_xr + np.einsum("...dij,dj->...di", R_xr, self._o)
         return M_XR_TO_TRAIN @ R_xr @ self._D, p @ M_XR_TO_TRAIN.T
@@ -152,7 +152,7 @@ class DeviceAdapter:
         R0 = self._Rz.T @ rot @ np.swapaxes(self._Q, -1, -2)
         p0 = (pos - self._t) @ self._Rz / c.scale + self._floor
         if self.convention.joint_frames:
-            return p0, matrix_to_quat(R0)
+            return p0, matrix_to_quaternion(R0)
         R_xr = M_XR_TO_TRAIN.T @ R0 @ np.swapaxes(self._D, -1, -2)
         p_xr = p0 @ M_XR_TO_TRAIN - np.einsum("...dij,dj->...di", R_xr, self._o)
         return self.from_xr(p_xr, R_xr)

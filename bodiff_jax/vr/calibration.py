@@ -13,24 +13,21 @@ import dataclasses
 import json
 import math
 import os
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import numpy as np
 
 from bodiff_jax import fileio
 from bodiff_jax import skeleton as sk
-from bodiff_jax.vr.conventions import DEVICES, NUM_DEVICES, Y_UP_TO_Z_UP
-from bodiff_jax.vr.geometry import (
-    forward_kinematics_np,
-    matrix_to_quat,
-    quat_to_matrix,
+from bodiff_jax.geometry_np import (
+    forward_kinematics,
+    matrix_to_quaternion,
+    quaternion_to_matrix,
     rot_axis,
     rot_z,
     rotation_mean,
 )
-
-if TYPE_CHECKING:  # adapter.py imports this module
-    from bodiff_jax.vr.adapter import DeviceAdapter
+from bodiff_jax.vr.conventions import DEVICES, NUM_DEVICES, Y_UP_TO_Z_UP
 
 # Height of the SMPL foot joints (10, 11) above the floor when standing; the bundled synthetic
 # set puts them on the floor (0.0); real AMASS fits have them a few centimetres up.
@@ -77,7 +74,7 @@ class Calibration:
 
     @property
     def rot_offset_matrices(self) -> np.ndarray:
-        return quat_to_matrix(np.asarray(self.rot_offsets))  # (3, 3, 3)
+        return quaternion_to_matrix(np.asarray(self.rot_offsets))  # (3, 3, 3)
 
     def to_dict(self) -> dict:
         return {
@@ -137,7 +134,7 @@ def reference_pose(
         a = math.radians(a_pose_deg)
         local[16] = rot_axis(2, -a)  # left arm (+X) down about the forward axis
         local[17] = rot_axis(2, a)
-    rot, pos = forward_kinematics_np(local)
+    rot, pos = forward_kinematics(local)
     pos = pos + np.array([0.0, 0.0, foot_height - pos[[10, 11], 2].min()])
     return rot, pos
 
@@ -156,8 +153,21 @@ def scale_for_height(height_m: float, *, foot_height: float = FOOT_JOINT_HEIGHT)
     return default_stature / height_m
 
 
+class JointAdapter(Protocol):
+    """What `calibrate` needs of an adapter (`vr.adapter.DeviceAdapter` is one; adapter.py
+    imports this module, so the type is named here by what it does)."""
+
+    calibration: Calibration
+
+    def uncalibrated_joints(self, positions, quats) -> tuple[np.ndarray, np.ndarray]: ...
+
+    def with_calibration(self, calibration: Calibration) -> JointAdapter: ...
+
+    def joints_from_devices(self, positions, quats) -> tuple[np.ndarray, np.ndarray]: ...
+
+
 def calibrate(
-    adapter: DeviceAdapter,
+    adapter: JointAdapter,
     positions,
     quats,
     *,
@@ -227,7 +237,7 @@ def calibrate(
     rot_offsets = []
     for d in range(NUM_DEVICES):
         rel = np.swapaxes(Rz @ R0[:, d], -1, -2) @ ref_rot[d]  # (N, 3, 3)
-        rot_offsets.append(matrix_to_quat(rotation_mean(rel)))
+        rot_offsets.append(matrix_to_quaternion(rotation_mean(rel)))
     cal = Calibration(scale=float(scale), yaw=float(yaw), translation=tuple(translation.tolist()),
                       floor=float(floor), rot_offsets=tuple(tuple(q.tolist()) for q in rot_offsets))
     _, p_cal = adapter.with_calibration(cal).joints_from_devices(positions, quats)

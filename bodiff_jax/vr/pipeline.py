@@ -16,9 +16,9 @@ from collections.abc import Callable, Iterable, Iterator
 import numpy as np
 
 from bodiff_jax import skeleton as sk
+from bodiff_jax.geometry_np import forward_kinematics, sixd_to_matrix
 from bodiff_jax.vr.adapter import DeviceAdapter
 from bodiff_jax.vr.calibration import Calibration, CalibrationError, calibrate, reference_pose
-from bodiff_jax.vr.geometry import forward_kinematics_np, sixd_to_matrix_gs
 from bodiff_jax.vr.resample import OK, DeviceFrame
 from bodiff_jax.vr.tracker_signal import TrackerSignal
 
@@ -43,7 +43,7 @@ class PoseRecord:
 def pose_positions(local6d: np.ndarray, head_position: np.ndarray) -> np.ndarray:
     """Local 6D (22, 6) -> joint positions (22, 3) of the default skeleton (Gram-Schmidt
     decoding), translated so that the head joint sits at head_position (3,)."""
-    _, pos = forward_kinematics_np(sixd_to_matrix_gs(local6d))
+    _, pos = forward_kinematics(sixd_to_matrix(np.asarray(local6d, np.float64)))
     return pos + (np.asarray(head_position) - pos[sk.HEAD])
 
 

@@ -16,8 +16,8 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
+from bodiff_jax.geometry_np import quaternion_normalize, quaternion_slerp
 from bodiff_jax.vr.conventions import DEVICES
-from bodiff_jax.vr.geometry import quat_normalize, quat_slerp
 
 STATUS_NAMES: tuple[str, ...] = ("ok", "interpolated", "held", "lost")
 OK, INTERPOLATED, HELD, LOST = 0, 1, 2, 3
@@ -118,7 +118,7 @@ class Resampler:
             self._t0 = t
         if position is not None and quat is not None:
             buf = self._samples[device]
-            buf.append((t, np.asarray(position, np.float64), quat_normalize(quat)))
+            buf.append((t, np.asarray(position, np.float64), quaternion_normalize(quat)))
             if len(buf) > MAX_BUFFERED:  # a flood within the lookahead window
                 del buf[: len(buf) - MAX_BUFFERED]
         self._clock = max(self._clock, t)
@@ -204,7 +204,7 @@ class Resampler:
             if gap <= self.max_gap:
                 frac = since / gap
                 p = pi + frac * (pj - pi)
-                q = quat_slerp(qi, qj, frac)
+                q = quaternion_slerp(qi, qj, frac)
                 return p, q, OK if gap <= self.normal_gap else INTERPOLATED
         if since <= self.normal_gap:
             return pi, qi, OK

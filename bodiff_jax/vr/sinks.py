@@ -39,8 +39,8 @@ import numpy as np
 
 from bodiff_jax import skeleton as sk
 from bodiff_jax.errors import UserError
+from bodiff_jax.geometry_np import matrix_to_axis_angle, sixd_to_matrix
 from bodiff_jax.vr.conventions import DEVICES
-from bodiff_jax.vr.geometry import matrix_to_axis_angle_np, sixd_to_matrix_gs
 from bodiff_jax.vr.pipeline import PoseRecord
 from bodiff_jax.vr.resample import STATUS_NAMES
 from bodiff_jax.vr.sources import parse_host_port
@@ -67,7 +67,7 @@ class RecordConverter:
     def rot(self, rec: PoseRecord) -> np.ndarray:
         if self.rotations == "6d":
             return rec.local6d
-        return matrix_to_axis_angle_np(sixd_to_matrix_gs(rec.local6d))
+        return matrix_to_axis_angle(sixd_to_matrix(np.asarray(rec.local6d, np.float64)))
 
     def positions(self, rec: PoseRecord) -> np.ndarray:
         if self.positions_frame == "training":

@@ -10,9 +10,9 @@ import numpy as np
 
 from bodiff_jax import skeleton as sk
 from bodiff_jax.data.synthetic import SyntheticConfig, generate_sequence
+from bodiff_jax.geometry_np import axis_angle_to_matrix, forward_kinematics
 from bodiff_jax.vr.adapter import DeviceAdapter
 from bodiff_jax.vr.calibration import reference_pose
-from bodiff_jax.vr.geometry import axis_angle_to_matrix_np, forward_kinematics_np
 from bodiff_jax.vr.session import session_jsonl_lines
 
 
@@ -24,7 +24,7 @@ def synthetic_motion(seed: int = 0, seconds: float = 2.0) -> dict[str, np.ndarra
     seq = generate_sequence(int(seed), SyntheticConfig(min_seconds=seconds, max_seconds=seconds))
     n = seq["poses"].shape[0]
     aa = np.asarray(seq["poses"][:, :66], np.float64).reshape(n, 22, 3)
-    rot, pos = forward_kinematics_np(axis_angle_to_matrix_np(aa), None, seq["trans"])
+    rot, pos = forward_kinematics(axis_angle_to_matrix(aa), None, seq["trans"])
     return {"times": np.arange(n) / float(seq["mocap_framerate"]), "global_rotmats": rot,
             "positions": pos, "pose_aa": aa, "trans": np.asarray(seq["trans"], np.float64)}
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from bodiff_jax.vr.geometry import sixd
+from bodiff_jax.geometry_np import matrix_to_sixd
 
 
 class TrackerSignal:
@@ -43,5 +43,5 @@ class TrackerSignal:
             prev = (rot, pos)
         rot_prev, pos_prev = prev
         vel = np.swapaxes(rot_prev, -1, -2) @ rot
-        return np.concatenate([sixd(rot).reshape(18), sixd(vel).reshape(18),
+        return np.concatenate([matrix_to_sixd(rot).reshape(18), matrix_to_sixd(vel).reshape(18),
                                pos.reshape(9), (pos - pos_prev).reshape(9)])
