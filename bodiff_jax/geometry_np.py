@@ -16,7 +16,13 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from bodiff_jax.skeleton import SMPL_PARENTS, default_rest_offsets
+from bodiff_jax.skeleton import (
+    HEAD,
+    LEFT_ANKLE,
+    RIGHT_ANKLE,
+    SMPL_PARENTS,
+    default_rest_offsets,
+)
 
 _EPS = 1e-9
 
@@ -306,3 +312,12 @@ def forward_kinematics(
     glob = np.moveaxis(g, -1, 0).reshape(batch + (nj, 3, 3))
     pos = np.moveaxis(q, -1, 0).reshape(batch + (nj, 3))
     return glob, pos
+
+
+def detect_up_axis(positions: np.ndarray) -> tuple[int, float]:
+    """(T, 22, 3) joint positions -> (axis index 0/1/2, sign +-1.0) of the world's up: the
+    coordinate axis along which the head is furthest above the ankles' midpoint on average."""
+    p = np.asarray(positions, np.float64)
+    v = (p[:, HEAD] - 0.5 * (p[:, LEFT_ANKLE] + p[:, RIGHT_ANKLE])).mean(axis=0)  # (3,)
+    axis = int(np.argmax(np.abs(v)))
+    return axis, (1.0 if v[axis] >= 0 else -1.0)

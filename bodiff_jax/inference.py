@@ -253,13 +253,7 @@ def step_options(apply_fn, sampler: str, steps: int, *, eta: float, clip_x0: boo
 
 
 def _check_sparse(sparse, cond_dim: int) -> np.ndarray:
-    arr = np.asarray(sparse)
-    if arr.ndim != 2 or arr.shape[1] != cond_dim or arr.shape[0] < 1:
-        raise ValueError(f"sparse must have shape (T >= 1, {cond_dim}), got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        bad = np.argwhere(~np.isfinite(arr))[0]
-        raise ValueError(f"sparse has a non-finite value at frame {bad[0]}, feature {bad[1]}")
-    return arr.astype(np.float32, copy=False)
+    return tracking.check_sparse(sparse, where="sparse", dim=cond_dim)
 
 
 def sample_with_apply(
@@ -495,9 +489,7 @@ def ik_refine(local_6d: jax.typing.ArrayLike, sparse: jax.typing.ArrayLike,
     sparse = jnp.asarray(sparse, local_6d.dtype)
     if local_6d.ndim != 3 or local_6d.shape[1:] != (skeleton.NUM_JOINTS, 6):
         raise ValueError(f"local_6d must have shape (T, 22, 6), got {local_6d.shape}")
-    if sparse.shape != (local_6d.shape[0], 54):
-        raise ValueError(f"sparse must have shape ({local_6d.shape[0]}, 54) for local_6d "
-                         f"{local_6d.shape}, got {sparse.shape}")
+    tracking.check_sparse(sparse, where="ik_refine(sparse)", frames=local_6d.shape[0])
     if isinstance(steps, int) and steps < 0:
         raise ValueError(f"steps must be >= 0, got {steps}")
     offsets = jnp.asarray(skeleton.default_rest_offsets() if rest_offsets is None

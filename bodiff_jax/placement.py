@@ -38,11 +38,10 @@ def place_prediction(rot6d, sparse, rest_offsets=None) -> dict[str, np.ndarray]:
       translation that puts FK(rotations, offsets, trans) there, rot6d (T, 22, 6).
     """
     rot6d = np.asarray(rot6d, np.float32)
-    sparse = np.asarray(sparse, np.float32)
     if rot6d.ndim != 3 or rot6d.shape[1:] != (22, 6):
         raise ValueError(f"rot6d must have shape (T, 22, 6), got {rot6d.shape}")
-    if sparse.shape != (rot6d.shape[0], 54):
-        raise ValueError(f"sparse must have shape ({rot6d.shape[0]}, 54), got {sparse.shape}")
+    sparse = tracking.check_sparse(sparse, where="place_prediction(sparse)",
+                                   frames=rot6d.shape[0])
     offsets = np.asarray(skeleton.default_rest_offsets() if rest_offsets is None
                          else rest_offsets, np.float32)
     if offsets.shape != (22, 3):

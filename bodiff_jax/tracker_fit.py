@@ -146,12 +146,10 @@ def fit_to_trackers(local_6d, sparse, rest_offsets=None, *,
     they were predicted from; rest_offsets: (22, 3) (default: the SMPL default skeleton).
     """
     local_6d = np.asarray(local_6d, np.float32)
-    sparse = np.asarray(sparse, np.float32)
     if local_6d.ndim != 3 or local_6d.shape[1:] != (skeleton.NUM_JOINTS, 6):
         raise ValueError(f"local_6d must have shape (T, 22, 6), got {local_6d.shape}")
-    if sparse.shape != (local_6d.shape[0], tracking.SPARSE_DIM):
-        raise ValueError(f"sparse must have shape ({local_6d.shape[0]}, 54) for local_6d "
-                         f"{local_6d.shape}, got {sparse.shape}")
+    sparse = tracking.check_sparse(sparse, where="fit_to_trackers(sparse)",
+                                   frames=local_6d.shape[0])
     offsets = np.asarray(skeleton.default_rest_offsets() if rest_offsets is None
                          else rest_offsets, np.float32)
     if offsets.shape != (skeleton.NUM_JOINTS, 3):

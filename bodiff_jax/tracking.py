@@ -16,7 +16,9 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
+from bodiff_jax.errors import UserError
 from bodiff_jax.rotations import matrix_to_sixd, relative_rotation, sixd_to_matrix
 from bodiff_jax.skeleton import HEAD, NUM_JOINTS, TRACKED_JOINTS
 
@@ -144,3 +146,29 @@ def _check_sparse(sparse) -> jax.Array:
     if sparse.ndim < 1 or sparse.shape[-1] != SPARSE_DIM:
         raise ValueError(f"sparse has shape {sparse.shape}, expected (..., {SPARSE_DIM})")
     return sparse
+
+
+def check_sparse(arr, *, where: str, frames: int | None = None,
+                 dim: int = SPARSE_DIM) -> np.ndarray:
+    """The one check of a sparse signal at a host boundary: `arr` must be (T >= 1, dim)
+    (T = `frames` when given), numeric and finite. Returns it as float32 NumPy; raises
+    UserError naming `where` (a file, a key, an argument), the shape got and the shape wanted,
+    or the first non-finite frame and feature. Under jit (a traced `arr`) only the shape is
+    checked and `arr` is returned as it is."""
+    shape = tuple(np.shape(arr))
+    rows = frames if frames is not None else "T"
+    if (len(shape) != 2 or shape[1] != dim or shape[0] < 1
+            or (frames is not None and shape[0] != frames)):
+        raise UserError(f"{where}: expected a sparse signal of shape ({rows}, {dim}), "
+                        f"got {shape}")
+    if isinstance(arr, jax.core.Tracer):
+        return arr
+    arr = np.asarray(arr)
+    if arr.dtype.kind not in "fiu":
+        raise UserError(f"{where}: expected a numeric sparse signal, got dtype {arr.dtype}")
+    finite = np.isfinite(arr)
+    if not finite.all():
+        frame, feature = np.argwhere(~finite)[0]
+        raise UserError(f"{where}: non-finite value at frame {frame}, feature {feature} "
+                        f"of the sparse signal {shape}")
+    return arr.astype(np.float32, copy=False)

@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from bodiff_jax import fileio
+from bodiff_jax import fileio, geometry_np
 from bodiff_jax.errors import UserError
 from bodiff_jax.skeleton import (
     HEAD,
@@ -120,18 +120,10 @@ def _check_sequences(sequences, labels) -> list[np.ndarray]:
     return seqs
 
 
-def detect_up_axis(positions: np.ndarray) -> tuple[int, float]:
-    """(T, 22, 3) -> (axis index, sign) along which the head is above the ankles."""
-    p = np.asarray(positions, np.float64)
-    v = (p[:, HEAD] - 0.5 * (p[:, LEFT_ANKLE] + p[:, RIGHT_ANKLE])).mean(axis=0)  # (3,)
-    axis = int(np.argmax(np.abs(v)))
-    return axis, (1.0 if v[axis] >= 0 else -1.0)
-
-
 def _resolve_up(sequences: list[np.ndarray], up_axis: str) -> tuple[int, float]:
     up_axis = up_axis.lower()
     if up_axis == "auto":
-        return detect_up_axis(sequences[0])
+        return geometry_np.detect_up_axis(sequences[0])
     sign = -1.0 if up_axis.startswith("-") else 1.0
     name = up_axis.lstrip("+-")
     if name not in _AXIS_INDEX:

@@ -129,3 +129,67 @@ def test_errors():
         sparse_tracked(np.zeros((3, 53)))
     with pytest.raises(ValueError, match="pred_positions"):
         head_align(np.zeros((4, 21, 3)), np.zeros((4, 3)))
+
+
+# ----------------------------------------------------------------------------- the one check
+
+
+def test_check_sparse_names_where_the_shape_and_the_first_bad_value():
+    from bodiff_jax.errors import UserError
+    from bodiff_jax.tracking import check_sparse
+
+    ok = np.zeros((4, 54), np.float64)
+    out = check_sparse(ok, where="a.npy")
+    assert out.dtype == np.float32 and out.shape == (4, 54)
+    with pytest.raises(UserError, match=r"^a\.npy: .*shape \(T, 54\), got \(4, 53\)$"):
+        check_sparse(np.zeros((4, 53)), where="a.npy")
+    with pytest.raises(UserError, match=r"shape \(5, 54\), got \(4, 54\)"):
+        check_sparse(ok, where="w", frames=5)
+    with pytest.raises(UserError, match=r"got \(0, 54\)"):
+        check_sparse(np.zeros((0, 54)), where="w")
+    with pytest.raises(UserError, match=r"got \(54,\)"):
+        check_sparse(np.zeros(54), where="w")
+    with pytest.raises(UserError, match="dtype <U1"):
+        check_sparse(np.full((2, 54), "x"), where="w")
+    bad = ok.copy()
+    bad[2, 40] = np.inf
+    bad[3, 1] = np.nan
+    with pytest.raises(UserError, match=r"^k\['sparse'\]: non-finite value at frame 2, feature 40"):
+        check_sparse(bad, where="k['sparse']")
+    # under jit only the shape can be checked
+    assert jax.jit(lambda s: check_sparse(s, where="w", frames=4) + 1)(ok).shape == (4, 54)
+
+
+@pytest.mark.parametrize("caller", ["tracker_fit", "placement", "ik_refine"])
+def test_library_callers_name_their_argument_and_shapes(caller):
+    from bodiff_jax import inference, placement, tracker_fit
+    from bodiff_jax.errors import UserError
+
+    local = np.tile(np.array([1.0, 0, 0, 0, 1, 0], np.float32), (5, 22, 1))
+    fn = {"tracker_fit": tracker_fit.fit_to_trackers, "placement": placement.place_prediction,
+          "ik_refine": inference.ik_refine}[caller]
+    with pytest.raises(UserError, match=r"\(sparse\): .*shape \(5, 54\), got \(4, 54\)"):
+        fn(local, np.zeros((4, 54)))
+    bad = np.zeros((5, 54))
+    bad[1, 3] = np.nan
+    with pytest.raises(UserError, match="non-finite value at frame 1, feature 3"):
+        fn(local, bad)
+
+
+def test_bodiff_sample_input_names_the_file_and_key(tmp_path):
+    from bodiff_jax.commands import sample
+    from bodiff_jax.errors import UserError
+
+    npy = tmp_path / "s.npy"
+    np.save(npy, np.zeros((3, 50), np.float32))
+    with pytest.raises(UserError, match=rf"{npy}: .*shape \(T, 54\), got \(3, 50\)"):
+        sample.read_input(npy, None)
+    bad = np.zeros((3, 54), np.float32)
+    bad[2, 53] = np.nan
+    npz = tmp_path / "s.npz"
+    np.savez(npz, sparse=bad)
+    with pytest.raises(UserError, match=rf"{npz}\['sparse'\]: non-finite value at frame 2, "
+                                        "feature 53"):
+        sample.read_input(npz, None)
+    np.savez(npz, signal=np.zeros((2, 54), np.float64))
+    assert sample.read_input(npz, None)["sparse"].dtype == np.float32

@@ -7,6 +7,7 @@ import pytest
 from PIL import Image
 
 from bodiff_jax import viz
+from bodiff_jax.geometry_np import detect_up_axis
 from bodiff_jax.skeleton import SMPL_PARENTS, default_rest_offsets, rest_joints_from_offsets
 
 
@@ -24,9 +25,9 @@ def walking(t=12, z_up=True):
 
 
 def test_detect_up_axis():
-    assert viz.detect_up_axis(walking(z_up=True)) == (2, 1.0)
-    assert viz.detect_up_axis(walking(z_up=False)) == (1, 1.0)
-    assert viz.detect_up_axis(-walking(z_up=False)) == (1, -1.0)
+    assert detect_up_axis(walking(z_up=True)) == (2, 1.0)
+    assert detect_up_axis(walking(z_up=False)) == (1, 1.0)
+    assert detect_up_axis(-walking(z_up=False)) == (1, -1.0)
 
 
 def test_gif_has_the_expected_frames(tmp_path):

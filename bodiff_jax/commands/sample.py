@@ -106,22 +106,9 @@ def read_input(path: str | Path, body_model) -> dict:
 
 
 def _check_sparse(arr, path, key: str | None = None) -> np.ndarray:
-    arr = np.asarray(arr)
-    where = f"{path}" + (f"[{key!r}]" if key else "")
-    if arr.ndim != 2 or arr.shape[1] != 54 or arr.shape[0] < 1:
-        raise UserError(f"{where}: expected a sparse signal of shape (T, 54), got {arr.shape}")
-    if not np.issubdtype(arr.dtype, np.floating):
-        raise UserError(f"{where}: expected floats, got {arr.dtype}")
-    if not np.all(np.isfinite(arr)):
-        bad = np.argwhere(~np.isfinite(arr))[0]
-        raise UserError(f"{where}: non-finite value at frame {bad[0]}, feature {bad[1]}")
-    return arr.astype(np.float32)
+    from bodiff_jax.tracking import check_sparse
 
-
-def _up_axis(positions: np.ndarray) -> int:
-    """0, 1 or 2: the axis along which the head sits above the pelvis on average."""
-    d = np.mean(positions[:, 15] - positions[:, 0], axis=0)
-    return int(np.argmax(np.abs(d)))
+    return check_sparse(arr, where=f"{path}" + (f"[{key!r}]" if key else ""))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -199,8 +186,10 @@ def _main(argv: list[str] | None = None) -> int:
                                              "jitter_km_s3", "hand_pe_cm")), end="")
     if args.bvh:
         from bodiff_jax import export
+        from bodiff_jax.geometry_np import detect_up_axis
 
-        up = {"z-up": 2, "y-up": 1}.get(args.bvh_axes, _up_axis(placed["positions"]))
+        up = {"z-up": 2, "y-up": 1}.get(args.bvh_axes,
+                                        detect_up_axis(placed["positions"])[0])
         export.write_bvh(args.bvh, placed["local_rotmats"], offsets, placed["trans"],
                          fps=60.0, z_up_to_y_up=(up == 2))
         print(f"wrote {args.bvh}")
