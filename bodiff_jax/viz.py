@@ -25,12 +25,9 @@ import numpy as np
 from bodiff_jax import fileio, geometry_np
 from bodiff_jax.errors import UserError
 from bodiff_jax.skeleton import (
-    HEAD,
     JOINT_NAMES,
-    LEFT_ANKLE,
     NUM_JOINTS,
     PELVIS,
-    RIGHT_ANKLE,
     SMPL_PARENTS,
     TRACKED_JOINTS,
 )
