@@ -49,7 +49,8 @@ from bodiff_jax import config as config_lib
 from bodiff_jax import convert, fid, models, skeleton
 from bodiff_jax import metrics as metrics_lib
 from bodiff_jax.body_model import load_body_model
-from bodiff_jax.data.prepare import body_model_fingerprint, prepare_synthetic_default
+from bodiff_jax.data.prepare import prepare_synthetic_default
+from bodiff_jax.data.prepare_store import body_model_fingerprint
 from bodiff_jax.data.splits import open_split
 from bodiff_jax.eval_report import EvalResult, write_results
 from bodiff_jax.inference import predict_sequence

@@ -15,9 +15,8 @@ ROOT = Path(__file__).resolve().parent.parent / PACKAGE
 # The command layer imports its subcommands and their libraries lazily (fast `bodiff --help`).
 LAZY_OK = ("bodiff_jax.cli", "bodiff_jax.commands")
 DEFER_MARK = "defer"  # a comment on the import line or the line above: "# defer: <why>"
-# Being rewritten on another branch (the synthetic motion set); its one lazy import is left
-# to that rewrite.
-LEFT_FOR_LATER = ("bodiff_jax.data.synth_body",)
+# Modules whose function-local imports are let be for now (none).
+LEFT_FOR_LATER: tuple[str, ...] = ()
 
 
 def module_names(root: Path = ROOT) -> dict[str, Path]:

@@ -15,7 +15,7 @@ from scipy.spatial.transform import Rotation
 
 from bodiff_jax.body_model import load_body_model
 from bodiff_jax.commands import prepare as prepare_cmd
-from bodiff_jax.data import prepare
+from bodiff_jax.data import prepare, prepare_store
 from bodiff_jax.data import splits as splits_lib
 from bodiff_jax.data.amass import load_amass_sequence
 from bodiff_jax.skeleton import SMPL_PARENTS
@@ -145,7 +145,7 @@ def test_resume_redoes_nothing_and_cleans_tmp(prepared, model_path, monkeypatch)
     tree, out, _ = prepared
     stale = out / "cache" / "train" / ".CMU__142__142_04_poses.npz.4242.tmp"
     stale.write_bytes(b"half a file")
-    scratch = out / prepare.SCRATCH  # where prepare's own half-written split folders live
+    scratch = out / prepare_store.SCRATCH  # where prepare's own half-written split folders live
     (scratch / "train.tmp-4242").mkdir(parents=True)
     (scratch / "train.tmp-4242" / "x0.npy").write_bytes(b"half")
     foreign = out / ".train.tmp-4242"  # looks like a temporary, but prepare never made it
@@ -190,7 +190,7 @@ def test_interrupted_writes_leave_no_partial_output(tmp_path, model_path, monkey
     monkeypatch.setattr(np, "save", real_save)
     # the visible split is the previous, complete one; the half-written one is hidden
     np.testing.assert_array_equal(splits_lib.open_split(out, "train").x0, old_x0)
-    assert [p.name for p in (out / prepare.SCRATCH).iterdir() if p.name.startswith("train.tmp-")]
+    assert [p.name for p in (out / prepare_store.SCRATCH).iterdir() if p.name.startswith("train.tmp-")]
 
     real_savez = np.savez
 
@@ -212,8 +212,8 @@ def test_interrupted_writes_leave_no_partial_output(tmp_path, model_path, monkey
     assert summary.splits["train"].prepared == 1 and summary.splits["train"].reused == 1
     assert not any(p.name.endswith(".tmp") for p in cache.iterdir())
     hidden = {p.name for p in out.iterdir() if p.name.startswith(".")}
-    assert hidden <= {prepare.MARKER, prepare.LOCK, prepare.SCRATCH}
-    assert not list((out / prepare.SCRATCH).iterdir())
+    assert hidden <= {prepare_store.MARKER, prepare_store.LOCK, prepare_store.SCRATCH}
+    assert not list((out / prepare_store.SCRATCH).iterdir())
     np.testing.assert_array_equal(splits_lib.open_split(out, "train").x0, old_x0)
 
 

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 from test_train import TESTS_DIR, assert_trees_equal, read_jsonl, tiny_config
 
-from bodiff_jax.data import prepare
+from bodiff_jax.data import prepare, prepare_store
 from tests.test_amass import amass_file
 
 REPO = TESTS_DIR.parent
@@ -98,7 +98,7 @@ def test_prepare_killed_at_random_points_gives_the_uninterrupted_output(tmp_path
     assert _split_bytes(out) == _split_bytes(straight)
     cached = sorted(p.name for p in (out / "cache").rglob("*") if p.is_file())
     assert cached == sorted(p.name for p in (straight / "cache").rglob("*") if p.is_file())
-    scratch = out / prepare.SCRATCH  # absent when the last run had nothing left to write
+    scratch = out / prepare_store.SCRATCH  # absent when the last run had nothing left to write
     assert not scratch.exists() or not list(scratch.iterdir())
 
 

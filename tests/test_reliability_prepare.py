@@ -17,7 +17,7 @@ import pytest
 
 from bodiff_jax import fileio
 from bodiff_jax.commands import prepare as prepare_cmd
-from bodiff_jax.data import prepare
+from bodiff_jax.data import prepare, prepare_store
 from bodiff_jax.data import splits as splits_lib
 from bodiff_jax.data.amass import AmassFormatError, load_amass_sequence
 from bodiff_jax.errors import UserError
@@ -71,7 +71,7 @@ def test_entries_prepare_did_not_write_are_never_replaced(tmp_path):
     assert (out / ".notes.tmp").read_text() == "keep"
     assert (out / ".train.old-abc" / "x").read_text() == "keep"
     assert (out / ".test.tmp-1").is_dir()
-    owned = json.loads((out / prepare.MARKER).read_text())["owned"]
+    owned = json.loads((out / prepare_store.MARKER).read_text())["owned"]
     assert "train" in owned and ".notes.tmp" not in owned
     # its own output it replaces freely (a changed source: the split is rewritten)
     src = root / "CMU/a_poses.npz"
@@ -101,8 +101,8 @@ def test_cli_refuses_the_root_as_out_with_rc_2(tmp_path, capsys):
                                   ("CMU/a+b_poses.npz", "CMU/a_b_poses.npz"),
                                   ("A/B_poses.npz", "A__B_poses.npz")])
 def test_cache_names_are_unique(a, b):
-    assert prepare.safe_name(a) != prepare.safe_name(b)
-    assert prepare.safe_name(a).startswith(prepare.safe_name(a).rsplit("-", 1)[0])
+    assert prepare_store.safe_name(a) != prepare_store.safe_name(b)
+    assert prepare_store.safe_name(a).startswith(prepare_store.safe_name(a).rsplit("-", 1)[0])
 
 
 def test_colliding_readable_names_keep_both_sequences(tmp_path):
@@ -190,12 +190,12 @@ def test_a_second_run_on_one_out_is_refused_naming_the_holder(tmp_path):
     splits = _tree(root, ["CMU/a_poses.npz"])
     out = tmp_path / "out"
     out.mkdir()
-    with fileio.exclusive_lock(out / prepare.LOCK), pytest.raises(
+    with fileio.exclusive_lock(out / prepare_store.LOCK), pytest.raises(
             UserError, match=f"process {os.getpid()}"):
         prepare.prepare_dataset(root, "default", out, splits=splits, progress=False)
     assert not (out / "train").exists()
     # a lock file left by a dead process is taken over
-    (out / prepare.LOCK).write_text(json.dumps({"pid": 2**22 + 12345}))
+    (out / prepare_store.LOCK).write_text(json.dumps({"pid": 2**22 + 12345}))
     s = prepare.prepare_dataset(root, "default", out, splits=splits, progress=False)
     assert s.splits["train"].prepared == 1
 
@@ -259,11 +259,11 @@ def test_output_of_an_earlier_version_without_marker_is_adopted(tmp_path):
     splits = _tree(root, ["CMU/a_poses.npz"])
     out = tmp_path / "out"
     prepare.prepare_dataset(root, "default", out, splits=splits, progress=False)
-    (out / prepare.MARKER).unlink()  # as an earlier version left it: its summary.json, meta.json
-    (out / prepare.LOCK).unlink()
-    shutil.rmtree(out / prepare.SCRATCH)
+    (out / prepare_store.MARKER).unlink()  # as an earlier version left it: its summary.json, meta.json
+    (out / prepare_store.LOCK).unlink()
+    shutil.rmtree(out / prepare_store.SCRATCH)
     src = root / "CMU/a_poses.npz"
     os.utime(src, ns=(src.stat().st_atime_ns, src.stat().st_mtime_ns + 10**9))
     s = prepare.prepare_dataset(root, "default", out, splits=splits, progress=False)
     assert s.splits["train"].consolidated == "written"
-    assert "train" in json.loads((out / prepare.MARKER).read_text())["owned"]
+    assert "train" in json.loads((out / prepare_store.MARKER).read_text())["owned"]

@@ -42,7 +42,6 @@ A file that cannot be read now (permission denied, an I/O error) is skipped for 
 from __future__ import annotations
 
 import errno
-import hashlib
 import json
 import os
 import re
@@ -71,6 +70,21 @@ from bodiff_jax.data.amass import (
     read_split_file,
     resolve_amass_path,
 )
+from bodiff_jax.data.prepare_store import (
+    LOCK,
+    MARKER,
+    SCRATCH,
+    TMP_RE,
+    Ownership,
+    body_model_fingerprint,
+    check_no_overlap,
+    digest,
+    listed_digest,
+    remove_stale_tmp,
+    safe_name,
+    source_stamp,
+    write_sequence_cache,
+)
 from bodiff_jax.data.prepare_summary import PrepareSummary, SplitSummary
 from bodiff_jax.data.splits import FIELD_SHAPES, FIELDS, PREP_VERSION
 from bodiff_jax.errors import UserError
@@ -81,11 +95,6 @@ CHUNK = 256  # frames per device call: one compiled shape for every sequence len
 # FK of the body model's rest offsets and BodyModel.joints are the same computation; allow
 # float32 rounding at AMASS distances (tens of metres from the origin at most): 0.1 mm.
 _FK_AGREEMENT_TOL_M = 1e-4
-_TMP_RE = re.compile(r"^\..*\.tmp$")
-MARKER = ".bodiff-prepare.json"
-LOCK = ".bodiff-prepare.lock"
-SCRATCH = ".bodiff-prepare.tmp"
-_MARKER_FORMAT = "bodiff_jax.prepare-out"
 _SPLIT_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]*$")
 
 
@@ -185,147 +194,7 @@ def prepare_sequence(
     return {k: np.ascontiguousarray(v, dtype=np.float32) for k, v in out.items()}
 
 
-# ----------------------------------------------------------------------------- helpers
-
-
-def safe_name(relpath: str) -> str:
-    """'CMU/142/142_19_poses.npz' -> 'CMU__142__142_19_poses-<10 hex>': a flat, portable
-    file name, unique by construction (the suffix is a hash of the exact relative path, so
-    'x y_poses.npz' and 'x_y_poses.npz', 'a+b' and 'a_b', 'A/B' and 'A__B' never share one)."""
-    stem = relpath.removesuffix(".npz")
-    readable = re.sub(r"[^A-Za-z0-9._-]", "_", stem.strip("/").replace("/", "__"))[:120]
-    tag = hashlib.sha256(relpath.encode("utf-8", "surrogateescape")).hexdigest()[:10]
-    return f"{readable}-{tag}"
-
-
-def _write_sequence_cache(path: Path, arrays: Mapping[str, np.ndarray]) -> None:
-    """Atomic against a killed process (no fsync: a cache file damaged by a power cut fails
-    to load and is simply redone, and fsync per sequence costs more than preparing it)."""
-    with fileio.atomic_path(path) as tmp, open(tmp, "wb") as f:
-        np.savez(f, **arrays)
-
-
-def _remove_stale_tmp(folder: Path) -> int:
-    """Delete the temporary files ('.<name>.*.tmp') of killed runs in one of prepare's own
-    cache folders (never called on a folder the marker does not list)."""
-    removed = 0
-    if not folder.is_dir():
-        return 0
-    for p in folder.iterdir():
-        if _TMP_RE.match(p.name) and p.is_file() and not p.is_symlink():
-            p.unlink(missing_ok=True)
-            removed += 1
-    return removed
-
-
-# ----------------------------------------------------------------------------- ownership
-
-
-def _is_legacy_summary(path: Path) -> bool:
-    try:
-        d = json.loads(path.read_text())
-    except (OSError, ValueError, UnicodeDecodeError):
-        return False
-    return isinstance(d, dict) and {"out_dir", "amass_root", "splits"} <= set(d)
-
-
-def _is_own_split(folder: Path) -> bool:
-    try:
-        meta = json.loads((folder / "meta.json").read_text())
-    except (OSError, ValueError, UnicodeDecodeError):
-        return False
-    return isinstance(meta, dict) and meta.get("format") == "bodiff_jax.prepared"
-
-
-class _Ownership:
-    """The marker file of an output folder: the entries (top-level names) prepare wrote and
-    may therefore replace or delete. Anything else in the folder is never touched."""
-
-    def __init__(self, out: Path):
-        self.out = out
-        self.path = out / MARKER
-        self.owned: set[str] = set()
-        if self.path.exists():
-            try:
-                d = json.loads(self.path.read_text())
-                if d.get("format") != _MARKER_FORMAT:
-                    raise ValueError(f"format {d.get('format')!r}")
-                self.owned = {str(x) for x in d["owned"]}
-            except (OSError, ValueError, KeyError, TypeError, AttributeError) as err:
-                raise UserError(
-                    f"{self.path}: unreadable ownership marker ({err}); delete it only if "
-                    f"everything in {out} may be replaced") from None
-        # entries listed but gone (a run killed between claiming and writing) are dropped
-        self.owned = {e for e in self.owned if (out / e).exists() or (out / e).is_symlink()}
-        self._legacy = not self.path.exists() and _is_legacy_summary(out / "summary.json")
-
-    def claim(self, entry: str) -> Path:
-        """out/entry, now listed as prepare's own; raises UserError when it exists and is not."""
-        target = self.out / entry
-        if entry in self.owned:
-            if target.is_symlink():
-                raise UserError(f"{target}: is a symbolic link; prepare writes only real "
-                                "folders it created (remove the link or choose another --out)")
-            return target
-        if target.exists() or target.is_symlink():
-            legacy = self._legacy and not target.is_symlink() and (
-                (entry == "cache" and target.is_dir())
-                or (entry == "summary.json" and target.is_file())
-                or (target.is_dir() and _is_own_split(target)))
-            if not legacy:
-                raise UserError(
-                    f"{target} exists and was not written by bodiff prepare (not listed in "
-                    f"{self.path}): refusing to replace it; choose an empty or new --out")
-        self.owned.add(entry)
-        fileio.write_json(self.path, {"format": _MARKER_FORMAT, "version": 1,
-                                      "owned": sorted(self.owned)})
-        return target
-
-
-def _check_no_overlap(root: Path, out: Path) -> None:
-    r, o = root.resolve(), out.resolve()
-    if o == r:
-        raise UserError(f"--out {out} is the AMASS root itself: choose a folder outside it")
-    if r in o.parents:
-        raise UserError(f"--out {out} lies inside the AMASS root {root}: choose a folder "
-                        "outside it")
-    if o in r.parents:
-        raise UserError(f"--out {out} contains the AMASS root {root}: choose a folder that "
-                        "does not hold the source files")
-
-
-def _source_stamp(path: Path) -> list[int] | None:
-    try:
-        st = path.stat()
-    except OSError:
-        return None
-    return [int(st.st_size), int(st.st_mtime_ns)]
-
-
-def _digest(obj: Any) -> str:
-    return hashlib.sha256(json.dumps(obj, sort_keys=True).encode()).hexdigest()[:16]
-
-
-def _listed_digest(root: Path, relpaths: Sequence[str]) -> str:
-    """A hash of the listed files and their (size, mtime): changes when any source does."""
-    return _digest([[r, _source_stamp(resolve_amass_path(root, r))] for r in relpaths])
-
-
-def body_model_fingerprint(body_model) -> str:
-    """A short hash of what the preprocessing uses from a body model (rest offsets, rest
-    joints): cached sequences of another model are redone."""
-    import jax
-
-    with jax.enable_x64(True):
-        offsets = np.asarray(body_model.rest_offsets(None), np.float64)  # (22, 3)
-        if hasattr(body_model, "rest_joints"):  # (Jm, 3): the body joints at zero pose
-            rest = np.asarray(body_model.rest_joints(None), np.float64)[:22]
-        else:
-            rest = np.asarray(body_model.joints(np.zeros((1, 22, 3)), np.zeros((1, 3))))
-    h = hashlib.sha256()
-    for a in (offsets, rest):
-        h.update(np.round(a, 7).astype(np.float64).tobytes())
-    return f"{h.hexdigest()[:16]}-v{PREP_VERSION}"
+# ----------------------------------------------------------------------------- inputs
 
 
 def _load_body_model(body_model):
@@ -410,7 +279,7 @@ def _prepare_split(
 
     cache_dir = out_dir / "cache" / split
     cache_dir.mkdir(parents=True, exist_ok=True)
-    _remove_stale_tmp(cache_dir)
+    remove_stale_tmp(cache_dir)
     summary = SplitSummary(split=split, listed=len(relpaths))
     entries = []  # (relpath, cache file, frames, stamp)
     seen = set()
@@ -493,7 +362,7 @@ def _prepare_split(
             "source_fps": np.asarray(seq.source_fps),
             "gender": np.asarray(seq.gender),
         }
-        _write_sequence_cache(cache_file, {**arrays, **extra})
+        write_sequence_cache(cache_file, {**arrays, **extra})
         skip_file.unlink(missing_ok=True)
         summary.prepared += 1
         entries.append((rel, cache_file, t, stamp))
@@ -508,7 +377,7 @@ def _consolidate(
     """Write out_dir/<split>/ from the cached sequences (skipped when already up to date)."""
     final = out_dir / split
     names = [e[0] for e in entries]
-    content = _digest(
+    content = digest(
         {
             "names": names,
             "stamps": [e[3] for e in entries],
@@ -593,14 +462,14 @@ def prepare_dataset(
     out = Path(out_dir).expanduser()
     if not root.is_dir():
         raise UserError(f"{root}: AMASS root is not a folder")
-    _check_no_overlap(root, out)
+    check_no_overlap(root, out)
     lists = resolve_splits(root, splits)
     for split in lists:
         if not _SPLIT_NAME_RE.match(split) or split == "cache":
             raise UserError(f"split name {split!r}: use letters, digits, '_' and '-' (not "
                             "'cache')")
     present = sum(
-        _source_stamp(resolve_amass_path(root, r)) is not None
+        source_stamp(resolve_amass_path(root, r)) is not None
         for rels in lists.values()
         for r in rels
     )
@@ -623,13 +492,13 @@ def prepare_dataset(
 
 def _prepare_locked(root: Path, out: Path, lists, model, model_desc: str, fingerprint: str, *,
                     min_frames: int, progress: bool, t0: float) -> PrepareSummary:
-    owner = _Ownership(out)
+    owner = Ownership(out)
     scratch = owner.claim(SCRATCH)
     for entry in ("cache", "summary.json", *lists):  # refuse before any work
         owner.claim(entry)
     shutil.rmtree(scratch, ignore_errors=True)  # folders of killed runs (the lock is ours)
     for p in out.iterdir():  # temporaries of its own files ('.summary.json.<random>.tmp')
-        if p.is_file() and not p.is_symlink() and _TMP_RE.match(p.name) and any(
+        if p.is_file() and not p.is_symlink() and TMP_RE.match(p.name) and any(
                 p.name.startswith(f".{own}.") for own in ("summary.json", MARKER)):
             p.unlink(missing_ok=True)
     summary = PrepareSummary(out_dir=str(out), amass_root=str(root), splits={})
@@ -647,7 +516,7 @@ def _prepare_locked(root: Path, out: Path, lists, model, model_desc: str, finger
                     "amass_root": str(root),
                     "body_model": model_desc,
                     "min_frames": min_frames,
-                    "listed_digest": _listed_digest(root, rels),
+                    "listed_digest": listed_digest(root, rels),
                 },
             )
         summary.splits[split] = s
@@ -679,7 +548,7 @@ def _up_to_date(root: Path, out: Path, fingerprint: str, min_frames: int) -> boo
         if (
             meta.get("fingerprint") != fingerprint
             or meta.get("version") != PREP_VERSION
-            or meta.get("listed_digest") != _listed_digest(root, rels)
+            or meta.get("listed_digest") != listed_digest(root, rels)
             or meta.get("min_frames") != min_frames
         ):
             return False

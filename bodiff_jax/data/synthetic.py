@@ -66,7 +66,7 @@ import numpy as np
 
 from bodiff_jax import fileio
 from bodiff_jax import geometry_np as gnp
-from bodiff_jax.data import synth_body, synth_plan
+from bodiff_jax.data import synth_body, synth_channels, synth_plan, synth_pose
 from bodiff_jax.data.synth_plan import ACTIVITIES
 from bodiff_jax.skeleton import SMPL_PARENTS, default_rest_offsets
 
@@ -181,13 +181,13 @@ class SyntheticConfig:
         return w
 
 
-_RIG: synth_body.Rig | None = None
+_RIG: synth_pose.Rig | None = None
 
 
-def _rig() -> synth_body.Rig:
+def _rig() -> synth_pose.Rig:
     global _RIG
     if _RIG is None:
-        _RIG = synth_body.Rig(default_rest_offsets(), SMPL_PARENTS)
+        _RIG = synth_pose.Rig(default_rest_offsets(), SMPL_PARENTS)
     return _RIG
 
 
@@ -252,7 +252,7 @@ def _generate(seed, config, *, style_overrides: dict | None = None) -> dict:
     p0 = np.array([rng.uniform(-1, 1), 0.0, rng.uniform(-1, 1)])
     r = _rig()
     for _attempt in range(3):
-        ch = synth_plan.build_channels(np.random.default_rng(ss_chan), segs, t, style, config)
+        ch = synth_channels.build_channels(np.random.default_rng(ss_chan), segs, t, style, config)
         path, psi = _controls(ch, psi0, p0, dt, style)
         feet = synth_body.footsteps(
             ch, path, psi, style, r.rest_balls, dt, np.random.default_rng(ss_gait)
@@ -303,7 +303,7 @@ def _pose_clear_of_floor(ch, feet, path, psi, style, r, dt, ss_body, passes: int
     ch["h_lift"] = np.zeros(n)
     radius = max(2, round(0.1 / dt))
     for _ in range(passes):
-        loc, pelvis = synth_body.pose_body(
+        loc, pelvis = synth_pose.pose_body(
             ch, feet, path, psi, style, r, dt, np.random.default_rng(ss_body)
         )
         if not ch["drop"].max() > 0.3:  # only deep poses bring a knee near the floor
@@ -381,8 +381,8 @@ def code_digest() -> str:
     """Digest of the generator's source: a cached set made by other code is made again."""
     h = hashlib.sha256()
     here = Path(__file__).parent
-    for name in ("synthetic.py", "synth_plan.py", "synth_body.py", "synth_rig.py",
-                 "../geometry_np.py"):
+    for name in ("synthetic.py", "synth_plan.py", "synth_channels.py", "synth_body.py",
+                 "synth_pose.py", "synth_rig.py", "../geometry_np.py"):
         h.update((here / name).read_bytes())
     return h.hexdigest()[:16]
 
