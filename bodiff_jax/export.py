@@ -33,6 +33,7 @@ from typing import NamedTuple
 import numpy as np
 
 from bodiff_jax import fileio
+from bodiff_jax.geometry_np import rot_axis
 from bodiff_jax.skeleton import JOINT_NAMES, SMPL_PARENTS
 
 _AXES = {"X": 0, "Y": 1, "Z": 2}
@@ -49,26 +50,13 @@ def _check_order(order: str) -> str:
     return order
 
 
-def _axis_rotation(axis: int, angle: np.ndarray) -> np.ndarray:
-    """(...,) radians -> (..., 3, 3) rotation about one coordinate axis."""
-    c, s = np.cos(angle), np.sin(angle)
-    r = np.zeros(angle.shape + (3, 3))
-    i, j = [(1, 2), (2, 0), (0, 1)][axis]
-    r[..., axis, axis] = 1.0
-    r[..., i, i] = c
-    r[..., j, j] = c
-    r[..., i, j] = -s
-    r[..., j, i] = s
-    return r
-
-
 def euler_to_matrix(angles: np.ndarray, order: str = "ZXY") -> np.ndarray:
     """(..., 3) radians, angle k about axis order[k] -> R = R_order[0] R_order[1] R_order[2]."""
     order = _check_order(order)
     angles = np.asarray(angles, np.float64)
-    r = _axis_rotation(_AXES[order[0]], angles[..., 0])
+    r = rot_axis(_AXES[order[0]], angles[..., 0])
     for k in (1, 2):
-        r = r @ _axis_rotation(_AXES[order[k]], angles[..., k])
+        r = r @ rot_axis(_AXES[order[k]], angles[..., k])
     return r
 
 
@@ -169,7 +157,7 @@ def write_bvh(
     root_pos = trans + off[0]  # (T, 3) absolute pelvis position
     root_rot = rot[:, 0]
     if z_up_to_y_up:
-        conv = _axis_rotation(0, np.asarray(-np.pi / 2))  # (x, y, z) -> (x, z, -y)
+        conv = rot_axis(0, np.asarray(-np.pi / 2))  # (x, y, z) -> (x, z, -y)
         root_pos = root_pos @ conv.T
         root_rot = conv @ root_rot
     rot = rot.copy()
