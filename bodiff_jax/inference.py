@@ -414,9 +414,7 @@ def regress_sequence(params, config, sparse: jax.typing.ArrayLike, *,
     of two), so sequences of any length share a handful of compiled shapes. Under jit (traced
     inputs) the same computation runs as one traced `lax.map` instead.
     """
-    if np.ndim(sparse) != 2 or np.shape(sparse)[-1] != config.cond_dim or len(sparse) < 1:
-        raise ValueError(f"sparse must have shape (T, {config.cond_dim}), got "
-                         f"{np.shape(sparse)}")
+    tracking.check_sparse(sparse, where="regress_sequence(sparse)", dim=config.cond_dim)
     if chunk < 1:
         raise ValueError(f"chunk must be >= 1, got {chunk}")
     rows, plan = regressor_window_rows(int(np.shape(sparse)[0]), config)
