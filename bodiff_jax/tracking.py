@@ -156,7 +156,7 @@ def check_sparse(arr, *, where: str, frames: int | None = None,
     or the first non-finite frame and feature. Under jit (a traced `arr`) only the shape is
     checked and `arr` is returned as it is."""
     shape = tuple(np.shape(arr))
-    rows = frames if frames is not None else "T"
+    rows = frames if frames is not None else "T >= 1"
     if (len(shape) != 2 or shape[1] != dim or shape[0] < 1
             or (frames is not None and shape[0] != frames)):
         raise UserError(f"{where}: expected a sparse signal of shape ({rows}, {dim}), "

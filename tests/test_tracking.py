@@ -141,7 +141,7 @@ def test_check_sparse_names_where_the_shape_and_the_first_bad_value():
     ok = np.zeros((4, 54), np.float64)
     out = check_sparse(ok, where="a.npy")
     assert out.dtype == np.float32 and out.shape == (4, 54)
-    with pytest.raises(UserError, match=r"^a\.npy: .*shape \(T, 54\), got \(4, 53\)$"):
+    with pytest.raises(UserError, match=r"^a\.npy: .*shape \(T >= 1, 54\), got \(4, 53\)$"):
         check_sparse(np.zeros((4, 53)), where="a.npy")
     with pytest.raises(UserError, match=r"shape \(5, 54\), got \(4, 54\)"):
         check_sparse(ok, where="w", frames=5)
@@ -182,7 +182,7 @@ def test_bodiff_sample_input_names_the_file_and_key(tmp_path):
 
     npy = tmp_path / "s.npy"
     np.save(npy, np.zeros((3, 50), np.float32))
-    with pytest.raises(UserError, match=rf"{npy}: .*shape \(T, 54\), got \(3, 50\)"):
+    with pytest.raises(UserError, match=rf"{npy}: .*shape \(T >= 1, 54\), got \(3, 50\)"):
         sample.read_input(npy, None)
     bad = np.zeros((3, 54), np.float32)
     bad[2, 53] = np.nan
