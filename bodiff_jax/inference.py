@@ -254,13 +254,7 @@ def step_options(apply_fn, sampler: str, steps: int, *, eta: float, clip_x0: boo
 
 
 def _check_sparse(sparse, cond_dim: int) -> np.ndarray:
-    arr = np.asarray(sparse)
-    if arr.ndim != 2 or arr.shape[1] != cond_dim or arr.shape[0] < 1:
-        raise ValueError(f"sparse must have shape (T >= 1, {cond_dim}), got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        bad = np.argwhere(~np.isfinite(arr))[0]
-        raise ValueError(f"sparse has a non-finite value at frame {bad[0]}, feature {bad[1]}")
-    return arr.astype(np.float32, copy=False)
+    return tracking.check_sparse(sparse, where="sparse", dim=cond_dim)
 
 
 def sample_with_apply(
@@ -421,9 +415,7 @@ def regress_sequence(params, config, sparse: jax.typing.ArrayLike, *,
     of two), so sequences of any length share a handful of compiled shapes. Under jit (traced
     inputs) the same computation runs as one traced `lax.map` instead.
     """
-    if np.ndim(sparse) != 2 or np.shape(sparse)[-1] != config.cond_dim or len(sparse) < 1:
-        raise ValueError(f"sparse must have shape (T, {config.cond_dim}), got "
-                         f"{np.shape(sparse)}")
+    tracking.check_sparse(sparse, where="regress_sequence(sparse)", dim=config.cond_dim)
     if chunk < 1:
         raise ValueError(f"chunk must be >= 1, got {chunk}")
     rows, plan = regressor_window_rows(int(np.shape(sparse)[0]), config)
@@ -496,9 +488,7 @@ def ik_refine(local_6d: jax.typing.ArrayLike, sparse: jax.typing.ArrayLike,
     sparse = jnp.asarray(sparse, local_6d.dtype)
     if local_6d.ndim != 3 or local_6d.shape[1:] != (skeleton.NUM_JOINTS, 6):
         raise ValueError(f"local_6d must have shape (T, 22, 6), got {local_6d.shape}")
-    if sparse.shape != (local_6d.shape[0], 54):
-        raise ValueError(f"sparse must have shape ({local_6d.shape[0]}, 54) for local_6d "
-                         f"{local_6d.shape}, got {sparse.shape}")
+    tracking.check_sparse(sparse, where="ik_refine(sparse)", frames=local_6d.shape[0])
     if isinstance(steps, int) and steps < 0:
         raise ValueError(f"steps must be >= 0, got {steps}")
     offsets = jnp.asarray(skeleton.default_rest_offsets() if rest_offsets is None
