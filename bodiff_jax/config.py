@@ -20,6 +20,7 @@ import typing
 from typing import Any, Literal
 
 from bodiff_jax import models
+from bodiff_jax.data.augment import AugmentConfig
 from bodiff_jax.diffusion.schedule import DiffusionConfig
 
 __all__ = [
@@ -47,16 +48,23 @@ class DataConfig:
     root: a prepared directory (`bodiff prepare ... --out DIR`); None = the bundled synthetic
       set, generated and prepared on first use (cached, see bodiff_jax.data.prepare).
     window: W, frames a training window (official 41).
+    augment: augmentation of the TRAINING windows (bodiff_jax.data.augment: yaw, mirror, time
+      stretch, tracker noise, dropouts); the default is all off (the windows as prepared).
+      Validation windows are never augmented. On the command line:
+      `--data.augment.mirror-prob 0.5 --data.augment.stretch 0.8,1.25`.
     """
 
     root: str | None = None
     window: int = 41
     train_split: str = "train"
     val_split: str = "test"
+    augment: AugmentConfig = dataclasses.field(default_factory=AugmentConfig)
 
     def __post_init__(self):
         if self.window < 1:
             raise ValueError(f"data.window must be >= 1, got {self.window}")
+        if not isinstance(self.augment, AugmentConfig):
+            raise ValueError(f"data.augment must be an AugmentConfig, got {self.augment!r}")
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -160,7 +168,9 @@ class ExperimentConfig:
 
 
 def _plain(value):
-    """Dataclass fields -> JSON-able values (tuples become lists)."""
+    """Dataclass fields -> JSON-able values (tuples become lists, nested configs dicts)."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return _dataclass_dict(value)
     if isinstance(value, (tuple, list)):
         return [_plain(v) for v in value]
     if isinstance(value, dict):
@@ -200,8 +210,12 @@ def _build(cls: type, values: dict, where: str):
         raise ValueError(
             f"unknown config key(s) {', '.join(f'{where}.{k}' for k in unknown)} "
             f"for {cls.__name__} (known: {', '.join(sorted(names))})")
+    nested = {k: tp for k, tp in field_types(cls).items()
+              if isinstance(tp, type) and dataclasses.is_dataclass(tp)}  # e.g. data.augment
+    values = {k: _build(nested[k], v, f"{where}.{k}") if k in nested else _tupled(v)
+              for k, v in values.items()}
     try:
-        return cls(**{k: _tupled(v) for k, v in values.items()})
+        return cls(**values)
     except TypeError as err:
         raise ValueError(f"config section {where!r} ({cls.__name__}): {err}") from err
 
@@ -322,6 +336,7 @@ def apply_overrides(config: ExperimentConfig, overrides: dict[str, Any]) -> Expe
     change together without tripping the consistency checks half way."""
     top: dict[str, Any] = {}
     sections: dict[str, dict[str, Any]] = {}
+    nested: dict[tuple[str, str], dict[str, Any]] = {}
     names = {f.name for f in dataclasses.fields(config)}
     for key, value in overrides.items():
         head, _, rest = key.partition(".")
@@ -331,12 +346,27 @@ def apply_overrides(config: ExperimentConfig, overrides: dict[str, Any]) -> Expe
             top[head] = value
             continue
         section = getattr(config, head)
+        inner, _, leaf = rest.partition(".")  # a nested config: data.augment.mirror_prob
         fields = {f.name for f in dataclasses.fields(section)} if dataclasses.is_dataclass(
             section) else set()
-        if rest not in fields:
+        if inner not in fields:
             raise ValueError(f"unknown config key {key!r} ({type(section).__name__} has "
                              f"{', '.join(sorted(fields))})")
-        sections.setdefault(head, {})[rest] = value
+        if not leaf:
+            sections.setdefault(head, {})[inner] = value
+            continue
+        sub = getattr(section, inner)
+        sub_fields = ({f.name for f in dataclasses.fields(sub)} if dataclasses.is_dataclass(sub)
+                      else set())
+        if leaf not in sub_fields:
+            raise ValueError(
+                f"unknown config key {key!r} ("
+                + (f"{type(sub).__name__} has {', '.join(sorted(sub_fields))})" if sub_fields
+                   else f"{head}.{inner} has no fields)"))
+        nested.setdefault((head, inner), {})[leaf] = value
+    for (head, inner), values in nested.items():
+        base = sections.get(head, {}).get(inner, getattr(getattr(config, head), inner))
+        sections.setdefault(head, {})[inner] = dataclasses.replace(base, **values)
     for head, values in sections.items():
         top[head] = dataclasses.replace(getattr(config, head), **values)
     return dataclasses.replace(config, **top)

@@ -17,7 +17,8 @@ Pieces, each usable on its own:
 
 The loop resumes from the newest complete checkpoint in `workdir/checkpoints` (see
 bodiff_jax.checkpoint), draws windows with a seeded `WindowSampler` whose state is
-checkpointed, uses the key `fold_in(key_train, step)` at step `step`, and so gives bitwise the
+checkpointed (`train_sampler`: the training windows, augmented per config.data.augment),
+uses the key `fold_in(key_train, step)` at step `step`, and so gives bitwise the
 same parameters whether or not it was interrupted (on CPU). It writes `workdir/config.json`,
 `workdir/metrics.jsonl` and TensorBoard events under `workdir/tb/`; on resume the records after
 the resumed step (a killed run's) are dropped, so every step is logged once. A resume is
@@ -68,6 +69,7 @@ __all__ = [
     "maybe_initialize_distributed",
     "shard_batch",
     "train_and_evaluate",
+    "train_sampler",
 ]
 
 PyTree = Any
@@ -416,6 +418,17 @@ def _build_step_fns(loss_fn: LossFn, tc: TrainConfig, mesh: Mesh):
     return optimizer, step_fn, eval_fn
 
 
+def train_sampler(config: ExperimentConfig, split, batch_size: int,
+                  process_index: int = 0) -> WindowSampler:
+    """The training batches: windows of `split` with config.data.augment applied (off by
+    default: the windows as prepared). The sampler's state is (seed, batch index) and batch k
+    feeds step k, so the windows and their augmentation at a step are a pure function of the
+    training seed, the process and the step: a resumed run draws what it would have drawn."""
+    return WindowSampler(split, window=config.data.window, batch_size=batch_size,
+                         seed=config.train.seed + 7919 * process_index,
+                         augment=config.data.augment)
+
+
 def _step_key(config: ExperimentConfig) -> ExperimentConfig:
     """`config` with every field that cannot change the compiled step reset, so repeated runs
     (resume, demo, notebooks) reuse the compiled step instead of compiling it again."""
@@ -424,8 +437,8 @@ def _step_key(config: ExperimentConfig) -> ExperimentConfig:
             "ema_decay", "ema_warmup", "warmup_steps", "lr_schedule", "grad_clip", "compute_dtype")
     # num_steps is left out: the schedule's length is a traced argument of the step
     train = TrainConfig(**{k: getattr(tc, k) for k in keep})
-    return dataclasses.replace(config, name="", train=train,
-                               data=dataclasses.replace(config.data, root=None))
+    data = dataclasses.replace(config.data, root=None, augment=type(config.data.augment)())
+    return dataclasses.replace(config, name="", train=train, data=data)
 
 
 @functools.lru_cache(maxsize=4)
@@ -556,8 +569,7 @@ def _train_and_evaluate(config: ExperimentConfig, workdir: Path, *, loss_fn, ini
     key_init, key_train, key_eval = jax.random.split(jax.random.key(tc.seed), 3)
     train_split, val_split = splits if splits is not None else _open_splits(config)
     local_batch = tc.batch_size * jax.local_device_count()
-    sampler = WindowSampler(train_split, window=config.data.window, batch_size=local_batch,
-                            seed=tc.seed + 7919 * jax.process_index())
+    sampler = train_sampler(config, train_split, local_batch, jax.process_index())
 
     init = functools.partial(init_train_state, init_fn=init_fn, optimizer=optimizer)
     abstract = jax.eval_shape(init, key_init)

@@ -12,9 +12,11 @@ Every field of the config's dataclasses is an option `--<section>.<field>` (sect
 model, diffusion, data, train) with hyphens (`--train.time-budget-s`; the field's own name
 `--train.time_budget_s` is accepted too), parsed with the field's type: ints, floats, booleans
 (true/false), `none` for optional fields, choices for Literal fields, comma lists for tuples.
-`--data DIR` is `--data.root DIR`, `--quiet` is `--train.progress-bar false`. Before anything
-in --workdir is written, a workdir that holds checkpoints is checked against the config: a
-changed model, diffusion or data window is refused (exit status 2) instead of overwritten.
+Nested sections take one more dot (`--data.augment.mirror-prob 0.5`,
+`--data.augment.stretch 0.8,1.25`). `--data DIR` is `--data.root DIR`, `--quiet` is
+`--train.progress-bar false`. Before anything in --workdir is written, a workdir that holds
+checkpoints is checked against the config: a changed model, diffusion or data section (its
+window, its augmentation) is refused (exit status 2) instead of overwritten.
 `bodiff train --config X --help` lists them with X's values. A plain argparse parser built from
 the dataclass fields (rather than tyro) keeps the options flat and the model section typed by
 whichever model config the chosen experiment uses.
@@ -23,6 +25,7 @@ whichever model config the chosen experiment uses.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -80,12 +83,19 @@ def _add_field_options(parser: argparse.ArgumentParser, cfg) -> dict[str, object
     for section in SECTIONS:
         obj = getattr(cfg, section)
         group = parser.add_argument_group(f"{section} ({type(obj).__name__})")
-        for name, tp in config_lib.field_types(type(obj)).items():
-            dest = f"ovr__{section}__{name}"
+        fields = [(name, tp, getattr(obj, name))
+                  for name, tp in config_lib.field_types(type(obj)).items()]
+        while fields:
+            name, tp, value = fields.pop(0)
+            if dataclasses.is_dataclass(value):  # a nested config (data.augment): its fields
+                fields[:0] = [(f"{name}.{n}", t, getattr(value, n))
+                              for n, t in config_lib.field_types(type(value)).items()]
+                continue
+            dest = f"ovr__{section}__{name.replace('.', '__')}"
             types[dest] = tp
             flag = f"--{section}.{name.replace('_', '-')}"
             group.add_argument(flag, dest=dest, default=None,
-                               metavar="V", help=f"{_type_name(tp)} (now {getattr(obj, name)!r})")
+                               metavar="V", help=f"{_type_name(tp)} (now {value!r})")
             if "_" in name:  # the field's own spelling, accepted silently
                 group.add_argument(f"--{section}.{name}", dest=dest, default=argparse.SUPPRESS,
                                    help=argparse.SUPPRESS)
