@@ -12,6 +12,7 @@ import dataclasses
 import os
 
 from bodiff_jax.config import DataConfig, ExperimentConfig, TrainConfig
+from bodiff_jax.data.augment import AugmentConfig
 from bodiff_jax.diffusion.schedule import DiffusionConfig
 from bodiff_jax.models import AvatarPoserConfig, DiTConfig
 
@@ -19,6 +20,7 @@ __all__ = [
     "AVATARPOSER_LABELS",
     "AVATARPOSER_VARIANTS",
     "CPU_DIT_WIDTH",
+    "RECIPE_AUGMENT",
     "TINY_TEST_STEPS",
     "avatarposer_model",
     "bodiffusion_model",
@@ -28,6 +30,22 @@ __all__ = [
 
 TINY_TEST_STEPS = 2  # optimizer steps a model in --tiny-test mode
 CPU_DIT_WIDTH = 160
+# The recipe's training-window augmentation (experiment_config(augment=True)); off by default
+# until it is measured to help. Why these values:
+# - yaw: the task has no preferred heading (the sparse signal is in the world frame, and a
+#   user may face any way), so every heading about the vertical is as likely as another;
+# - mirror 0.5: left and right are equally likely (the SMPL skeleton is left/right symmetric
+#   to within a few millimetres), so half the windows are mirrored;
+# - stretch 0.8-1.25 (log-uniform, symmetric about 1): people do the same motion up to a
+#   quarter faster or slower; much wider would make gaits and gestures no one makes;
+# - tracker noise 5 mm, 1 deg: of the order of the jitter of consumer VR headsets and
+#   controllers (millimetres, about a degree), small beside the 5 cm errors of the models;
+# - dropouts in 0.1 of the windows, 3-12 frames (50-200 ms at 60 fps): brief losses of a
+#   controller (a hand leaving an inside-out headset's view), which the model should bridge
+#   rather than follow; rare enough that most windows stay clean.
+RECIPE_AUGMENT = AugmentConfig(yaw=True, mirror_prob=0.5, stretch=(0.8, 1.25),
+                               pos_noise_m=0.005, rot_noise_deg=1.0, dropout_prob=0.1,
+                               dropout_frames=(3, 12))
 
 
 def bodiffusion_model(*, size: str = "cpu", window: int = 41, tiny_test: bool = False):
@@ -108,7 +126,8 @@ def diffusion_config(*, size: str = "cpu", predict: str | None = None):
 def experiment_config(model, *, name: str, data_root: str | os.PathLike | None,
                       budget_s: float | None, size: str = "cpu", tiny_test: bool = False,
                       batch_size: int | None = None, lr: float | None = None, seed: int = 0,
-                      predict: str | None = None, train_steps: int | None = None):
+                      predict: str | None = None, train_steps: int | None = None,
+                      augment: bool | AugmentConfig = False):
     """A training config for a short, time-budgeted run.
 
     cpu: AdamW lr 1e-3, batch 64, warm-up (100 steps, at most a tenth of the budget's steps),
@@ -117,8 +136,15 @@ def experiment_config(model, *, name: str, data_root: str | os.PathLike | None,
     must forget its initialisation within a few hundred steps); paper size:
     lr 1e-4, batch 256. No periodic evaluation; one checkpoint at the end.
     tiny_test: TINY_TEST_STEPS steps of batch 4. train_steps: exactly that many steps, no
-    time budget.
+    time budget. augment: augment the training windows, True = RECIPE_AUGMENT, or an
+    AugmentConfig (default off: the windows as prepared).
     """
+    if augment is True:
+        augment = RECIPE_AUGMENT
+    elif augment is False or augment is None:
+        augment = AugmentConfig()
+    elif not isinstance(augment, AugmentConfig):
+        raise TypeError(f"augment must be a bool or an AugmentConfig, got {augment!r}")
     window = model.window
     if tiny_test:
         train = TrainConfig(lr=1e-3, lr_scale_by_devices=False, batch_size=batch_size or 4,
@@ -137,5 +163,5 @@ def experiment_config(model, *, name: str, data_root: str | os.PathLike | None,
     return ExperimentConfig(name=name, model=model,
                             diffusion=diffusion_config(size=size, predict=predict),
                             data=DataConfig(root=str(data_root) if data_root else None,
-                                            window=window),
+                                            window=window, augment=augment),
                             train=train)
