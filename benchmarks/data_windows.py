@@ -60,16 +60,20 @@ def main(argv: list[str] | None = None) -> int:
         configs = {
             "yaw": AugmentConfig(yaw=True),
             "yaw+mirror": AugmentConfig(yaw=True, mirror_prob=0.5),
+            # all of them: the recipe's (bodiff_jax.configs.recipes.RECIPE_AUGMENT)
             "all": AugmentConfig(yaw=True, mirror_prob=0.5, stretch=(0.8, 1.25),
                                  pos_noise_m=0.005, rot_noise_deg=1.0, dropout_prob=0.1),
         }
         for bs in args.batch_sizes:
             for name, aug in configs.items():
-                s = WindowSampler(split, window=args.window, batch_size=bs, seed=0,
-                                  in_memory=True, augment=aug)
-                rate, _ = bench(s, args.seconds)
-                print(f"{bs:>6} {'RAM+' + name:>8} {rate:>10.1f} {rate * bs:>11.0f} "
-                      f"{1e3 / rate:>9.2f}")
+                # mmap: what the training loop reads (train.train_sampler)
+                for in_memory in (False, True):
+                    s = WindowSampler(split, window=args.window, batch_size=bs, seed=0,
+                                      in_memory=in_memory, augment=aug)
+                    rate, _ = bench(s, args.seconds)
+                    where = ("RAM+" if in_memory else "mmap+") + name
+                    print(f"{bs:>6} {where:>8} {rate:>10.1f} {rate * bs:>11.0f} "
+                          f"{1e3 / rate:>9.2f}")
     import numpy as np
 
     n = max(args.batch_sizes) * args.window

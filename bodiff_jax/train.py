@@ -37,6 +37,7 @@ import os
 import sys
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -59,6 +60,7 @@ from bodiff_jax.inference import sample_sequence
 from bodiff_jax.losses import LossFn, make_loss_fn
 
 __all__ = [
+    "Prefetcher",
     "TrainState",
     "init_train_state",
     "make_init_fn",
@@ -429,6 +431,33 @@ def train_sampler(config: ExperimentConfig, split, batch_size: int,
                          augment=config.data.augment)
 
 
+class Prefetcher:
+    """The sampler's next batches drawn `depth` ahead in one background thread, so that the
+    host-side augmentation (tens of ms a batch of 64) runs while the device trains. The
+    batches and the sampler's state are those of `sampler.next()` (batch k is a pure function
+    of (seed, k); the state moves only when a batch is taken), so a checkpoint's data state
+    and a resumed run are the same with and without it."""
+
+    def __init__(self, sampler: WindowSampler, depth: int = 2):
+        self.sampler, self.depth = sampler, depth
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="bodiff-batches")
+        self._futures: dict[int, Any] = {}
+
+    def next(self) -> tuple[np.ndarray, ...]:
+        k = self.sampler.batch_index
+        for j in range(k, k + self.depth + 1):
+            if j not in self._futures:
+                self._futures[j] = self._pool.submit(self.sampler.batch, j)
+        for j in [j for j in self._futures if j < k]:  # (the sampler was moved back)
+            self._futures.pop(j).cancel()
+        out = self._futures.pop(k).result()
+        self.sampler.batch_index = k + 1
+        return out
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=True, cancel_futures=True)
+
+
 def _step_key(config: ExperimentConfig) -> ExperimentConfig:
     """`config` with every field that cannot change the compiled step reset, so repeated runs
     (resume, demo, notebooks) reuse the compiled step instead of compiling it again."""
@@ -645,9 +674,11 @@ def _train_and_evaluate(config: ExperimentConfig, workdir: Path, *, loss_fn, ini
     paused = 0.0  # seconds spent in evaluation / checkpointing since the last log
     saved_step = step if restored is not None else -1
     in_flight = None  # the previous step's metrics: at most one step runs ahead of the host
+    # augmented batches are made in a background thread while the device trains
+    batches = Prefetcher(sampler) if sampler.augment is not None else sampler
     try:
         while step < total_steps:
-            x0, sparse = sampler.next()
+            x0, sparse = batches.next()
             state, metrics = step_fn(state, key_train, shard_batch({"x0": x0, "sparse": sparse},
                                                                     mesh), schedule)
             if in_flight is not None:
@@ -717,6 +748,8 @@ def _train_and_evaluate(config: ExperimentConfig, workdir: Path, *, loss_fn, ini
         if saved_step != step:  # e.g. num_steps already reached on a resumed run
             _save_checked(store, step, state, config, sampler, restored)
     finally:
+        if batches is not sampler:
+            batches.close()
         bar.close()
         logger.close()
         store.close()

@@ -160,3 +160,20 @@ def test_command_line_sets_the_augmentation(capsys):
     with pytest.raises(SystemExit):
         train_cmd.main(["--config", "tiny", "--help"])
     assert "--data.augment.mirror-prob" in capsys.readouterr().out
+
+
+def test_prefetcher_gives_the_samplers_batches_and_state(split):
+    cfg = config(recipes.RECIPE_AUGMENT)
+    ref, sampler = train.train_sampler(cfg, split, 4), train.train_sampler(cfg, split, 4)
+    sampler.restore({"seed": sampler.seed, "batch_index": 2})
+    pre = train.Prefetcher(sampler, depth=2)
+    try:
+        for k in (2, 3, 4):
+            for x, y in zip(pre.next(), ref.batch(k), strict=True):
+                np.testing.assert_array_equal(x, y)
+            assert sampler.state() == {"seed": sampler.seed, "batch_index": k + 1}
+        sampler.restore({"seed": sampler.seed, "batch_index": 1})  # moved back: redrawn
+        for x, y in zip(pre.next(), ref.batch(1), strict=True):
+            np.testing.assert_array_equal(x, y)
+    finally:
+        pre.close()
