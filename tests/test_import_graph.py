@@ -188,6 +188,11 @@ MAY_IMPORT: dict[str, set[str]] = {
 }
 
 
+# One io module the config layer may import besides: the one that defines a config dataclass
+# of the data section (DataConfig.augment is a data.augment.AugmentConfig); it imports core only.
+CONFIG_MAY_IMPORT_IO = ("bodiff_jax.data.augment",)
+
+
 def group_of(module: str) -> str:
     """The group whose longest prefix names `module`."""
     best, found = -1, None
@@ -205,7 +210,8 @@ def test_every_import_goes_to_its_own_or_a_lower_layer():
     for module, deps in import_graph().items():
         group = group_of(module)
         bad += [f"{module} ({group}) imports {dep} ({group_of(dep)})" for dep in sorted(deps)
-                if group_of(dep) != group and group_of(dep) not in MAY_IMPORT[group]]
+                if group_of(dep) != group and group_of(dep) not in MAY_IMPORT[group]
+                and not (group == "config" and dep in CONFIG_MAY_IMPORT_IO)]
     assert not bad, "imports against the layers of docs/ARCHITECTURE.md:\n" + "\n".join(bad)
 
 
