@@ -63,8 +63,9 @@ class DataConfig:
     def __post_init__(self):
         if self.window < 1:
             raise ValueError(f"data.window must be >= 1, got {self.window}")
-        if not isinstance(self.augment, AugmentConfig):
-            raise ValueError(f"data.augment must be an AugmentConfig, got {self.augment!r}")
+        if not isinstance(self.augment, AugmentConfig):  # a bad config is a user error
+            raise ValueError(  # noqa: TRY004
+                f"data.augment must be an AugmentConfig, got {self.augment!r}")
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)

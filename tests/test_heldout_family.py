@@ -33,7 +33,7 @@ def test_heldout_family_runs_tiny_with_augmentation(tmp_path, monkeypatch, capsy
     table = (out / "table.md").read_text()
     assert "| " + " | ".join(heldout_family.HEADERS) + " |" in table
     rows = [line.split(" | ")[0].lstrip("| ") for line in table.splitlines()
-            if line.startswith("| AvatarPoser") or line.startswith("| BoDiffusion")]
+            if line.startswith(("| AvatarPoser", "| BoDiffusion"))]
     assert rows == ["AvatarPoser, new set (2 steps)",
                     "AvatarPoser, new set + augmentation (2 steps)",
                     "BoDiffusion, new set (2 steps)",
