@@ -17,7 +17,8 @@ Pieces, each usable on its own:
 
 The loop resumes from the newest complete checkpoint in `workdir/checkpoints` (see
 bodiff_jax.checkpoint), draws windows with a seeded `WindowSampler` whose state is
-checkpointed, uses the key `fold_in(key_train, step)` at step `step`, and so gives bitwise the
+checkpointed (`train_sampler`: the training windows, augmented per config.data.augment),
+uses the key `fold_in(key_train, step)` at step `step`, and so gives bitwise the
 same parameters whether or not it was interrupted (on CPU). It writes `workdir/config.json`,
 `workdir/metrics.jsonl` and TensorBoard events under `workdir/tb/`; on resume the records after
 the resumed step (a killed run's) are dropped, so every step is logged once. A resume is
@@ -36,6 +37,7 @@ import os
 import sys
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -58,6 +60,7 @@ from bodiff_jax.inference import sample_sequence
 from bodiff_jax.losses import LossFn, make_loss_fn
 
 __all__ = [
+    "Prefetcher",
     "TrainState",
     "init_train_state",
     "make_init_fn",
@@ -68,6 +71,7 @@ __all__ = [
     "maybe_initialize_distributed",
     "shard_batch",
     "train_and_evaluate",
+    "train_sampler",
 ]
 
 PyTree = Any
@@ -416,6 +420,44 @@ def _build_step_fns(loss_fn: LossFn, tc: TrainConfig, mesh: Mesh):
     return optimizer, step_fn, eval_fn
 
 
+def train_sampler(config: ExperimentConfig, split, batch_size: int,
+                  process_index: int = 0) -> WindowSampler:
+    """The training batches: windows of `split` with config.data.augment applied (off by
+    default: the windows as prepared). The sampler's state is (seed, batch index) and batch k
+    feeds step k, so the windows and their augmentation at a step are a pure function of the
+    training seed, the process and the step: a resumed run draws what it would have drawn."""
+    return WindowSampler(split, window=config.data.window, batch_size=batch_size,
+                         seed=config.train.seed + 7919 * process_index,
+                         augment=config.data.augment)
+
+
+class Prefetcher:
+    """The sampler's next batches drawn `depth` ahead in one background thread, so that the
+    host-side augmentation (tens of ms a batch of 64) runs while the device trains. The
+    batches and the sampler's state are those of `sampler.next()` (batch k is a pure function
+    of (seed, k); the state moves only when a batch is taken), so a checkpoint's data state
+    and a resumed run are the same with and without it."""
+
+    def __init__(self, sampler: WindowSampler, depth: int = 2):
+        self.sampler, self.depth = sampler, depth
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="bodiff-batches")
+        self._futures: dict[int, Any] = {}
+
+    def next(self) -> tuple[np.ndarray, ...]:
+        k = self.sampler.batch_index
+        for j in range(k, k + self.depth + 1):
+            if j not in self._futures:
+                self._futures[j] = self._pool.submit(self.sampler.batch, j)
+        for j in [j for j in self._futures if j < k]:  # (the sampler was moved back)
+            self._futures.pop(j).cancel()
+        out = self._futures.pop(k).result()
+        self.sampler.batch_index = k + 1
+        return out
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=True, cancel_futures=True)
+
+
 def _step_key(config: ExperimentConfig) -> ExperimentConfig:
     """`config` with every field that cannot change the compiled step reset, so repeated runs
     (resume, demo, notebooks) reuse the compiled step instead of compiling it again."""
@@ -424,8 +466,8 @@ def _step_key(config: ExperimentConfig) -> ExperimentConfig:
             "ema_decay", "ema_warmup", "warmup_steps", "lr_schedule", "grad_clip", "compute_dtype")
     # num_steps is left out: the schedule's length is a traced argument of the step
     train = TrainConfig(**{k: getattr(tc, k) for k in keep})
-    return dataclasses.replace(config, name="", train=train,
-                               data=dataclasses.replace(config.data, root=None))
+    data = dataclasses.replace(config.data, root=None, augment=type(config.data.augment)())
+    return dataclasses.replace(config, name="", train=train, data=data)
 
 
 @functools.lru_cache(maxsize=4)
@@ -556,8 +598,7 @@ def _train_and_evaluate(config: ExperimentConfig, workdir: Path, *, loss_fn, ini
     key_init, key_train, key_eval = jax.random.split(jax.random.key(tc.seed), 3)
     train_split, val_split = splits if splits is not None else _open_splits(config)
     local_batch = tc.batch_size * jax.local_device_count()
-    sampler = WindowSampler(train_split, window=config.data.window, batch_size=local_batch,
-                            seed=tc.seed + 7919 * jax.process_index())
+    sampler = train_sampler(config, train_split, local_batch, jax.process_index())
 
     init = functools.partial(init_train_state, init_fn=init_fn, optimizer=optimizer)
     abstract = jax.eval_shape(init, key_init)
@@ -633,9 +674,11 @@ def _train_and_evaluate(config: ExperimentConfig, workdir: Path, *, loss_fn, ini
     paused = 0.0  # seconds spent in evaluation / checkpointing since the last log
     saved_step = step if restored is not None else -1
     in_flight = None  # the previous step's metrics: at most one step runs ahead of the host
+    # augmented batches are made in a background thread while the device trains
+    batches = Prefetcher(sampler) if sampler.augment is not None else sampler
     try:
         while step < total_steps:
-            x0, sparse = sampler.next()
+            x0, sparse = batches.next()
             state, metrics = step_fn(state, key_train, shard_batch({"x0": x0, "sparse": sparse},
                                                                     mesh), schedule)
             if in_flight is not None:
@@ -705,6 +748,8 @@ def _train_and_evaluate(config: ExperimentConfig, workdir: Path, *, loss_fn, ini
         if saved_step != step:  # e.g. num_steps already reached on a resumed run
             _save_checked(store, step, state, config, sampler, restored)
     finally:
+        if batches is not sampler:
+            batches.close()
         bar.close()
         logger.close()
         store.close()
