@@ -82,6 +82,11 @@ class TrainConfig:
     AVX512-BF16 / AMX and on GPUs; on AVX2-only CPUs it is slower (benchmarks/README.md).
     eval_sample_frames > 0 also samples that many frames of one validation sequence with
     `eval_sample_steps` DDIM steps and logs its MPJPE (needs bodiff_jax.inference).
+    snapshot_at_s: training seconds (the clock above, also without a budget) at which the
+    state is saved to `workdir/snapshots/<mark>s/` (a checkpoint that
+    `checkpoint.load_inference_checkpoint` reads, with `snapshot.json`: mark, seconds, step,
+    lr), never pruned; positive, increasing, each <= time_budget_s when a budget is set.
+    Marks the run ends before reaching are saved with the final state (`reached: false`).
     """
 
     lr: float = 1e-5
@@ -108,6 +113,7 @@ class TrainConfig:
     time_budget_s: float | None = None
     progress_bar: bool = True
     compute_dtype: Literal["float32", "bfloat16"] = "float32"
+    snapshot_at_s: tuple[float, ...] = ()
 
     def __post_init__(self):
         positive = ("lr", "batch_size", "num_steps", "log_every", "keep_checkpoints")
@@ -131,6 +137,23 @@ class TrainConfig:
                              f"{self.compute_dtype!r}")
         if self.time_budget_s is not None and self.time_budget_s <= 0:
             raise ValueError(f"train.time_budget_s must be > 0 or None, got {self.time_budget_s}")
+        self._check_snapshot_marks()
+
+    def _check_snapshot_marks(self) -> None:
+        marks = self.snapshot_at_s
+        if not isinstance(marks, tuple):
+            raise ValueError(f"train.snapshot_at_s must be a tuple of seconds, got {marks!r}")
+        for i, mark in enumerate(marks):
+            if isinstance(mark, bool) or not isinstance(mark, (int, float)) or not (
+                    mark > 0 and mark < float("inf")):
+                raise ValueError(f"train.snapshot_at_s[{i}] must be a positive number of "
+                                 f"seconds, got {mark!r}")
+            if i and mark <= marks[i - 1]:
+                raise ValueError(f"train.snapshot_at_s must be increasing, got {marks!r} "
+                                 f"({mark!r} after {marks[i - 1]!r})")
+        if marks and self.time_budget_s is not None and marks[-1] > self.time_budget_s:
+            raise ValueError(f"train.snapshot_at_s: mark {marks[-1]!r} s is past "
+                             f"train.time_budget_s = {self.time_budget_s!r} s")
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)

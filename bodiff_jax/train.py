@@ -33,6 +33,7 @@ import dataclasses
 import functools
 import json
 import os
+import shutil
 import sys
 import time
 from collections.abc import Callable
@@ -372,6 +373,93 @@ class _BudgetPlan:
         return self.total_steps, warmup
 
 
+SNAPSHOTS_DIR = "snapshots"
+SNAPSHOT_JSON = "snapshot.json"
+
+
+def snapshot_name(mark: float) -> str:
+    """The folder name of a snapshot mark: 60 -> "60s", 2.5 -> "2.5s"."""
+    return f"{float(mark):g}s"
+
+
+def read_snapshot(path: str | os.PathLike) -> dict | None:
+    """The snapshot.json of `workdir/snapshots/<mark>s/` (None when there is none: not a
+    finished snapshot)."""
+    try:
+        return json.loads((Path(path) / SNAPSHOT_JSON).read_text())
+    except (OSError, ValueError):
+        return None
+
+
+class _Snapshots:
+    """train.snapshot_at_s: the state saved when the training clock first passes each mark.
+
+    The clock is the time budget's when there is one (the same seconds), else its own with
+    the same rules: it starts when the first step of this run has finished and stops while
+    evaluating, checkpointing and saving snapshots. A snapshot is a one-step checkpoint
+    store, `workdir/snapshots/<mark>s/<step>/`, plus `snapshot.json`, written in a scratch
+    folder and renamed into place (a kill leaves no half snapshot). On resume, a mark whose
+    snapshot was taken at or before the resumed step is kept (not saved again); one taken
+    after it (by a killed run, past its last checkpoint), or saved at a run's end before its
+    mark was reached, is replaced when its mark is passed again or the run ends. The
+    seconds are those of the run that saved the snapshot (a resumed run's clock, like its
+    time budget, starts again at 0; snapshot.json names the step the run started from)."""
+
+    def __init__(self, tc: TrainConfig, workdir: Path, step: int, lead: bool):
+        self.root = workdir / SNAPSHOTS_DIR
+        self.lead = lead
+        self.t0: float | None = None
+        self.paused = 0.0
+        self.started_at_step = step
+        self.pending = []
+        for mark in tc.snapshot_at_s:
+            meta = read_snapshot(self.root / snapshot_name(mark))
+            if (meta is None or int(meta.get("step", -1)) > step
+                    or not meta.get("reached", False)):
+                self.pending.append(float(mark))
+
+    def start(self, now: float) -> None:
+        self.t0, self.paused = now, 0.0
+
+    def pause(self, seconds: float) -> None:
+        self.paused += seconds
+
+    def elapsed(self, now: float) -> float:
+        return 0.0 if self.t0 is None else now - self.t0 - self.paused
+
+    def due(self, now: float) -> bool:
+        return bool(self.pending) and self.t0 is not None and self.elapsed(now) >= self.pending[0]
+
+    def save(self, marks: list[float], step: int, state, lr: float, seconds: float,
+             reached: bool, save_fn) -> float:
+        """Saves `state` as the snapshot of every mark in `marks`; returns the seconds spent."""
+        t0 = time.monotonic()
+        for mark in marks:
+            name = snapshot_name(mark)
+            final = self.root / name
+            tmp = self.root / f".{name}.tmp"
+            if self.lead:
+                self.root.mkdir(parents=True, exist_ok=True)
+                if tmp.exists():
+                    shutil.rmtree(tmp)
+            store = ckpt_lib.CheckpointStore(tmp, keep=1)
+            try:
+                save_fn(store, step, state)
+            finally:
+                store.close()
+            if self.lead:
+                fileio.write_json(tmp / SNAPSHOT_JSON, {
+                    "mark_s": mark, "train_s": round(seconds, 3), "step": int(step),
+                    "lr": lr, "reached": reached, "run_started_at_step": self.started_at_step,
+                    "checkpoint": str(int(step))})
+                fileio.replace_dir(tmp, final)
+                print(f"[train] snapshot {name}: step {step} after {seconds:.1f} s of "
+                      f"training{'' if reached else ' (the run ended before this mark)'} "
+                      f"-> {final}", flush=True)
+            self.pending.remove(mark)
+        return time.monotonic() - t0
+
+
 def _summary_line(tc: TrainConfig, step: int, total_steps: int,
                   warmup_steps: int, num_devices: int, plan: _BudgetPlan | None) -> str:
     """The run's last line: where it stopped, the lr it ended with, and any warning."""
@@ -620,6 +708,10 @@ def _train_and_evaluate(config: ExperimentConfig, workdir: Path, *, loss_fn, ini
 
     budget = tc.time_budget_s
     plan = _BudgetPlan(tc, step) if budget is not None else None
+    snaps = _Snapshots(tc, workdir, step, lead) if tc.snapshot_at_s else None
+
+    def save_snapshot(store, at_step, at_state):
+        _save_checked(store, at_step, at_state, config, sampler, restored)
     total_steps = tc.num_steps if plan is None else plan.total_steps
     warmup_steps = tc.warmup_steps
     schedule = jax.device_put(np.asarray([total_steps, warmup_steps], np.int32), replicated)
@@ -649,6 +741,8 @@ def _train_and_evaluate(config: ExperimentConfig, workdir: Path, *, loss_fn, ini
                 last_time, last_step = time.monotonic(), step
                 if plan is not None:
                     plan.start(last_time, step)
+                if snaps is not None:
+                    snaps.start(last_time)
                 if lead:
                     bar.write(f"[train] first step (with compilation) done "
                               f"{last_time - t_loop:.1f} s after the loop started"
@@ -668,6 +762,16 @@ def _train_and_evaluate(config: ExperimentConfig, workdir: Path, *, loss_fn, ini
                                   f"fits ~{total_steps} steps; lr schedule laid over "
                                   f"{total_steps} steps (warm-up {warmup_steps})")
                 out_of_time = plan.out_of_time(now)
+            if snaps is not None and snaps.due(time.monotonic()):
+                jax.block_until_ready(metrics)  # the seconds of finished steps
+                seconds = snaps.elapsed(time.monotonic())
+                lr = float(lr_at(tc, step - 1, total_steps, warmup_steps, num_devices))
+                spent = snaps.save([m for m in snaps.pending if m <= seconds], step, state,
+                                   lr, seconds, True, save_snapshot)
+                paused += spent  # saving stops the clocks, as checkpointing does
+                snaps.pause(spent)
+                if plan is not None:
+                    plan.pause(spent)
             final = step == total_steps
             if step % tc.log_every == 0 or final or out_of_time:
                 record = _mean_metrics(history)  # waits for the step: timing is honest
@@ -693,6 +797,8 @@ def _train_and_evaluate(config: ExperimentConfig, workdir: Path, *, loss_fn, ini
                 paused += time.monotonic() - t0  # steps/s counts training only
                 if plan is not None:
                     plan.pause(time.monotonic() - t0)
+                if snaps is not None:
+                    snaps.pause(time.monotonic() - t0)
             if (tc.ckpt_every and step % tc.ckpt_every == 0) or final or out_of_time:
                 t0 = time.monotonic()
                 _save_checked(store, step, state, config, sampler, restored)
@@ -700,10 +806,16 @@ def _train_and_evaluate(config: ExperimentConfig, workdir: Path, *, loss_fn, ini
                 paused += time.monotonic() - t0
                 if plan is not None:
                     plan.pause(time.monotonic() - t0)
+                if snaps is not None:
+                    snaps.pause(time.monotonic() - t0)
             if out_of_time:
                 break
         if saved_step != step:  # e.g. num_steps already reached on a resumed run
             _save_checked(store, step, state, config, sampler, restored)
+        if snaps is not None and snaps.pending:  # the run ended before these marks
+            lr = float(lr_at(tc, max(step - 1, 0), total_steps, warmup_steps, num_devices))
+            snaps.save(list(snaps.pending), step, state, lr,
+                       snaps.elapsed(time.monotonic()), False, save_snapshot)
     finally:
         bar.close()
         logger.close()
