@@ -22,21 +22,34 @@ from bodiff_jax import checkpoint as ckpt_lib
 from bodiff_jax import evaluate as E
 from bodiff_jax import machine
 from bodiff_jax import train as train_lib
+from bodiff_jax.configs import recipes
+from bodiff_jax.data import synthetic
+from bodiff_jax.data.prepare import prepare_dataset
 from bodiff_jax.data.splits import open_split
 from bodiff_jax.eval_report import EvalResult
 from bodiff_jax.metrics import metrics_markdown
 
 __all__ = [
+    "DEMO_EVAL_FRAMES",
+    "DEMO_FID_STEPS",
+    "demo_eval_options",
+    "demo_model_options",
+    "demo_models",
     "evaluate_model",
     "fid_extractor",
     "fmt",
+    "machine_facts",
     "machine_info",
     "published_markdown",
     "say",
     "simple_table",
+    "tiny_synthetic_data",
     "train_or_load",
     "training_output",
 ]
+
+DEMO_EVAL_FRAMES = 240  # `bodiff demo --eval-frames`: every synthetic test clip has as many
+DEMO_FID_STEPS = 150  # `bodiff demo --fid-steps`
 
 
 def say(msg: str, args=None) -> None:
@@ -204,3 +217,66 @@ def fmt(value, decimals: int = 2) -> str:
 def machine_info() -> str:
     """CPU model, cores, load and JAX backend (timings belong with the machine)."""
     return machine.describe()
+
+
+def machine_facts() -> dict[str, Any]:
+    """The machine as data: CPU model, whether it has AVX-512, the 1-minute load average and
+    `machine_info()`'s line (timings and time budgets belong with the machine)."""
+    flags: set[str] = set()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    flags = set(line.split(":", 1)[1].split())
+                    break
+    except OSError:
+        pass
+    return {"cpu": machine.cpu_model(), "avx512": any(f.startswith("avx512") for f in flags),
+            "load_1min": round(machine.load_average(), 2), "describe": machine_info()}
+
+
+# ---------------------------------------------------------------------------------------------
+# The demo's models, data and evaluation (shared with experiments/learning_curves.py)
+
+
+def demo_models(*, tiny_test: bool = False) -> dict[str, tuple[str, Any]]:
+    """The two models of `bodiff demo`: key -> (label, model config)."""
+    return {"bodiffusion": ("BoDiffusion", recipes.bodiffusion_model(tiny_test=tiny_test)),
+            "avatarposer": ("AvatarPoser", recipes.avatarposer_model("single_frame",
+                                                                     tiny_test=tiny_test))}
+
+
+def demo_eval_options(*, steps: int = 50, max_sequences: int | None = None,
+                      max_frames: int | None = DEMO_EVAL_FRAMES, fid: bool = True,
+                      fid_steps: int = DEMO_FID_STEPS, seed: int = 0,
+                      tiny_test: bool = False) -> E.EvalOptions:
+    """How `bodiff demo` evaluates: the official sampler, `steps` steps, the first
+    `max_frames` frames of each test clip (tiny_test: one 60-frame clip, 2 steps)."""
+    return E.EvalOptions(
+        steps=2 if tiny_test else steps, sampler="official",
+        max_sequences=1 if tiny_test else max_sequences,
+        max_frames=60 if tiny_test else (max_frames or None),
+        fid=fid, fid_steps=2 if tiny_test else fid_steps,
+        fid_max_train_windows=64 if tiny_test else 4000, seed=seed)
+
+
+def demo_model_options(options: E.EvalOptions, key: str, *, fit_trackers: bool = True,
+                       smooth_sigma: float = 0.0) -> E.EvalOptions:
+    """`options` for one demo model: for BoDiffusion the Gaussian filter of `smooth_sigma`
+    frames and the tracker fit (unless fit_trackers is off); neither for AvatarPoser (the
+    paper's protocol for it: no IK)."""
+    ours = key == "bodiffusion"
+    return dataclasses.replace(options, fit_trackers=fit_trackers and ours,
+                               smooth_sigma=smooth_sigma if ours else 0.0)
+
+
+def tiny_synthetic_data() -> Path:
+    """A toy synthetic set (3 train / 2 test sequences of ~2 s) in the cache, prepared: the
+    --tiny-test data of the demo and the experiment scripts."""
+    root = E.cache_dir() / "synthetic_demo_tiny"
+    config = synthetic.SyntheticConfig(min_seconds=1.6, max_seconds=2.0)
+    synthetic.ensure_default_set(num_train=3, num_test=2, config=config, root=root,
+                                 progress=True)
+    out = E.cache_dir() / "prepared" / "synthetic_demo_tiny"
+    prepare_dataset(root, "default", out, progress=False)
+    return out

@@ -90,21 +90,6 @@ class _Clock:
         print(f"[demo {self.elapsed():6.1f} s] {msg}", flush=True)
 
 
-def _tiny_synthetic_data(clock: _Clock) -> Path:
-    """A toy synthetic set (3 train / 2 test sequences of ~2 s) in the cache, prepared."""
-    from bodiff_jax import evaluate as E
-    from bodiff_jax.data import synthetic
-    from bodiff_jax.data.prepare import prepare_dataset
-
-    root = E.cache_dir() / "synthetic_demo_tiny"
-    config = synthetic.SyntheticConfig(min_seconds=1.6, max_seconds=2.0)
-    synthetic.ensure_default_set(num_train=3, num_test=2, config=config, root=root,
-                                 progress=True)
-    out = E.cache_dir() / "prepared" / "synthetic_demo_tiny"
-    prepare_dataset(root, "default", out, progress=False)
-    return out
-
-
 def _check_workdir(workdir: Path, expected_name: str) -> None:
     """Refuse to retrain over a training run the demo did not make."""
     cfg = workdir / "config.json"
@@ -169,16 +154,15 @@ def _main(argv: list[str] | None = None) -> int:
     else:
         clock.log("step 1/5: the synthetic motion set (generated and prepared on first use, "
                   "then cached)")
-        data = _tiny_synthetic_data(clock) if tiny else E.resolve_data_dir(None)
+        data = runs.tiny_synthetic_data() if tiny else E.resolve_data_dir(None)
     test = open_split(data, "test")
     clock.log(f"data ready: {data} ({len(open_split(data, 'train'))} train / {len(test)} "
               f"test sequences)")
 
     # 2-3. training -------------------------------------------------------------------------
     trained = {}
-    specs = [("bodiffusion", "BoDiffusion", recipes.bodiffusion_model(tiny_test=tiny)),
-             ("avatarposer", "AvatarPoser", recipes.avatarposer_model("single_frame",
-                                                                     tiny_test=tiny))]
+    specs = [(key, label, model)
+             for key, (label, model) in runs.demo_models(tiny_test=tiny).items()]
     for i, (key, label, model) in enumerate(specs):
         workdir = out / key
         _check_workdir(workdir, _DEMO_NAMES[key])
@@ -201,12 +185,9 @@ def _main(argv: list[str] | None = None) -> int:
             f" in {info['seconds']:.0f} s" if info.get("seconds") else " (reused)"))
 
     # 4. evaluation -------------------------------------------------------------------------
-    options = E.EvalOptions(
-        steps=2 if tiny else args.steps, sampler="official",
-        max_sequences=1 if tiny else args.eval_sequences,
-        max_frames=60 if tiny else (args.eval_frames or None),
-        fid=not args.no_fid, fid_steps=2 if tiny else args.fid_steps,
-        fid_max_train_windows=64 if tiny else 4000, seed=args.seed)
+    options = runs.demo_eval_options(steps=args.steps, max_sequences=args.eval_sequences,
+                                     max_frames=args.eval_frames, fid=not args.no_fid,
+                                     fid_steps=args.fid_steps, seed=args.seed, tiny_test=tiny)
     count = len(test) if options.max_sequences is None else min(len(test),
                                                                 options.max_sequences)
     crop = f", first {options.max_frames} frames each" if options.max_frames else ""
@@ -217,13 +198,12 @@ def _main(argv: list[str] | None = None) -> int:
     for key in ("bodiffusion", "avatarposer"):
         label, params, cfg, _ = trained[key]
         t0 = time.monotonic()
-        ours = key == "bodiffusion"  # the table's note says what is applied
-        fit = ours and not args.no_fit_trackers
-        smooth = args.smooth if ours else 0.0
+        # the tracker fit and the filter for BoDiffusion (the table's note says so)
         result = runs.evaluate_model(params, cfg, data,
-                                     dataclasses.replace(options, fit_trackers=fit,
-                                                         smooth_sigma=smooth), method=label,
-                                       extractor=extractor, keep_predictions=True)
+                                     runs.demo_model_options(
+                                         options, key, fit_trackers=not args.no_fit_trackers,
+                                         smooth_sigma=args.smooth),
+                                     method=label, extractor=extractor, keep_predictions=True)
         results.append(result)
         clock.log(f"{label}: MPJPE {result.overall['mpjpe_cm']:.2f} cm, jitter "
                   f"{result.overall['jitter_km_s3']:.2f} km/s^3 "
