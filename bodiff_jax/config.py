@@ -142,7 +142,8 @@ class TrainConfig:
     def _check_snapshot_marks(self) -> None:
         marks = self.snapshot_at_s
         if not isinstance(marks, tuple):
-            raise ValueError(f"train.snapshot_at_s must be a tuple of seconds, got {marks!r}")
+            raise ValueError(  # noqa: TRY004 - a bad config value is a user error
+                f"train.snapshot_at_s must be a tuple of seconds, got {marks!r}")
         for i, mark in enumerate(marks):
             if isinstance(mark, bool) or not isinstance(mark, (int, float)) or not (
                     mark > 0 and mark < float("inf")):

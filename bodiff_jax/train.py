@@ -24,6 +24,8 @@ the resumed step (a killed run's) are dropped, so every step is logged once. A r
 refused before anything is written when the checkpoint belongs to another experiment, and when
 every checkpoint step is damaged (unless `restart=True`); a loss or parameters that turn NaN /
 inf stop the run before they are saved; one run at a time holds `workdir/.bodiff-train.lock`.
+With train.snapshot_at_s, the state is also saved when the training clock first passes each
+mark, to `workdir/snapshots/<mark>s/` (never pruned; see `_Snapshots`).
 """
 
 from __future__ import annotations
@@ -814,8 +816,10 @@ def _train_and_evaluate(config: ExperimentConfig, workdir: Path, *, loss_fn, ini
             _save_checked(store, step, state, config, sampler, restored)
         if snaps is not None and snaps.pending:  # the run ended before these marks
             lr = float(lr_at(tc, max(step - 1, 0), total_steps, warmup_steps, num_devices))
-            snaps.save(list(snaps.pending), step, state, lr,
-                       snaps.elapsed(time.monotonic()), False, save_snapshot)
+            spent = snaps.save(list(snaps.pending), step, state, lr,
+                               snaps.elapsed(time.monotonic()), False, save_snapshot)
+            if plan is not None:  # the summary line's seconds are training seconds
+                plan.pause(spent)
     finally:
         bar.close()
         logger.close()

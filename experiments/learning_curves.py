@@ -1,6 +1,6 @@
 """Learning curves: the demo's two models after 1, 2.5, 5, 10 and 20 minutes of training.
 
-    python -m experiments.learning_curves                        # ~45 min on an idle 2-core CPU
+    python -m experiments.learning_curves                        # about an hour, idle 2 cores
     python -m experiments.learning_curves --marks 30 60 120      # quicker
     python -m experiments.learning_curves --evaluate-only        # evaluate the snapshots again
     python -m experiments.learning_curves --models bodiffusion   # one model
@@ -178,13 +178,15 @@ def _table(models: dict[str, dict]) -> str:
     return runs.simple_table(headers, rows)
 
 
-def plot_curves(models: dict[str, dict], path: Path, *, title: str) -> Path:
-    """learning_curves.png: one panel a metric of CURVES against training minutes (log x)."""
+def plot_curves(models: dict[str, dict], path: Path, *, marks, title: str) -> Path:
+    """learning_curves.png: one panel a metric of CURVES against training minutes (log x,
+    ticked at the marks)."""
     from bodiff_jax.viz import require_matplotlib
 
     require_matplotlib()
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
+    from matplotlib.ticker import NullFormatter
 
     fig = Figure(figsize=(10, 7.5), dpi=100)
     FigureCanvasAgg(fig)
@@ -200,6 +202,8 @@ def plot_curves(models: dict[str, dict], path: Path, *, title: str) -> Path:
             if gt:
                 ax.axhline(gt[0], color="gray", linestyle="--", label="ground truth")
         ax.set_xscale("log")
+        ax.set_xticks([m / 60.0 for m in marks], [f"{m / 60.0:.3g}" for m in marks])
+        ax.xaxis.set_minor_formatter(NullFormatter())
         ax.set_title(panel)
         ax.set_xlabel("training [min]")
         ax.grid(True, which="both", alpha=0.3)
@@ -289,7 +293,7 @@ def _main(args, argv: list[str]) -> int:
     text = (f"# Learning curves: BoDiffusion vs AvatarPoser\n\n{note}\n\n{_table(models)}\n"
             f"{cross_line}.\n")
     fileio.write_text(out / "table.md", text)
-    plot = plot_curves(models, out / "learning_curves.png",
+    plot = plot_curves(models, out / "learning_curves.png", marks=marks,
                        title="Learning curves, synthetic test split" if args.data is None
                        else "Learning curves")
     fileio.write_json(out / "results.json", results)

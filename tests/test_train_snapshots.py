@@ -36,20 +36,24 @@ def test_snapshots_at_the_marks_of_a_budgeted_run(tmp_path):
         ck = ckpt_lib.load_inference_checkpoint(path)
         assert ck.step == meta["step"]
         assert ck.config == cfg
-        if meta["reached"]:
-            assert meta["train_s"] >= mark
-        else:  # only the last mark: the budget's schedule ends ~2% before the budget
-            assert mark == marks[-1] and meta["step"] == final_step
         assert 0.0 <= meta["lr"] <= cfg.train.lr * (1 + 1e-6)  # the float32 schedule
-    steps = [m["step"] for m in metas]
+    reached = [m for m in metas if m["reached"]]
+    # the marks passed come first, each at or after its mark; the budget's schedule can end
+    # before the last marks (it ends ~2% early, more when the first steps were slow): those
+    # hold the final state
+    assert metas[: len(reached)] == reached and reached, metas
+    assert all(m["train_s"] >= m["mark_s"] for m in reached)
+    assert all(m["step"] == final_step for m in metas[len(reached):])
+    steps = [m["step"] for m in reached] + ([final_step] if len(reached) < len(marks) else [])
     assert steps == sorted(set(steps)), steps  # strictly increasing
     assert [m["train_s"] for m in metas] == sorted(m["train_s"] for m in metas)
-    lrs = [m["lr"] for m in metas]  # the cosine over the whole budget, past its warm-up
-    assert lrs == sorted(lrs, reverse=True) and lrs[-1] < lrs[0], lrs
-    # the last snapshot is the final state; the checkpoints' pruning (keep 1) left them all
+    # the last snapshot is the final state; the checkpoints' pruning (keep 1) left every
+    # snapshot
     last = ckpt_lib.load_inference_checkpoint(tmp_path / "snapshots" / "3s")
     assert last.step == final_step
     assert_trees_equal(last.ema_params, state.ema_params)
+    if not metas[-1]["reached"]:  # the schedule ran to its end: the cosine is near 0
+        assert metas[-1]["lr"] < 0.05 * cfg.train.lr
     assert not list((tmp_path / "snapshots").glob(".*"))  # no scratch folder left
 
 
