@@ -132,6 +132,7 @@ def _train(key: str, label: str, cfg, workdir: Path, args) -> dict[str, Any] | N
 def _evaluate(key: str, label: str, workdir: Path, marks, data: Path, options, args
               ) -> list[dict[str, Any]]:
     rows = []
+    options = _model_options(options, key, args)
     for mark in marks:
         path = _snapshot_dir(workdir, mark)
         meta = train_lib.read_snapshot(path)
@@ -140,11 +141,8 @@ def _evaluate(key: str, label: str, workdir: Path, marks, data: Path, options, a
             continue
         params, cfg, _ = E.load_model(path)
         t0 = time.monotonic()
-        result = runs.evaluate_model(params, cfg, data,
-                                     runs.demo_model_options(
-                                         options, key, fit_trackers=not args.no_fit_trackers,
-                                         smooth_sigma=args.smooth),
-                                     method=label, progress=not args.quiet)
+        result = runs.evaluate_model(params, cfg, data, options, method=label,
+                                     progress=not args.quiet)
         row = {"mark_s": mark, "train_s": meta["train_s"], "step": meta["step"],
                "lr": meta["lr"], "reached": meta["reached"], "eval_s":
                round(time.monotonic() - t0, 1), **{k: result.overall[k] for k in TABLE_METRICS}}
@@ -153,6 +151,11 @@ def _evaluate(key: str, label: str, workdir: Path, marks, data: Path, options, a
                  f"{row['mpjpe_cm']:.2f} cm, H-PE {row['hand_pe_cm']:.2f} cm, jitter "
                  f"{row['jitter_km_s3']:.2f} km/s^3 ({row['eval_s']:.0f} s)", args)
     return rows
+
+
+def _model_options(options, key: str, args):
+    return runs.demo_model_options(options, key, fit_trackers=not args.no_fit_trackers,
+                                   smooth_sigma=args.smooth)
 
 
 def curves_cross(models: dict[str, dict]) -> float | None:
@@ -266,7 +269,7 @@ def _main(args, argv: list[str]) -> int:
         label = specs[key][0]
         rows = _evaluate(key, label, out / key, marks, data, options, args)
         models[key] = {"label": label, "workdir": str(out / key), "train": trained.get(key),
-                       "snapshots": rows}
+                       "eval_options": _model_options(options, key, args), "snapshots": rows}
         fileio.write_json(out / "results.json", results)  # so far (a long run)
     if not any(m["snapshots"] for m in models.values()):
         raise UserError(f"{out}: no snapshot to evaluate (train first: without "

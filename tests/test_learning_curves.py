@@ -29,6 +29,9 @@ def test_learning_curves_tiny_end_to_end(tmp_path, monkeypatch, capsys):
             assert r["mpjpe_cm"] > 0 and r["gt_jitter_km_s3"] > 0
             assert set(lc.TABLE_METRICS) <= set(r)
         assert entry["train"]["steps"] == rows[1]["step"]  # the last snapshot: the final state
+    bod, ap = (results["models"][k]["eval_options"] for k in ("bodiffusion", "avatarposer"))
+    assert bod["fit_trackers"] and bod["smooth_sigma"] == lc.DEFAULT_SMOOTH_SIGMA > 0
+    assert not ap["fit_trackers"] and ap["smooth_sigma"] == 0  # as `bodiff demo` evaluates
     for key in ("machine_start", "machine_end"):
         assert isinstance(results[key]["avx512"], bool) and results[key]["cpu"]
     table = (out / "table.md").read_text()
