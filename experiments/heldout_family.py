@@ -39,6 +39,7 @@ import dataclasses
 import sys
 from pathlib import Path
 
+from bodiff_jax.commands._common import DEFAULT_SMOOTH_SIGMA
 from bodiff_jax import runs
 from bodiff_jax.configs import recipes
 from bodiff_jax.data import synthetic
@@ -134,8 +135,12 @@ def main(argv: list[str] | None = None) -> int:
     for tag, data, evals in sets:
         for label, (params, cfg, info) in _train(args, out, data, tag).items():
             res = {"train": info}
+            key = {lab: k for k, lab in MODELS}[label]
+            # as the demo evaluates: BoDiffusion with its filter and the tracker fit
+            model_options = runs.demo_model_options(options, key,
+                                                    smooth_sigma=DEFAULT_SMOOTH_SIGMA)
             for name, where, split in evals:
-                r = runs.evaluate_model(params, cfg, where, options, method=label,
+                r = runs.evaluate_model(params, cfg, where, model_options, method=label,
                                         split=split, progress=not args.quiet)
                 res[name] = {k: r.overall[k] for k in (*METRICS, "num_sequences")}
                 runs.say(f"[{SETS[tag][0]}] {label} on {name}: MPJPE "
@@ -154,7 +159,8 @@ def main(argv: list[str] | None = None) -> int:
     sections = [
         f"Held-out family `{args.family}` (never in training); test = the new set's test split, "
         f"heldout = its `heldout` split ({crop}; BoDiffusion: {options.sampler} sampler, "
-        f"{options.steps} steps); {how}"
+        f"{options.steps} steps, then a {DEFAULT_SMOOTH_SIGMA:g}-frame filter and the tracker fit, "
+        f"as in the demo); {how}"
         + (f"; augmentation: {_describe(recipes.RECIPE_AUGMENT)}" if args.augment else "")
         + f". Machine: {runs.machine_info()}."
         + (" (TINY TEST: numbers mean nothing)" if args.tiny_test else ""),
