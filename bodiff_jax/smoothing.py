@@ -27,7 +27,9 @@ import numpy as np
 
 from bodiff_jax import rotations
 
-__all__ = ["gaussian_kernel", "smooth_rotations"]
+__all__ = ["DEFAULT_SIGMA", "gaussian_kernel", "smooth_rotations"]
+
+DEFAULT_SIGMA = 1.0  # frames: the default where smoothing is on (measured above)
 
 
 def gaussian_kernel(sigma: float) -> np.ndarray:

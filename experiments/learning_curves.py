@@ -42,7 +42,7 @@ from typing import Any
 from bodiff_jax import evaluate as E
 from bodiff_jax import fileio, runs
 from bodiff_jax import train as train_lib
-from bodiff_jax.commands._common import DEFAULT_SMOOTH_SIGMA
+from bodiff_jax.smoothing import DEFAULT_SIGMA as DEFAULT_SMOOTH_SIGMA
 from bodiff_jax.configs import recipes
 from bodiff_jax.errors import UserError
 

@@ -24,6 +24,7 @@ from typing import Any, NamedTuple
 
 # The sampler names, from the one place that defines them.
 from bodiff_jax.diffusion.sampler import SAMPLERS
+from bodiff_jax import smoothing
 from bodiff_jax.errors import UserError
 
 WEIGHT_SUFFIXES = (".pt", ".pth", ".bin", ".ckpt", ".npz")
@@ -179,7 +180,7 @@ def fit_trackers_for(choice: str, model) -> bool:
     return model.kind != "official" and models.is_denoiser(model.config.model)
 
 
-DEFAULT_SMOOTH_SIGMA = 1.0  # frames; measured in bodiff_jax/smoothing.py's docstring
+DEFAULT_SMOOTH_SIGMA = smoothing.DEFAULT_SIGMA  # frames (measured in bodiff_jax.smoothing)
 
 
 def smooth_sigma_for(choice: str, model) -> float:
