@@ -326,7 +326,11 @@ def _sample_mpjpe(config: ExperimentConfig, params, split, key, frames: int, ste
 
 
 MEASURE_STEPS = 20  # steps a time budget times before it fixes its schedule
-MIN_STEPS = 100  # a run shorter than this is reported as too short to train a model
+# fractions of the budget at which the schedule's length is measured again, from the steps
+# since the previous estimate (the first steps after compilation run slower than the rest:
+# measured on the demo's BoDiffusion, 5.5 steps/s over the first 20 against 6.5 later, so a
+# single early estimate ended a 1,200 s run after ~1,030 s)
+REESTIMATE_AT = (0.1, 0.3)
 
 
 class _BudgetPlan:
@@ -335,19 +339,24 @@ class _BudgetPlan:
     The clock starts when the first step of this run has finished (data ready, step
     compiled) and stops during evaluation and checkpointing. After MEASURE_STEPS steps (or a
     tenth of the budget, whichever comes first) the measured step time gives the number of
-    steps that fit (capped at num_steps); the lr schedule is then laid over that many steps
-    for the rest of the run, its warm-up shortened to at most a tenth of them. Until then the
-    schedule is the configured one (num_steps, warmup_steps)."""
+    steps that fit (capped at num_steps); the lr schedule is then laid over that many steps,
+    its warm-up shortened to at most a tenth of them. At the fractions REESTIMATE_AT of the
+    budget the steps that fit are estimated again from the step time since the previous
+    estimate (the warm-up stays as first fixed), so the schedule ends at the budget. Until
+    the first estimate the schedule is the configured one (num_steps, warmup_steps)."""
 
     def __init__(self, tc: TrainConfig, step: int):
         self.tc = tc
         self.budget = float(tc.time_budget_s)
         self.total_steps = tc.num_steps
+        self.warmup_steps = tc.warmup_steps
         self.t0: float | None = None
         self.step0 = step
         self.paused = 0.0
         self.step_s: float | None = None
         self.estimated = False
+        self.estimates = 0  # how many times the schedule was fixed
+        self.last: tuple[float, int] | None = None  # (elapsed, step) of the last estimate
 
     def start(self, now: float, step: int) -> None:
         self.t0, self.step0, self.paused = now, step, 0.0
@@ -362,21 +371,31 @@ class _BudgetPlan:
         return self.t0 is not None and self.elapsed(now) >= self.budget
 
     def wants_estimate(self, now: float, step: int) -> bool:
-        if self.estimated or self.t0 is None or step <= self.step0:
+        if self.t0 is None or step <= self.step0:
             return False
-        return (step - self.step0 >= MEASURE_STEPS
-                or self.elapsed(now) >= 0.1 * self.budget)
+        if not self.estimated:
+            return (step - self.step0 >= MEASURE_STEPS
+                    or self.elapsed(now) >= 0.1 * self.budget)
+        k = self.estimates - 1  # re-estimates done so far
+        return (k < len(REESTIMATE_AT) and step > self.last[1]
+                and self.elapsed(now) >= REESTIMATE_AT[k] * self.budget)
 
     def estimate(self, now: float, step: int) -> tuple[int, int]:
-        """(total_steps, warmup_steps) of the schedule, fixed from here on."""
-        self.estimated = True
+        """(total_steps, warmup_steps) of the schedule from here on."""
         elapsed = self.elapsed(now)
-        self.step_s = elapsed / (step - self.step0)
+        if self.last is None:
+            self.step_s = elapsed / (step - self.step0)
+        else:  # the rate since the previous estimate: past the slow first steps
+            self.step_s = (elapsed - self.last[0]) / max(step - self.last[1], 1)
         left = max(self.budget - elapsed, 0.0)
         fits = step + int(0.98 * left / self.step_s)  # 2% slack: the run ends on its schedule
         self.total_steps = max(step, min(self.tc.num_steps, fits))
-        warmup = min(self.tc.warmup_steps, -(-self.total_steps // 10))
-        return self.total_steps, warmup
+        if not self.estimated:
+            self.warmup_steps = min(self.tc.warmup_steps, -(-self.total_steps // 10))
+        self.estimated = True
+        self.estimates += 1
+        self.last = (elapsed, step)
+        return self.total_steps, self.warmup_steps
 
 
 SNAPSHOTS_DIR = "snapshots"
@@ -803,8 +822,9 @@ def _train_and_evaluate(config: ExperimentConfig, workdir: Path, *, loss_fn, ini
                     bar.total = total_steps
                     bar.refresh()
                     if lead:
-                        bar.write(f"[train] {plan.step_s * 1e3:.0f} ms a step: the budget "
-                                  f"fits ~{total_steps} steps; lr schedule laid over "
+                        again = " (measured again)" if plan.estimates > 1 else ""
+                        bar.write(f"[train] {plan.step_s * 1e3:.0f} ms a step{again}: the "
+                                  f"budget fits ~{total_steps} steps; lr schedule laid over "
                                   f"{total_steps} steps (warm-up {warmup_steps})")
                 out_of_time = plan.out_of_time(now)
             if snaps is not None and snaps.due(time.monotonic()):

@@ -448,3 +448,26 @@ def test_bfloat16_compute_keeps_float32_master_weights():
     assert np.isfinite(l16) and l16 != l32  # bf16 GEMMs ran, and agree to bf16 precision
     np.testing.assert_allclose(l16, l32, rtol=3e-2)
     np.testing.assert_allclose(g16, g32, rtol=1e-1)
+
+
+def test_budget_plan_measures_the_step_time_again():
+    """A run whose first steps are slow: the later estimates use the steady rate, so the
+    schedule ends near the budget (one early estimate would end it far too soon)."""
+    tc = TrainConfig(time_budget_s=100.0, num_steps=10**6, warmup_steps=50)
+    plan = train._BudgetPlan(tc, 0)
+    plan.start(0.0, 0)
+    now, step = 0.0, 0
+    first = None
+    while not plan.out_of_time(now) and step < plan.total_steps:
+        step += 1
+        now += 0.5 if step <= 20 else 0.1  # 20 slow steps, then 10 steps/s
+        if plan.wants_estimate(now, step):
+            total, warm = plan.estimate(now, step)
+            first = first or (total, warm)
+    assert first == (20 + int(0.98 * 90 / 0.5), 20)  # the slow steps alone: 196, warm-up 1/10
+    assert plan.estimates == 1 + len(train.REESTIMATE_AT)
+    # steady 0.1 s a step after 10 s: ~900 steps fit in the remaining 90 s
+    assert 0.95 * 920 < plan.total_steps <= 920
+    assert plan.warmup_steps == 20  # the warm-up stays as first fixed
+    assert step == plan.total_steps  # the schedule, not the clock, ended the run
+    assert now >= 0.95 * tc.time_budget_s
