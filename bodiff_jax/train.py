@@ -328,8 +328,8 @@ def _sample_mpjpe(config: ExperimentConfig, params, split, key, frames: int, ste
 MEASURE_STEPS = 20  # steps a time budget times before it fixes its schedule
 # fractions of the budget at which the schedule's length is measured again, from the steps
 # since the previous estimate (the first steps after compilation run slower than the rest:
-# measured on the demo's BoDiffusion, 5.5 steps/s over the first 20 against 6.5 later, so a
-# single early estimate ended a 1,200 s run after ~1,030 s)
+# measured on the demo's BoDiffusion, 5.7 steps/s over the first 20 against 6.3 over the run, so a
+# single early estimate ended a 1,200 s run after 1,050 s)
 REESTIMATE_AT = (0.1, 0.3)
 
 
