@@ -23,12 +23,12 @@ def test_scanned_gradient_equals_unrolled_gradient():
     weights = jnp.asarray(np.random.default_rng(1).normal(size=(3, 9, 22, 12)), jnp.float32)
 
     def loss(p, run_blocks):
-        orig = dit.run_blocks
-        dit.run_blocks = run_blocks
+        orig, orig_depth = dit.run_blocks, dit.SCAN_MIN_DEPTH
+        dit.run_blocks, dit.SCAN_MIN_DEPTH = run_blocks, 1  # depth 3: through run_blocks
         try:
             return jnp.sum(weights * denoise(p, cfg, x_t, t, sparse))
         finally:
-            dit.run_blocks = orig
+            dit.run_blocks, dit.SCAN_MIN_DEPTH = orig, orig_depth
 
     unrolled = jax.jit(jax.value_and_grad(lambda p: loss(p, dit._blocks_unrolled)))
     scanned = jax.jit(jax.value_and_grad(lambda p: loss(p, dit.run_blocks)))
@@ -43,7 +43,8 @@ def test_scanned_gradient_equals_unrolled_gradient():
     assert float(jnp.abs(g1["blocks"]["2"]["mlp"]["fc2"]["kernel"]).sum()) > 0
 
 
-def test_forward_equals_scanned_forward():
+def test_forward_equals_scanned_forward(monkeypatch):
+    monkeypatch.setattr(dit, "SCAN_MIN_DEPTH", 1)  # depth 2 through run_blocks
     cfg = DiTConfig(width=32, depth=2, heads=2, window=7)
     params = init_params(jax.random.key(1), cfg)
     x_t, t, sparse = _inputs(cfg, b=2, seed=3)
@@ -51,3 +52,18 @@ def test_forward_equals_scanned_forward():
     # the differentiated path's primal output (the scan) equals the plain forward
     out_vjp, _ = jax.vjp(lambda p: denoise(p, cfg, x_t, t, sparse), params)
     np.testing.assert_allclose(np.asarray(out_vjp), np.asarray(out), rtol=1e-5, atol=1e-6)
+
+
+def test_shallow_stack_is_not_scanned(monkeypatch):
+    """Below SCAN_MIN_DEPTH the gradient program has no loop; from it on it has one."""
+    cfg = DiTConfig(width=16, depth=2, heads=2, window=5)
+    params = init_params(jax.random.key(2), cfg)
+    x_t, t, sparse = _inputs(cfg, b=1, seed=4)
+
+    def hlo(min_depth):
+        monkeypatch.setattr(dit, "SCAN_MIN_DEPTH", min_depth)
+        f = jax.grad(lambda p: jnp.sum(denoise(p, cfg, x_t, t, sparse)))
+        return jax.jit(f).lower(params).as_text()
+
+    assert "while" not in hlo(3)
+    assert "while" in hlo(2)

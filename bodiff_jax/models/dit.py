@@ -276,6 +276,14 @@ def _blocks_scanned(stack: dict, h: jax.Array, mods: jax.Array, heads: int) -> j
     return jax.lax.scan(body, h, (stack, mods))[0]
 
 
+# The block stack is differentiated as a scan from this depth on (`run_blocks`); below it the
+# unrolled loop is faster also under differentiation. Measured with benchmarks/block_stack.py
+# (one training step, batch 64, A/B in one process, AMD EPYC idle): depth 2 x 160: 128.6 ms
+# unrolled vs 148.0 scanned; depth 4: 214.7 vs 247.3; the official depth 12: the scan's
+# gradient costs 4.3x the forward against 6.2x unrolled (benchmarks/README.md).
+SCAN_MIN_DEPTH = 6
+
+
 @functools.partial(jax.custom_vjp, nondiff_argnums=(3,))
 def run_blocks(stack: dict, h: jax.Array, mods: jax.Array, heads: int) -> jax.Array:
     """The block stack: an unrolled loop when only evaluated, a `lax.scan` when differentiated.
@@ -349,10 +357,15 @@ class DiT(nnx.Module):
             h = h + jnp.asarray(sincos_pos_embed(w, cfg.width))  # (W, D) fixed table
         t = jnp.reshape(t, (-1,))  # (B,) or (1,): a shared t computes the adaLN once
         block_mods, final_mods = self.time_conditioning(t)  # (B|1, depth, 6, D)
-        stack = jax.tree.map(
-            lambda *a: jnp.stack(a), *(self.blocks[str(i)].weights() for i in range(cfg.depth))
-        )  # (depth, ...) leaves: a free view when only evaluated (XLA slices it back)
-        h = run_blocks(stack, h, jnp.swapaxes(block_mods, 0, 1), cfg.heads)  # (B, W, D)
+        weights = [self.blocks[str(i)].weights() for i in range(cfg.depth)]
+        mods = jnp.swapaxes(block_mods, 0, 1)  # (depth, B|1, 6, D)
+        if cfg.depth >= SCAN_MIN_DEPTH:
+            stack = jax.tree.map(lambda *a: jnp.stack(a), *weights)
+            # (depth, ...) leaves: a free view when only evaluated (XLA slices it back)
+            h = run_blocks(stack, h, mods, cfg.heads)  # (B, W, D)
+        else:  # shallow stacks: the plain loop is faster, evaluated or differentiated
+            for i, p in enumerate(weights):
+                h = block_forward(p, h, mods[i], cfg.heads)
         if final_mods is not None:
             h = modulate(layer_norm(h), final_mods[:, None, 0], final_mods[:, None, 1])
         out = self.output_proj(h).reshape(b, w, cfg.num_joints, cfg.in_channels)  # (B, W, J, 24)
