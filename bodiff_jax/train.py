@@ -326,6 +326,7 @@ def _sample_mpjpe(config: ExperimentConfig, params, split, key, frames: int, ste
 
 
 MEASURE_STEPS = 20  # steps a time budget times before it fixes its schedule
+MIN_STEPS = 100  # a run shorter than this is reported as too short to train a model
 # fractions of the budget at which the schedule's length is measured again, from the steps
 # since the previous estimate (the first steps after compilation run slower than the rest:
 # measured on the demo's BoDiffusion, 5.7 steps/s over the first 20 against 6.3 over the run, so a

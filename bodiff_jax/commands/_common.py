@@ -167,7 +167,7 @@ def sampling_options(*, steps: int = 50, stride: bool = True) -> argparse.Argume
         g.add_argument("--smooth", default="auto", metavar="SIGMA",
                        help="before the tracker fit, a Gaussian filter over frames of width "
                             "SIGMA frames (0 = off; bodiff_jax.smoothing); auto: 1 for "
-                            f"diffusion models trained here, 0 otherwise (default: %(default)s)")
+                            "diffusion models trained here, 0 otherwise (default: %(default)s)")
     return p
 
 
