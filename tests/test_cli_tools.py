@@ -389,6 +389,9 @@ def test_lsl_one_sample_a_frame(tmp_path):
         deadline = time.monotonic() + 20
         while "open" not in holder and time.monotonic() < deadline:
             time.sleep(0.05)
+        # the outlet must see the inlet too before the first push (else that sample is lost
+        # under load: seen as 3 of 4 at a load average of 3-8)
+        self._outlet.wait_for_consumers(timeout=20)
         time.sleep(0.3)
 
     thread = threading.Thread(target=receive, daemon=True)

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from bodiff_jax import evaluate as E
-from bodiff_jax import fid, kinematics, skeleton
+from bodiff_jax import fid, kinematics, skeleton, smoothing
 from bodiff_jax.data import synthetic
 from bodiff_jax.data.prepare import prepare_dataset
 from bodiff_jax.data.splits import open_split
@@ -143,10 +143,10 @@ def test_evaluate_checkpoint_writes_metrics(checkpoint, data, tmp_path):
     cached = list((E.cache_dir() / "fid").glob("extractor_*.npz"))
     assert len(cached) == 1
     result = E.evaluate_checkpoint(checkpoint, data, options=E.EvalOptions(
-        steps=2, max_sequences=1, max_frames=60, fid_steps=2, fit_trackers=True),
-        out_dir=tmp_path / "e2",
-        progress=False)
-    # same extractor; the command fits the trackers by default for a model trained here
+        steps=2, max_sequences=1, max_frames=60, fid_steps=2, fit_trackers=True,
+        smooth_sigma=smoothing.DEFAULT_SIGMA), out_dir=tmp_path / "e2", progress=False)
+    # same extractor; the command smooths and fits the trackers by default for a model
+    # trained here
     assert result.overall["fid"] == pytest.approx(overall["fid"], rel=1e-5)
 
 
@@ -186,7 +186,7 @@ def test_bad_inputs_are_named(checkpoint, tmp_path, capsys):
     assert scmd.main(["--checkpoint", str(checkpoint), "--input",
                       str(tmp_path / "bad.npy")]) == 2
     err = capsys.readouterr().err
-    assert "bad.npy" in err and "(T, 54)" in err
+    assert "bad.npy" in err and "(T >= 1, 54)" in err and "(10, 53)" in err
     assert ecmd.main(["--checkpoint", str(tmp_path / "nothing"), "--quiet"]) == 2
     assert "nothing" in capsys.readouterr().err
     with pytest.raises(ValueError, match="max_frames"):

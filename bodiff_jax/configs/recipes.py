@@ -30,8 +30,11 @@ __all__ = [
 
 TINY_TEST_STEPS = 2  # optimizer steps a model in --tiny-test mode
 CPU_DIT_WIDTH = 160
-# The recipe's training-window augmentation (experiment_config(augment=True)); off by default
-# until it is measured to help. Why these values:
+# The recipe's training-window augmentation (experiment_config(augment=True)); off by default.
+# Measured (docs/synthetic_data.md, 150 s a model, sit_stand held out, AMD EPYC idle): it
+# helps BoDiffusion (test MPJPE 5.04 -> 4.73 cm, held-out 5.17 -> 4.78) and hurts AvatarPoser
+# (5.45 -> 6.00; the host-side work also cost it 12% of its steps), one run each: not yet a
+# default for the demo, where both models get the same recipe. Why these values:
 # - yaw: the task has no preferred heading (the sparse signal is in the world frame, and a
 #   user may face any way), so every heading about the vertical is as likely as another;
 # - mirror 0.5: left and right are equally likely (the SMPL skeleton is left/right symmetric
@@ -138,6 +141,16 @@ def experiment_config(model, *, name: str, data_root: str | os.PathLike | None,
     tiny_test: TINY_TEST_STEPS steps of batch 4. train_steps: exactly that many steps, no
     time budget. augment: augment the training windows, True = RECIPE_AUGMENT, or an
     AugmentConfig (default off: the windows as prepared).
+
+    What the levers gave at the CPU size (2-core AMD EPYC, synthetic test split, 40 clips):
+    the prediction target and the variance: see diffusion_config (x0 with a fixed variance
+    wins); training time (docs/learning_curves.md): BoDiffusion MPJPE 5.66 / 4.69 / 4.31 /
+    4.09 / 4.09 cm after 1 / 2.5 / 5 / 10 / 17.5 min, ahead of AvatarPoser at every mark, a
+    plateau after 10 min at 2 x 160; post-processing at sampling time (not part of this
+    config): the 1-frame Gaussian filter (bodiff_jax.smoothing: jitter 0.22 -> 0.09 km/s^3,
+    MPJPE unchanged) and the tracker fit (H-PE 8 -> 0.02 cm, MPJPE 4.9 -> 3.8). Not measured
+    at this size: min-SNR weighting, auxiliary FK losses, width / depth / heads, lr / batch /
+    EMA sweeps.
     """
     if augment is True:
         augment = RECIPE_AUGMENT
