@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import types
 
 import chex
 import jax
@@ -16,13 +15,10 @@ import pytest
 
 from bodiff_jax import config as config_lib
 from bodiff_jax import kinematics, rotations, tracking, train
-from bodiff_jax.body_model import load_body_model
 from bodiff_jax.commands import train as train_cmd
 from bodiff_jax.config import DataConfig, ExperimentConfig, TrainConfig
 from bodiff_jax.configs import recipes
-from bodiff_jax.data import synthetic
 from bodiff_jax.data.augment import AugmentConfig
-from bodiff_jax.data.prepare import prepare_sequence
 from bodiff_jax.data.windows import WindowSampler
 from bodiff_jax.models import DiTConfig
 from bodiff_jax.skeleton import default_rest_offsets
@@ -33,14 +29,8 @@ NOISE_FREE = AugmentConfig(yaw=True, mirror_prob=0.5, stretch=(0.8, 1.25))
 
 
 @pytest.fixture(scope="module")
-def split():
-    """Three prepared synthetic sequences (3 s) as a PreparedSplit stand-in."""
-    model = load_body_model("default")
-    config = synthetic.SyntheticConfig(min_seconds=3.0, max_seconds=3.0)
-    seqs = [prepare_sequence(synthetic.generate_sequence(s, config), model) for s in range(3)]
-    lengths = [len(s["x0"]) for s in seqs]
-    fields = {k: np.concatenate([s[k] for s in seqs]) for k in seqs[0]}
-    return types.SimpleNamespace(offsets=np.cumsum([0] + lengths), **fields)
+def split(three_sequence_split):
+    return three_sequence_split  # tests/conftest.py
 
 
 def config(augment: AugmentConfig | None = None, **train_kw) -> ExperimentConfig:

@@ -5,7 +5,6 @@ dropouts touch only the sparse signal and look as they should."""
 
 from __future__ import annotations
 
-import types
 
 import jax
 import numpy as np
@@ -13,10 +12,7 @@ import pytest
 
 from bodiff_jax import geometry_np as gnp
 from bodiff_jax import kinematics, rotations, tracking
-from bodiff_jax.body_model import load_body_model
 from bodiff_jax.data import augment as A
-from bodiff_jax.data import synthetic
-from bodiff_jax.data.prepare import prepare_sequence
 from bodiff_jax.data.windows import WindowSampler
 from bodiff_jax.skeleton import SMPL_PARENTS, default_rest_offsets
 
@@ -26,14 +22,8 @@ F32 = 2e-5
 
 
 @pytest.fixture(scope="module")
-def split():
-    """Three prepared synthetic sequences (3 s) as a PreparedSplit stand-in."""
-    model = load_body_model("default")
-    config = synthetic.SyntheticConfig(min_seconds=3.0, max_seconds=3.0)
-    seqs = [prepare_sequence(synthetic.generate_sequence(s, config), model) for s in range(3)]
-    lengths = [len(s["x0"]) for s in seqs]
-    fields = {k: np.concatenate([s[k] for s in seqs]) for k in seqs[0]}
-    return types.SimpleNamespace(offsets=np.cumsum([0] + lengths), **fields)
+def split(three_sequence_split):
+    return three_sequence_split  # tests/conftest.py
 
 
 def span_of(split, start, n):
