@@ -57,7 +57,9 @@ def _smooth(local_6d: jax.Array, sigma: float) -> jax.Array:
 def smooth_rotations(local_6d: jax.typing.ArrayLike, sigma: float) -> jax.Array:
     """(T, J, 6) local 6D rotations -> the same, Gaussian-filtered over T (sigma in frames).
 
-    sigma 0 returns the input unchanged (as float32). Compiled once per (T, J, sigma).
+    sigma 0 returns the input unchanged (as float32). T is padded to a power-of-two bucket
+    (>= 16) with the last frame, which is what the filter's edge padding sees anyway, so
+    sequences of different lengths share a few compiled programs.
     """
     x = jnp.asarray(local_6d, jnp.float32)
     if x.ndim != 3 or x.shape[-1] != 6 or x.shape[0] < 1:
@@ -65,4 +67,7 @@ def smooth_rotations(local_6d: jax.typing.ArrayLike, sigma: float) -> jax.Array:
     taps = gaussian_kernel(float(sigma))  # validates sigma
     if taps.size == 1:
         return x
-    return _smooth(x, float(sigma))
+    t = x.shape[0]
+    size = max(16, 1 << (t - 1).bit_length())
+    padded = jnp.concatenate([x, jnp.repeat(x[-1:], size - t, axis=0)], axis=0)
+    return _smooth(padded, float(sigma))[:t]

@@ -355,7 +355,6 @@ class _BudgetPlan:
         self.step0 = step
         self.paused = 0.0
         self.step_s: float | None = None
-        self.estimated = False
         self.estimates = 0  # how many times the schedule was fixed
         self.last: tuple[float, int] | None = None  # (elapsed, step) of the last estimate
 
@@ -374,7 +373,7 @@ class _BudgetPlan:
     def wants_estimate(self, now: float, step: int) -> bool:
         if self.t0 is None or step <= self.step0:
             return False
-        if not self.estimated:
+        if not self.estimates:
             return (step - self.step0 >= MEASURE_STEPS
                     or self.elapsed(now) >= 0.1 * self.budget)
         k = self.estimates - 1  # re-estimates done so far
@@ -391,9 +390,8 @@ class _BudgetPlan:
         left = max(self.budget - elapsed, 0.0)
         fits = step + int(0.98 * left / self.step_s)  # 2% slack: the run ends on its schedule
         self.total_steps = max(step, min(self.tc.num_steps, fits))
-        if not self.estimated:
+        if not self.estimates:
             self.warmup_steps = min(self.tc.warmup_steps, -(-self.total_steps // 10))
-        self.estimated = True
         self.estimates += 1
         self.last = (elapsed, step)
         return self.total_steps, self.warmup_steps

@@ -50,6 +50,13 @@ def run_command(prog: str, fn, argv) -> int:
         return 2
 
 
+def messenger(prog: str, quiet: bool):
+    """say(msg): one "prog: msg" line on stderr, or nothing under --quiet."""
+    if quiet:
+        return lambda msg: None
+    return lambda msg: print(f"{prog}: {msg}", file=sys.stderr, flush=True)
+
+
 def one_line(err: BaseException) -> str:
     text = " ".join(str(err).split())
     return text if len(text) <= 2000 else text[:1997] + "..."

@@ -52,9 +52,7 @@ def build_parser():
 
 def main(argv: list[str] | None = None) -> int:
     """`bodiff evaluate`: exit status 0, or 2 with one line on stderr for a user error."""
-    from bodiff_jax.commands import _common
-
-    return _common.run_command("bodiff evaluate", _main, argv)
+    return C.run_command("bodiff evaluate", _main, argv)
 
 
 def _main(argv: list[str] | None = None) -> int:
@@ -68,8 +66,7 @@ def _main(argv: list[str] | None = None) -> int:
                         "`bodiff prepare`)")
     if args.fid_extractor is not None and not Path(args.fid_extractor).is_file():
         raise UserError(f"--fid-extractor {args.fid_extractor}: no such file")
-    say = (lambda m: None) if args.quiet else (
-        lambda m: print(f"bodiff evaluate: {m}", file=sys.stderr, flush=True))
+    say = C.messenger("bodiff evaluate", args.quiet)
     model = C.resolve_model(args.checkpoint, use_ema=not args.no_ema, say=say)
     out = args.out
     if out is None and model.kind == "official":

@@ -241,15 +241,12 @@ def build_parser():
 
 def main(argv: list[str] | None = None) -> int:
     """`bodiff signal`: exit status 0, or 2 with one line on stderr for a user error."""
-    from bodiff_jax.commands import _common
-
-    return _common.run_command("bodiff signal", _main, argv)
+    return C.run_command("bodiff signal", _main, argv)
 
 
 def _main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    say = (lambda m: None) if args.quiet else (
-        lambda m: print(f"bodiff signal: {m}", file=sys.stderr, flush=True))
+    say = C.messenger("bodiff signal", args.quiet)
     src, out = Path(args.source), Path(args.out)
     if not src.is_file():
         raise UserError(f"--from {src}: no such file")
