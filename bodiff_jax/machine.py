@@ -65,14 +65,31 @@ def load_average() -> float:
         return float("nan")
 
 
+# The vector / matrix extensions that decide the CPU's GEMM speed, as /proc/cpuinfo names them.
+SIMD_FLAGS = ("avx2", "fma", "avx512f", "avx512_bf16", "amx_tile", "amx_bf16")
+
+
+def simd_summary(flags: frozenset[str] | None = None) -> str:
+    """The `SIMD_FLAGS` this CPU has, e.g. "avx2 fma (no avx512f, avx512_bf16, amx_tile,
+    amx_bf16)"; "flags unknown" where /proc/cpuinfo is missing."""
+    flags = cpu_flags() if flags is None else flags
+    if not flags:
+        return "flags unknown"
+    have = [f for f in SIMD_FLAGS if f in flags]
+    lack = [f for f in SIMD_FLAGS if f not in flags]
+    return " ".join(have) + (f" (no {', '.join(lack)})" if lack else "")
+
+
 def describe() -> str:
-    """One line: OS, CPU, visible cores, load, JAX version, backend and devices."""
+    """One line: OS, CPU and its SIMD flags, visible cores, load, JAX version, backend and
+    devices."""
     import jax
 
     devices = jax.devices()
     kinds = ", ".join(sorted({getattr(d, "device_kind", d.platform) for d in devices}))
     return (
-        f"{platform.system()} {platform.machine()}, {cpu_model()}, {os.cpu_count()} CPUs "
+        f"{platform.system()} {platform.machine()}, {cpu_model()} [{simd_summary()}], "
+        f"{os.cpu_count()} CPUs "
         f"visible, load average {load_average():.1f}; jax {jax.__version__} on "
         f"{jax.default_backend()} ({len(devices)} x {kinds}); Python {platform.python_version()}"
     )

@@ -1,7 +1,8 @@
 """The DiT's hand-made gradient paths must be the same function with the same gradient as
 plain autodiff: the block stack (an unrolled loop when evaluated, a scan when differentiated:
-models/dit.py `run_blocks`) and the LayerNorm + adaLN modulation with its written backward
-(models/layers.py `norm_modulate`)."""
+models/dit.py `run_blocks`), the LayerNorm + adaLN modulation with its written backward
+(models/layers.py `norm_modulate`) and the token embedding / output projection, folded when
+differentiated (models/dit.py `embed_tokens`, `project_out`)."""
 
 import jax
 import jax.numpy as jnp
@@ -100,9 +101,60 @@ def test_norm_modulate_value_and_vjp_equal_autodiff():
     assert abs(float(jnp.sum(g))) < 1e-3
 
 
-def test_dit_gradient_with_norm_modulate_equals_plain_autodiff(monkeypatch):
+def _rand(rng, *shape, dtype=jnp.float32):
+    return jnp.asarray(rng.normal(size=shape), jnp.float32).astype(dtype)
+
+
+def _check_vjp(fn, args, names, *, rtol):
+    """fn's value and every cotangent against plain autodiff of its primal (fn.fun)."""
+    out, vjp = jax.vjp(fn, *args)
+    ref, ref_vjp = jax.vjp(fn.fun, *args)
+    np.testing.assert_allclose(np.asarray(out, np.float32), np.asarray(ref, np.float32),
+                               rtol=rtol, atol=rtol)
+    cot = _rand(np.random.default_rng(9), *out.shape)
+    for got, want, arg, name in zip(vjp(cot), ref_vjp(cot), args, names, strict=True):
+        assert got.shape == arg.shape and got.dtype == arg.dtype, name
+        scale = float(jnp.max(jnp.abs(want.astype(jnp.float32)))) + 1e-12
+        np.testing.assert_allclose(np.asarray(got, np.float32) / scale,
+                                   np.asarray(want, np.float32) / scale, atol=rtol, err_msg=name)
+
+
+def test_embed_tokens_folded_vjp_equals_autodiff_of_the_layers():
+    """cond_proj + concat + input_proj, folded under differentiation: the same value and the
+    same five cotangents (nonzero bias; 4 joints, 3 x-channels, 3 groups of 5 features);
+    with bfloat16 kernels (mixed-precision training) each cotangent keeps its input's dtype."""
+    rng = np.random.default_rng(0)
+    b, w, j, f, g, c, d = 2, 5, 4, 3, 3, 5, 16
+    for dtype, rtol in ((jnp.float32, 1e-5), (jnp.bfloat16, 2e-2)):
+        args = (_rand(rng, b, w, j, f), _rand(rng, b, w, g, c), _rand(rng, g, j, dtype=dtype),
+                _rand(rng, j * (f + c), d, dtype=dtype), _rand(rng, d))
+        _check_vjp(dit.embed_tokens, args, ("x_t", "groups", "cond_kernel", "in_kernel",
+                                            "in_bias"), rtol=rtol)
+    # the evaluated value is the official layers' (token layout j * 24 + c, x_t first)
+    x_t, groups, k, w_in, b_in = (a.astype(jnp.float32) for a in args)
+    cond = np.einsum("bwgf,gj->bwjf", np.asarray(groups), np.asarray(k))
+    tokens = np.concatenate([np.asarray(x_t), cond], -1).reshape(b, w, -1)
+    np.testing.assert_allclose(dit.embed_tokens(x_t, groups, k, w_in, b_in),
+                               tokens @ np.asarray(w_in) + np.asarray(b_in), rtol=1e-5, atol=1e-5)
+
+
+def test_project_out_folded_vjp_equals_autodiff_of_the_layers():
+    rng = np.random.default_rng(1)
+    b, w, d, j, c, e = 2, 5, 16, 4, 7, 6
+    for dtype, rtol in ((jnp.float32, 1e-5), (jnp.bfloat16, 2e-2)):
+        args = (_rand(rng, b, w, d), _rand(rng, d, j * c, dtype=dtype), _rand(rng, j * c),
+                _rand(rng, c, e, dtype=dtype), _rand(rng, e))
+        _check_vjp(dit.project_out, args, ("h", "out_kernel", "out_bias", "feats_kernel",
+                                           "feats_bias"), rtol=rtol)
+    h, w_out, b_out, w_f, b_f = (np.asarray(a, np.float32) for a in args)
+    want = ((h @ w_out + b_out).reshape(b, w, j, c) @ w_f) + b_f
+    np.testing.assert_allclose(dit.project_out(*args[:1], *(jnp.asarray(a) for a in
+                               (w_out, b_out, w_f, b_f))), want, rtol=1e-5, atol=1e-5)
+
+
+def test_dit_gradient_with_written_vjps_equals_plain_autodiff(monkeypatch):
     """The whole denoiser's gradient (final adaLN layer included) is unchanged by the
-    written LayerNorm backward."""
+    written LayerNorm backward and the folded input / output projections."""
     cfg = DiTConfig(width=32, depth=2, heads=4, window=9, final_layer="adaln")
     params = init_params(jax.random.key(1), cfg)
     x_t, t, sparse = _inputs(cfg, seed=2)
@@ -113,8 +165,12 @@ def test_dit_gradient_with_norm_modulate_equals_plain_autodiff(monkeypatch):
 
     v1, g1 = jax.jit(jax.value_and_grad(loss))(params)
     monkeypatch.setattr(dit, "norm_modulate", _plain_norm_modulate)
+    monkeypatch.setattr(dit, "embed_tokens", dit.embed_tokens.fun)
+    monkeypatch.setattr(dit, "project_out", dit.project_out.fun)
     v0, g0 = jax.jit(jax.value_and_grad(loss))(params)
-    np.testing.assert_allclose(float(v1), float(v0), rtol=1e-6)
+    # the folded forward re-associates sums: rounding relative to the summed magnitudes
+    magnitude = float(jnp.sum(jnp.abs(weights * denoise(params, cfg, x_t, t, sparse))))
+    np.testing.assert_allclose(float(v1), float(v0), rtol=0, atol=1e-6 * magnitude)
     for (path, a), b in zip(jax.tree.leaves_with_path(g0), jax.tree.leaves(g1), strict=True):
         scale = float(jnp.max(jnp.abs(a))) + 1e-12
         np.testing.assert_allclose(np.asarray(b) / scale, np.asarray(a) / scale, atol=2e-5,

@@ -15,7 +15,15 @@ def test_describe_names_the_cpu_the_backend_and_the_jax_version():
     assert machine.cpu_model() in line
     assert f"jax {jax.__version__} on {jax.default_backend()}" in line
     assert platform.python_version() in line
+    assert machine.simd_summary() in line
     assert "\n" not in line  # one line, so it can head a table
+
+
+def test_simd_summary_lists_present_and_missing_extensions():
+    assert machine.simd_summary(frozenset({"fma", "avx2", "sse2"})) == (
+        "avx2 fma (no avx512f, avx512_bf16, amx_tile, amx_bf16)")
+    assert machine.simd_summary(frozenset(machine.SIMD_FLAGS)) == " ".join(machine.SIMD_FLAGS)
+    assert machine.simd_summary(frozenset()) == "flags unknown"
 
 
 def test_load_average_is_the_one_minute_figure_or_nan(monkeypatch):

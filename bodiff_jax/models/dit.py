@@ -28,6 +28,14 @@ reshapes free: (B, W, J, 24) -> (B, W, 528) is the row-major flatten. The condit
 maps the 54-vector's group axis: cond[b, w, j, f] = sum_g K[g, j] sparse[b, w, g * 18 + f]
 (the official code reshapes (T, 3, 18) and permutes to (18, T, 3) before its Linear(3 -> 22)).
 
+Training path. Under differentiation `embed_tokens` (cond_proj + concat + input_proj) and
+`project_out` (output_proj + feats_out) run as the equivalent folded linear maps: the
+(B * W, 528) token tensor and its cotangent are never formed (K = J * F + 54 = 186 instead of
+528 in; N = J * out_channels instead of 528 out) and the written VJPs return the official
+layers' parameter gradients. Evaluated (sampling, evaluation, the parity tests) both are
+the official layers as written. The CPU recipe's 160 x 2 training step is 1.26x faster with
+the folds, the official one 1.03x (benchmarks/README.md).
+
 Parameter layout differs from the official state dict in one place, for speed: the adaLN
 modulation weights of all blocks live in one array `adaln.kernel` (D, depth, 6, D) so that the
 modulations of every block come from a single matmul on the timestep embedding; chunk order
@@ -261,6 +269,137 @@ def _mm(x: jax.Array, kernel: jax.Array) -> jax.Array:
     return jnp.dot(x.astype(kernel.dtype), kernel, preferred_element_type=jnp.float32)
 
 
+# ------------------------------------------------------------------------------------------
+# Token embedding and output projection: the official layers, with a folded training path
+# ------------------------------------------------------------------------------------------
+_HP = jax.lax.Precision.HIGHEST  # the weight folds are small: keep them at full f32 accuracy
+
+
+def fold_input_kernel(cond_kernel: jax.Array, in_kernel: jax.Array, feats: int
+                      ) -> tuple[jax.Array, jax.Array]:
+    """The input projection split by source: (x kernel (J * F, D), sparse kernel (54, D)).
+
+    in_kernel (J * C, D) with C = F + 18 per joint (x_t channels first), cond_kernel (3, J):
+    tokens @ in_kernel = x_t.flat @ x_kernel + sparse @ sparse_kernel, because the condition
+    channel c of joint j is sum_g K[g, j] sparse[g * 18 + c]."""
+    joints = cond_kernel.shape[1]
+    d = in_kernel.shape[-1]
+    w = in_kernel.reshape(joints, -1, d)  # (J, C, D)
+    x_kernel = w[:, :feats].reshape(joints * feats, d)
+    sparse_kernel = jnp.einsum("gj,jcd->gcd", cond_kernel, w[:, feats:], precision=_HP)
+    return x_kernel, sparse_kernel.reshape(-1, d)  # (J*F, D), (3 * 18, D)
+
+
+def fold_output_kernel(out_kernel: jax.Array, out_bias: jax.Array, feats_kernel: jax.Array,
+                       feats_bias: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """output_proj (D -> J * C) then feats_out (C -> E) per joint as one linear map:
+    (kernel (D, J * E), bias (J * E,))."""
+    d = out_kernel.shape[0]
+    c = feats_kernel.shape[0]
+    w_out = out_kernel.reshape(d, -1, c)  # (D, J, C)
+    kernel = jnp.einsum("djc,ce->dje", w_out, feats_kernel, precision=_HP)
+    bias = jnp.einsum("jc,ce->je", out_bias.reshape(-1, c), feats_kernel, precision=_HP)
+    return kernel.reshape(d, -1), (bias + feats_bias).reshape(-1)
+
+
+@jax.custom_vjp
+def embed_tokens(x_t, groups, cond_kernel, in_kernel, in_bias):
+    """The official input: cond_proj over the group axis, concat [x_t, cond] per joint,
+    flatten, input_proj. x_t (B, W, J, F), groups (B, W, 3, 18) -> (B, W, D).
+
+    Evaluated, it is exactly those layers. Differentiated (training), it runs the same linear
+    map folded (`fold_input_kernel`): one GEMM with K = J * F + 54 (186) instead of the
+    (B * W, J * 24) token tensor through K = 528, and a backward that never forms the 528-wide
+    token cotangent; the parameters' gradients are those of the official layers."""
+    b, w = x_t.shape[:2]
+    cond = jnp.einsum("bwgf,gj->bwjf", groups, cond_kernel).astype(x_t.dtype)  # (B, W, J, 18)
+    tokens = jnp.concatenate([x_t, cond], axis=-1).reshape(b, w, -1)  # (B, W, J * 24)
+    return jnp.dot(tokens, in_kernel) + in_bias
+
+
+def _embed_fwd(x_t, groups, cond_kernel, in_kernel, in_bias):
+    b, w, j, f = x_t.shape
+    dt = jnp.result_type(x_t, groups, cond_kernel, in_kernel, in_bias)
+    x_kernel, sparse_kernel = fold_input_kernel(cond_kernel.astype(dt), in_kernel.astype(dt), f)
+    rows = jnp.concatenate([x_t.reshape(b * w, j * f), groups.reshape(b * w, -1)], -1).astype(dt)
+    kernel = jnp.concatenate([x_kernel, sparse_kernel], axis=0)  # (J*F + 54, D)
+    h = jnp.dot(rows, kernel) + in_bias
+    return h.reshape(b, w, -1), (x_t, groups, rows, kernel, cond_kernel, in_kernel, in_bias)
+
+
+def _embed_bwd(res, g):
+    x_t, sparse_groups, rows, kernel, cond_kernel, in_kernel, in_bias = res
+    j, f = x_t.shape[2:]
+    groups, cond_feats = sparse_groups.shape[2:]
+    d = g.shape[-1]
+    gf = g.reshape(-1, d).astype(rows.dtype)
+    d_kernel = jnp.dot(rows.T, gf)  # (J*F + 54, D)
+    d_x_kernel = d_kernel[: j * f].reshape(j, f, d)
+    d_sparse = d_kernel[j * f :].reshape(groups, cond_feats, d)  # (3, 18, D)
+    w_cond = in_kernel.reshape(j, -1, d)[:, f:].astype(rows.dtype)  # (J, 18, D)
+    d_w_cond = jnp.einsum("gj,gcd->jcd", cond_kernel.astype(rows.dtype), d_sparse, precision=_HP)
+    d_cond_kernel = jnp.einsum("gcd,jcd->gj", d_sparse, w_cond, precision=_HP)
+    d_in_kernel = jnp.concatenate([d_x_kernel, d_w_cond], axis=1).reshape(in_kernel.shape)
+    d_rows = jnp.dot(gf, kernel.T)  # unused in training (inputs are data): XLA drops it
+    d_x = d_rows[:, : j * f].reshape(x_t.shape).astype(x_t.dtype)
+    d_groups = d_rows[:, j * f :].reshape(sparse_groups.shape).astype(sparse_groups.dtype)
+    return (d_x, d_groups, d_cond_kernel.astype(cond_kernel.dtype),
+            d_in_kernel.astype(in_kernel.dtype), jnp.sum(gf, 0).astype(in_bias.dtype))
+
+
+embed_tokens.defvjp(_embed_fwd, _embed_bwd)
+
+
+@jax.custom_vjp
+def project_out(h, out_kernel, out_bias, feats_kernel, feats_bias):
+    """The official output: output_proj (D -> J * C), reshape (J, C), feats_out (C -> E) per
+    joint. h (B, W, D) -> (B, W, J, E).
+
+    Evaluated, exactly those two layers. Differentiated, the composed map
+    (`fold_output_kernel`, N = J * E: 264 official, 132 in the CPU recipe, instead of 528),
+    with the two layers' own parameter gradients from its cotangent."""
+    b, w = h.shape[:2]
+    c = feats_kernel.shape[0]
+    out = (jnp.dot(h, out_kernel) + out_bias).reshape(b, w, -1, c)  # (B, W, J, C)
+    return jnp.dot(out, feats_kernel) + feats_bias
+
+
+def _project_out_fwd(h, out_kernel, out_bias, feats_kernel, feats_bias):
+    b, w, d = h.shape
+    dt = jnp.result_type(h, out_kernel, out_bias, feats_kernel, feats_bias)
+    kernel, bias = fold_output_kernel(out_kernel.astype(dt), out_bias.astype(dt),
+                                      feats_kernel.astype(dt), feats_bias.astype(dt))
+    hf = h.reshape(b * w, d).astype(dt)
+    y = jnp.dot(hf, kernel) + bias  # (B*W, J*E)
+    res = (h, kernel, out_kernel, out_bias, feats_kernel, feats_bias)
+    return y.reshape(b, w, -1, feats_kernel.shape[1]), res
+
+
+def _project_out_bwd(res, g):
+    h, kernel, out_kernel, out_bias, feats_kernel, feats_bias = res
+    b, w, j, e = g.shape
+    d, c = h.shape[-1], feats_kernel.shape[0]
+    dt = kernel.dtype
+    hf = h.reshape(b * w, d).astype(dt)
+    gf = g.reshape(b * w, j * e).astype(dt)
+    d_kernel = jnp.dot(hf.T, gf).reshape(d, j, e)  # cotangent of the composed kernel
+    col = jnp.sum(gf, 0).reshape(j, e)  # and of the composed bias
+    wf = feats_kernel.astype(dt)
+    d_out_kernel = jnp.einsum("dje,ce->djc", d_kernel, wf, precision=_HP).reshape(d, j * c)
+    d_out_bias = jnp.einsum("je,ce->jc", col, wf, precision=_HP).reshape(j * c)
+    d_feats_kernel = (
+        jnp.einsum("djc,dje->ce", out_kernel.astype(dt).reshape(d, j, c), d_kernel, precision=_HP)
+        + jnp.einsum("jc,je->ce", out_bias.astype(dt).reshape(j, c), col, precision=_HP)
+    )
+    d_h = jnp.dot(gf, kernel.T).reshape(b, w, d)
+    return (d_h.astype(h.dtype), d_out_kernel.astype(out_kernel.dtype),
+            d_out_bias.astype(out_bias.dtype), d_feats_kernel.astype(feats_kernel.dtype),
+            jnp.sum(col, 0).astype(feats_bias.dtype))
+
+
+project_out.defvjp(_project_out_fwd, _project_out_bwd)
+
+
 def _blocks_unrolled(stack: dict, h: jax.Array, mods: jax.Array, heads: int) -> jax.Array:
     """stack: block weights with a leading depth axis; mods (depth, B|1, 6, D)."""
     for i in range(mods.shape[0]):
@@ -352,9 +491,8 @@ class DiT(nnx.Module):
         cfg = self.config
         b, w = x_t.shape[:2]
         groups = sparse.reshape(b, w, COND_GROUPS, cfg.cond_feats)  # (B, W, 3, 18)
-        cond = self.cond_proj(groups).astype(x_t.dtype)  # (B, W, J, 18)
-        tokens = jnp.concatenate([x_t, cond], axis=-1)  # (B, W, J, 24), x_t channels first
-        h = self.input_proj(tokens.reshape(b, w, cfg.token_dim))  # (B, W, D)
+        h = embed_tokens(x_t, groups, self.cond_proj.kernel[...], self.input_proj.kernel[...],
+                         self.input_proj.bias[...])  # (B, W, D)
         if cfg.pos_embed == "sincos":
             h = h + jnp.asarray(sincos_pos_embed(w, cfg.width))  # (W, D) fixed table
         t = jnp.reshape(t, (-1,))  # (B,) or (1,): a shared t computes the adaLN once
@@ -370,8 +508,8 @@ class DiT(nnx.Module):
                 h = block_forward(p, h, mods[i], cfg.heads)
         if final_mods is not None:
             h = norm_modulate(h, final_mods[:, None, 0], final_mods[:, None, 1])
-        out = self.output_proj(h).reshape(b, w, cfg.num_joints, cfg.in_channels)  # (B, W, J, 24)
-        return self.feats_out(out)  # (B, W, J, out_channels)
+        return project_out(h, self.output_proj.kernel[...], self.output_proj.bias[...],
+                           self.feats_out.kernel[...], self.feats_out.bias[...])  # (B, W, J, E)
 
 
 # ------------------------------------------------------------------------------------------

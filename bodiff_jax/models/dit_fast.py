@@ -45,7 +45,13 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from bodiff_jax.models.dit import BLOCK_CHUNKS, COND_GROUPS, DiTConfig, check_inputs
+from bodiff_jax.models.dit import (
+    BLOCK_CHUNKS,
+    DiTConfig,
+    check_inputs,
+    fold_input_kernel,
+    fold_output_kernel,
+)
 from bodiff_jax.models.layers import layer_norm, sincos_pos_embed, timestep_embedding
 
 
@@ -99,14 +105,10 @@ def prepare_inference(params, config: DiTConfig, *, dtype=jnp.float32) -> Prepar
     to rounding. The time and condition paths stay float32 (they run once per step or
     sequence). Pure and jit-able; costs about one window's forward: do it once per weights.
     """
-    j, f, d = config.num_joints, config.feats, config.width
-    hp = jax.lax.Precision.HIGHEST  # the folds run once: keep them at full float32 accuracy
-    w_in = jnp.asarray(params["input_proj"]["kernel"]).reshape(j, config.in_channels, d)
-    x_kernel = w_in[:, :f].reshape(j * f, d)  # (J*F, D)
-    k = jnp.asarray(params["cond_proj"]["kernel"])  # (3, J)
-    # cond[j, c] = sum_g K[g, j] s[g, c];  sum_{j,c} cond[j, c] W[j, F + c, :]
-    sparse_kernel = jnp.einsum("gj,jcd->gcd", k, w_in[:, f:], precision=hp)  # (3, 18, D)
-    sparse_kernel = sparse_kernel.reshape(COND_GROUPS * config.cond_feats, d)  # (S, D)
+    d = config.width
+    x_kernel, sparse_kernel = fold_input_kernel(  # (J*F, D), (S, D)
+        jnp.asarray(params["cond_proj"]["kernel"]), jnp.asarray(params["input_proj"]["kernel"]),
+        config.feats)
 
     heads = config.heads
     scale = 1.0 / math.sqrt(d // heads)
@@ -128,12 +130,9 @@ def prepare_inference(params, config: DiTConfig, *, dtype=jnp.float32) -> Prepar
         )
         for b in (params["blocks"][str(i)] for i in range(config.depth))
     )
-    w_out = jnp.asarray(params["output_proj"]["kernel"]).reshape(d, j, config.in_channels)
-    b_out = jnp.asarray(params["output_proj"]["bias"]).reshape(j, config.in_channels)
-    w_feat = jnp.asarray(params["feats_out"]["kernel"])  # (24, out_c)
-    b_feat = jnp.asarray(params["feats_out"]["bias"])  # (out_c,)
-    out_kernel = jnp.einsum("djc,ce->dje", w_out, w_feat, precision=hp)  # (D, J, out_c)
-    out_bias = jnp.einsum("jc,ce->je", b_out, w_feat, precision=hp) + b_feat  # (J, out_c)
+    out_kernel, out_bias = fold_output_kernel(  # (D, J * out_c), (J * out_c,)
+        *(jnp.asarray(params[layer][name]) for layer in ("output_proj", "feats_out")
+          for name in ("kernel", "bias")))
 
     adaln = params["adaln"]
     final = params.get("final_adaln")
@@ -150,8 +149,8 @@ def prepare_inference(params, config: DiTConfig, *, dtype=jnp.float32) -> Prepar
         final_kernel=None if final is None else jnp.asarray(final["kernel"]).reshape(d, -1),
         final_bias=None if final is None else jnp.asarray(final["bias"]).reshape(-1),
         blocks=prepared_blocks,
-        out_kernel=kernel(out_kernel.reshape(d, -1)),
-        out_bias=out_bias.reshape(-1),
+        out_kernel=kernel(out_kernel),
+        out_bias=out_bias,
     )
 
 
