@@ -25,6 +25,11 @@ def test_demo_tiny_end_to_end(tmp_path, monkeypatch, capsys):
     for method in ("BoDiffusion", "AvatarPoser"):
         overall = results["methods"][method]["overall"]
         assert np.isfinite(overall["mpjpe_cm"]) and np.isfinite(overall["fid"])
+    # each method records what it was evaluated with: the filter and tracker fit are ours only
+    options = {m: results["methods"][m]["options"] for m in ("BoDiffusion", "AvatarPoser")}
+    assert options["BoDiffusion"]["fit_trackers"] is True
+    assert options["AvatarPoser"]["fit_trackers"] is False
+    assert options["AvatarPoser"]["smooth_sigma"] == 0.0
     assert (tmp_path / "empty_cache" / "synthetic_demo_tiny").is_dir()
     # a second run trains afresh in the same directory (no resume of the old checkpoints)
     assert demo.main(["--tiny-test", "--out", str(out), "--no-gif", "--no-fid"]) == 0

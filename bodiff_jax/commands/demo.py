@@ -195,14 +195,14 @@ def _main(argv: list[str] | None = None) -> int:
     extractor = runs.fid_extractor(data, options)
     gif_name = test.names[0]
     results = []
+    method_options = {}  # what each model was evaluated with (results.json records it)
     for key in ("bodiffusion", "avatarposer"):
         label, params, cfg, _ = trained[key]
         t0 = time.monotonic()
         # the tracker fit and the filter for BoDiffusion (the table's note says so)
-        result = runs.evaluate_model(params, cfg, data,
-                                     runs.demo_model_options(
-                                         options, key, fit_trackers=not args.no_fit_trackers,
-                                         smooth_sigma=args.smooth),
+        method_options[key] = runs.demo_model_options(
+            options, key, fit_trackers=not args.no_fit_trackers, smooth_sigma=args.smooth)
+        result = runs.evaluate_model(params, cfg, data, method_options[key],
                                      method=label, extractor=extractor, keep_predictions=True)
         results.append(result)
         clock.log(f"{label}: MPJPE {result.overall['mpjpe_cm']:.2f} cm, jitter "
@@ -257,7 +257,8 @@ def _main(argv: list[str] | None = None) -> int:
     fileio.write_text(files["table"], text)
     fileio.write_json(files["results"], {
         "data": str(data), "options": options, "budget_s": args.budget_s,
-        "methods": {r.method: {"overall": r.overall, "train": trained[k][3]}
+        "methods": {r.method: {"overall": r.overall, "train": trained[k][3],
+                               "options": method_options[k]}
                     for k, r in zip(("bodiffusion", "avatarposer"), results)},
         "published": PUBLISHED_TABLE1, "gif_sequence": gif_name,
         "seconds": round(clock.elapsed(), 1), "machine": runs.machine_info()})
