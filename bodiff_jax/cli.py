@@ -56,6 +56,9 @@ def main(argv: list[str] | None = None) -> int:
     if name not in COMMANDS:
         print(f"bodiff: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
         return 2
+    from bodiff_jax.machine import retain_freed_memory
+
+    retain_freed_memory()  # before JAX starts its threads: steps re-use their memory
     try:
         from bodiff_jax.commands import _common
 

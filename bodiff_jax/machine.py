@@ -15,6 +15,7 @@ import time
 __all__ = [
     "BF16_CPU_FLAGS", "cpu_flags", "cpu_model", "current_rss_mib", "describe",
     "gemm_peak_gflops", "load_average", "native_bfloat16", "peak_rss_mib", "reset_peak_rss",
+    "retain_freed_memory",
 ]
 
 # CPU flags (/proc/cpuinfo) of bfloat16 dot-product instructions: AVX512-BF16 (Zen 4, Cooper
@@ -147,3 +148,35 @@ def reset_peak_rss() -> bool:
         return True
     except OSError:
         return False
+
+
+# glibc mallopt parameters (malloc.h)
+_M_TRIM_THRESHOLD, _M_MMAP_MAX, _M_ARENA_MAX = -1, -4, -8
+RETAIN_MEMORY_ENV = "BODIFF_MALLOC_DEFAULTS"  # set to 1: leave glibc's allocator as it is
+
+
+def retain_freed_memory(libc=None) -> bool:
+    """Make glibc's malloc keep freed memory for re-use (Linux; a no-op elsewhere, or when
+    the environment sets BODIFF_MALLOC_DEFAULTS=1). True when applied.
+
+    XLA on CPU allocates a training step's temporaries afresh each step. Under glibc's defaults
+    (an arena per thread, large blocks mmapped, freed memory trimmed) every step then touches
+    fresh pages: the demo's gradient program took 18,000 minor page faults (71 MiB) a call;
+    one arena, no mmap and no trimming brought it to ~900 and the call from 90 to 68-78 ms
+    (benchmarks/README.md, session 7). It must run before JAX starts its threads (before the
+    first computation): threads keep the arena they were given. The cost: the process keeps
+    its peak heap instead of returning it to the OS. `bodiff` calls it at start-up."""
+    if os.environ.get(RETAIN_MEMORY_ENV, "") == "1" or platform.system() != "Linux":
+        return False
+    if libc is None:
+        import ctypes
+
+        try:
+            libc = ctypes.CDLL("libc.so.6")
+            mallopt = libc.mallopt
+        except (OSError, AttributeError):  # not glibc (e.g. musl)
+            return False
+    else:
+        mallopt = libc.mallopt
+    return all(mallopt(param, value) == 1 for param, value in (
+        (_M_ARENA_MAX, 1), (_M_MMAP_MAX, 0), (_M_TRIM_THRESHOLD, 2**31 - 1)))

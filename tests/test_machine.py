@@ -72,3 +72,31 @@ def test_cpu_flags_reads_the_flags_line(monkeypatch, tmp_path):
         info if path == "/proc/cpuinfo" else path, *a, **k))
     assert machine.cpu_flags() == frozenset({"fpu", "avx2", "amx_bf16"})
     assert machine.native_bfloat16("cpu")
+
+
+class _FakeLibc:
+    def __init__(self, result=1):
+        self.calls, self.result = [], result
+
+    def mallopt(self, param, value):
+        self.calls.append((param, value))
+        return self.result
+
+
+def test_retain_freed_memory_sets_one_arena_no_mmap_no_trim(monkeypatch):
+    monkeypatch.delenv(machine.RETAIN_MEMORY_ENV, raising=False)
+    monkeypatch.setattr(machine.platform, "system", lambda: "Linux")
+    libc = _FakeLibc()
+    assert machine.retain_freed_memory(libc) is True
+    # glibc's malloc.h: M_ARENA_MAX = -8, M_MMAP_MAX = -4, M_TRIM_THRESHOLD = -1
+    assert libc.calls == [(-8, 1), (-4, 0), (-1, 2**31 - 1)]
+    assert machine.retain_freed_memory(_FakeLibc(result=0)) is False  # mallopt refused
+
+
+def test_retain_freed_memory_opt_out_and_other_systems(monkeypatch):
+    libc = _FakeLibc()
+    monkeypatch.setenv(machine.RETAIN_MEMORY_ENV, "1")
+    assert machine.retain_freed_memory(libc) is False and libc.calls == []
+    monkeypatch.delenv(machine.RETAIN_MEMORY_ENV)
+    monkeypatch.setattr(machine.platform, "system", lambda: "Darwin")
+    assert machine.retain_freed_memory(libc) is False and libc.calls == []
