@@ -58,6 +58,7 @@ from bodiff_jax.machine import (
     load_average,
     peak_rss_mib,
     reset_peak_rss,
+    retain_freed_memory,
 )
 
 HERE = Path(__file__).resolve().parent
@@ -410,6 +411,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--T", type=int, default=None, help=argparse.SUPPRESS)
     p.add_argument("--json", action="store_true", help="print one JSON line per row")
     args = p.parse_args(argv)
+    # what `bodiff` does at start-up (BODIFF_MALLOC_DEFAULTS=1: glibc's defaults); each child
+    # process (and the torch side) applies the same
+    retained = retain_freed_memory()
     if args.hour:
         args.sizes = args.sizes or [HOUR_FRAMES]
         args.steps = args.steps or 2
@@ -427,6 +431,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
 
     print(f"machine: {describe()}")
+    print("malloc: " + ("freed memory retained (machine.retain_freed_memory, bodiff's default)"
+                        if retained else "glibc defaults"))
     print(f"load average at start: {load_average():.1f}")
     print(f"float32 GEMM peak (1536^3 matmul): {gemm_peak_gflops():.0f} GFLOP/s")
     if args.compile_check:

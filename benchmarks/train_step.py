@@ -27,7 +27,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from bodiff_jax.machine import cpu_model, describe, load_average
+from bodiff_jax.machine import cpu_model, describe, load_average, retain_freed_memory
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # torch_reference beside this file
 
@@ -127,6 +127,9 @@ def main(argv=None) -> int:
                         choices=["float32", "bfloat16"],
                         help="TrainConfig.compute_dtype of the JAX step(s) timed")
     args = parser.parse_args(argv)
+    # what `bodiff` does at start-up, before JAX's threads exist (BODIFF_MALLOC_DEFAULTS=1:
+    # glibc's own allocator behaviour); it applies to the PyTorch side of the run as well
+    retained = retain_freed_memory()
 
     from bodiff_jax.models import DiTConfig, count_params, init_params
 
@@ -142,6 +145,8 @@ def main(argv=None) -> int:
                                                                model_config)))
     info = machine_info()
     print(f"machine: {info['describe']}")
+    print("malloc: " + ("freed memory retained (machine.retain_freed_memory, bodiff's default)"
+                        if retained else "glibc defaults"))
     print(f"model: DiT {args.model} ({n_params:,} parameters), batch {args.batch}, "
           f"window {model_config.window}; {args.rounds} rounds x {args.steps} steps")
 

@@ -693,8 +693,11 @@ def _train_and_evaluate(config: ExperimentConfig, workdir: Path, *, loss_fn, ini
                 jax.block_until_ready(metrics)  # the seconds of finished steps
                 seconds = snaps.elapsed(time.monotonic())
                 lr = float(lr_at(tc, step - 1, total_steps, warmup_steps, num_devices))
-                spent = snaps.save([m for m in snaps.pending if m <= seconds], step, state,
-                                   lr, seconds, True, save_snapshot)
+                # a mark at or past the budget is the final state: wait for the budget's own
+                # decision (its clock was read a moment earlier) rather than save a step early
+                marks = [m for m in snaps.pending if m <= seconds and (
+                    plan is None or out_of_time or m < plan.budget)]
+                spent = snaps.save(marks, step, state, lr, seconds, True, save_snapshot)
                 paused += spent  # saving stops the clocks, as checkpointing does
                 snaps.pause(spent)
                 if plan is not None:
@@ -739,10 +742,13 @@ def _train_and_evaluate(config: ExperimentConfig, workdir: Path, *, loss_fn, ini
                 break
         if saved_step != step:  # e.g. num_steps already reached on a resumed run
             _save_checked(store, step, state, config, sampler, restored)
-        if snaps is not None and snaps.pending:  # the run ended before these marks
+        if snaps is not None and snaps.pending:  # the run ended at or before these marks
             lr = float(lr_at(tc, max(step - 1, 0), total_steps, warmup_steps, num_devices))
-            spent = snaps.save(list(snaps.pending), step, state, lr,
-                               snaps.elapsed(time.monotonic()), False, save_snapshot)
+            seconds = snaps.elapsed(time.monotonic())
+            spent = 0.0
+            for reached in (True, False):
+                marks = [m for m in snaps.pending if (m <= seconds) == reached]
+                spent += snaps.save(marks, step, state, lr, seconds, reached, save_snapshot)
             if plan is not None:  # the summary line's seconds are training seconds
                 plan.pause(spent)
     finally:

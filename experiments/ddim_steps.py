@@ -27,7 +27,7 @@ import sys
 import time
 
 from bodiff_jax import evaluate as E
-from bodiff_jax import models, runs
+from bodiff_jax import machine, models, runs
 from bodiff_jax.configs import recipes
 from bodiff_jax.metrics import TABLE1_COLUMNS, metrics_markdown
 from experiments import common
@@ -49,6 +49,7 @@ def _ints(text: str, what: str) -> list[int]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    machine.retain_freed_memory()  # as `bodiff` does, before JAX starts its threads
     parser = common.base_parser(NAME, __doc__)
     parser.add_argument("--step-list", default=",".join(map(str, STEP_LIST)),
                         help="respaced step counts (default: %(default)s)")

@@ -39,7 +39,7 @@ import dataclasses
 import sys
 from pathlib import Path
 
-from bodiff_jax import runs
+from bodiff_jax import machine, runs
 from bodiff_jax.configs import recipes
 from bodiff_jax.data import synthetic
 from bodiff_jax.smoothing import DEFAULT_SIGMA as DEFAULT_SMOOTH_SIGMA
@@ -96,6 +96,7 @@ def _row(label: str, tag: str, info: dict, res: dict) -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    machine.retain_freed_memory()  # as `bodiff` does, before JAX starts its threads
     parser = common.base_parser(NAME, __doc__)
     parser.add_argument("--family", default="sit_stand", choices=synthetic.HELDOUT_FAMILIES,
                         help="the family held out of training (default %(default)s)")

@@ -40,7 +40,7 @@ from pathlib import Path
 from typing import Any
 
 from bodiff_jax import evaluate as E
-from bodiff_jax import fileio, runs, train_clock
+from bodiff_jax import fileio, machine, runs, train_clock
 from bodiff_jax import train as train_lib
 from bodiff_jax.configs import recipes
 from bodiff_jax.errors import UserError
@@ -226,6 +226,7 @@ def _check_marks(marks: list[float]) -> tuple[float, ...]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    machine.retain_freed_memory()  # as `bodiff` does, before JAX starts its threads
     args = build_parser().parse_args(argv)
     try:
         return _main(args, sys.argv[1:] if argv is None else list(argv))

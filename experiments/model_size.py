@@ -26,7 +26,7 @@ import sys
 import jax
 import jax.numpy as jnp
 
-from bodiff_jax import models, runs
+from bodiff_jax import machine, models, runs
 from bodiff_jax.configs import recipes
 from bodiff_jax.published import PUBLISHED_SIZE
 from experiments import common
@@ -176,6 +176,7 @@ def _models(args):
 
 
 def main(argv: list[str] | None = None) -> int:
+    machine.retain_freed_memory()  # as `bodiff` does, before JAX starts its threads
     parser = common.base_parser(NAME, __doc__)
     parser.add_argument("--window", type=int, default=41)
     args = parser.parse_args(argv)

@@ -21,7 +21,7 @@ import jax
 import numpy as np
 
 from bodiff_jax import evaluate as E
-from bodiff_jax import export, fileio, runs, skeleton, viz
+from bodiff_jax import export, fileio, machine, runs, skeleton, viz
 from bodiff_jax.configs import recipes
 from bodiff_jax.data.splits import open_split
 from bodiff_jax.eval_report import write_results
@@ -35,6 +35,7 @@ NAME = "quickstart"
 
 
 def main(argv: list[str] | None = None) -> int:
+    machine.retain_freed_memory()  # as `bodiff` does, before JAX starts its threads
     parser = common.base_parser(NAME, __doc__)
     parser.set_defaults(budget_s=120.0, max_sequences=10)
     args = parser.parse_args(argv)

@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bodiff_jax import models, runs
+from bodiff_jax import machine, models, runs
 from bodiff_jax.configs import recipes
 from bodiff_jax.published import PUBLISHED_SPEED
 from experiments import common
@@ -92,6 +92,7 @@ def _ms(row: dict | None) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    machine.retain_freed_memory()  # as `bodiff` does, before JAX starts its threads
     parser = common.base_parser(NAME, __doc__)
     parser.add_argument("--repeats", type=int, default=20, help="timed forward calls")
     parser.add_argument("--sample-repeats", type=int, default=5, help="timed samplings")
@@ -103,8 +104,8 @@ def main(argv: list[str] | None = None) -> int:
         args.repeats, args.sample_repeats = min(args.repeats, 2), min(args.sample_repeats, 1)
     steps = 2 if args.tiny_test else 50
     out = common.run_dir(args, NAME)
-    machine = runs.machine_info()
-    runs.say(f"[speed] {machine}", args)
+    machine_line = runs.machine_info()
+    runs.say(f"[speed] {machine_line}", args)
 
     rows, info = [], {}
     for label, config in _models(args):
@@ -138,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
           f"{PUBLISHED_SPEED['bodiffusion_50_steps_s'] * 1e3:.0f}"],
          ["AvatarPoser", f"{PUBLISHED_SPEED['avatarposer_forward_s'] * 1e3:.0f}", "-"]])
     sections = [
-        f"Machine: {machine}.\n",
+        f"Machine: {machine_line}.\n",
         f"Min / median of {args.repeats} forwards and {args.sample_repeats} samplings after a "
         f"compiling first call; random-init weights; sampling = one {args.window}-frame window "
         f"({'official: ' + str(max(1, (999 * steps) // 1000)) + ' reverse steps'}; DDIM: "
@@ -147,7 +148,7 @@ def main(argv: list[str] | None = None) -> int:
         "## Published\n", published,
     ]
     common.write_table(out, title="Speed (paper A.3)", sections=sections,
-                       results={"machine": machine, "window": args.window, "batch": args.batch,
+                       results={"machine": machine_line, "window": args.window, "batch": args.batch,
                                 "steps": steps, "models": info, "published": PUBLISHED_SPEED,
                                 "tiny_test": bool(args.tiny_test)})
     return 0

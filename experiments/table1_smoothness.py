@@ -28,7 +28,7 @@ from __future__ import annotations
 import sys
 
 from bodiff_jax import evaluate as E
-from bodiff_jax import runs
+from bodiff_jax import machine, runs
 from bodiff_jax.configs import recipes
 from bodiff_jax.eval_report import ALL_COLUMNS, write_results
 from bodiff_jax.metrics import TABLE1_COLUMNS, metrics_markdown
@@ -58,6 +58,7 @@ def model_for(key: str, args):
 
 
 def main(argv: list[str] | None = None) -> int:
+    machine.retain_freed_memory()  # as `bodiff` does, before JAX starts its threads
     parser = common.base_parser(NAME, __doc__)
     parser.add_argument("--methods", default=",".join(METHODS),
                         help="comma list of methods to run (default: %(default)s)")

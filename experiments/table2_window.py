@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import sys
 
-from bodiff_jax import models, runs
+from bodiff_jax import machine, models, runs
 from bodiff_jax.configs import recipes
 from bodiff_jax.eval_report import write_results
 from bodiff_jax.inference import default_stride
@@ -36,6 +36,7 @@ COLUMNS = ("jitter_km_s3", "mpjve_cm_s", "mpjpe_cm", "mpjre_deg")
 
 
 def main(argv: list[str] | None = None) -> int:
+    machine.retain_freed_memory()  # as `bodiff` does, before JAX starts its threads
     parser = common.base_parser(NAME, __doc__)
     parser.add_argument("--windows", default=",".join(map(str, WINDOWS)),
                         help="comma list of window sizes W (default: %(default)s)")
