@@ -32,3 +32,20 @@ def test_subcommand_help(name):
     )
     assert proc.returncode == 0, proc.stderr
     assert "usage" in proc.stdout.lower()
+
+
+def test_commands_retain_freed_memory_before_they_run(monkeypatch, capsys):
+    """`bodiff <command>` sets the allocator up (machine.retain_freed_memory) before the
+    command's module is imported or run; help and unknown commands do not."""
+    from bodiff_jax import machine
+
+    calls = []
+    monkeypatch.setattr(machine, "retain_freed_memory", lambda: calls.append("retain") or True)
+    monkeypatch.setattr(cli.importlib, "import_module",
+                        lambda name: calls.append(name) or pytest.fail("stop"))
+    with pytest.raises(pytest.fail.Exception):
+        cli.main(["fk", "--help"])
+    assert calls == ["retain", "bodiff_jax.commands.fk"]
+    calls.clear()
+    assert cli.main(["--help"]) == 0 and cli.main(["no-such-command"]) == 2
+    assert calls == []
