@@ -13,9 +13,9 @@ import platform
 import time
 
 __all__ = [
-    "BF16_CPU_FLAGS", "cpu_flags", "cpu_model", "current_rss_mib", "describe",
-    "gemm_peak_gflops", "load_average", "native_bfloat16", "peak_rss_mib", "reset_peak_rss",
-    "retain_freed_memory",
+    "BF16_CPU_FLAGS", "SIMD_FLAGS", "cpu_flags", "cpu_model", "current_rss_mib", "describe",
+    "freed_memory_retained", "gemm_peak_gflops", "load_average", "native_bfloat16",
+    "peak_rss_mib", "reset_peak_rss", "retain_freed_memory", "simd_summary",
 ]
 
 # CPU flags (/proc/cpuinfo) of bfloat16 dot-product instructions: AVX512-BF16 (Zen 4, Cooper
@@ -153,6 +153,12 @@ def reset_peak_rss() -> bool:
 # glibc mallopt parameters (malloc.h)
 _M_TRIM_THRESHOLD, _M_MMAP_MAX, _M_ARENA_MAX = -1, -4, -8
 RETAIN_MEMORY_ENV = "BODIFF_MALLOC_DEFAULTS"  # set to 1: leave glibc's allocator as it is
+_retained = False  # whether retain_freed_memory() applied its settings in this process
+
+
+def freed_memory_retained() -> bool:
+    """Whether `retain_freed_memory` applied its settings in this process (runs report it)."""
+    return _retained
 
 
 def retain_freed_memory(libc=None) -> bool:
@@ -178,5 +184,8 @@ def retain_freed_memory(libc=None) -> bool:
             return False
     else:
         mallopt = libc.mallopt
-    return all(mallopt(param, value) == 1 for param, value in (
+    global _retained
+    applied = all(mallopt(param, value) == 1 for param, value in (
         (_M_ARENA_MAX, 1), (_M_MMAP_MAX, 0), (_M_TRIM_THRESHOLD, 2**31 - 1)))
+    _retained = _retained or applied
+    return applied

@@ -594,6 +594,10 @@ def _train_and_evaluate(config: ExperimentConfig, workdir: Path, *, loss_fn, ini
               f"{tc.batch_size * num_devices}; steps {step} -> {tc.num_steps}; compute "
               f"{resolve_compute_dtype(config, jax.devices()[0].platform)}"
               f"{' (auto)' if tc.compute_dtype == 'auto' else ''}", flush=True)
+        if jax.devices()[0].platform == "cpu" and not machine.freed_memory_retained():
+            print("[train] note: glibc's allocator defaults (bodiff_jax.machine."
+                  "retain_freed_memory() was not called before JAX started): small CPU steps "
+                  "run up to 1.5x slower; the `bodiff` commands call it", flush=True)
 
     val_batches: list[dict] = []  # a fixed validation set, drawn at the first evaluation
     sample_failed: list[Exception] = []

@@ -87,10 +87,13 @@ def test_retain_freed_memory_sets_one_arena_no_mmap_no_trim(monkeypatch):
     monkeypatch.delenv(machine.RETAIN_MEMORY_ENV, raising=False)
     monkeypatch.setattr(machine.platform, "system", lambda: "Linux")
     libc = _FakeLibc()
-    assert machine.retain_freed_memory(libc) is True
+    monkeypatch.setattr(machine, "_retained", False)
+    assert machine.retain_freed_memory(libc) is True and machine.freed_memory_retained()
     # glibc's malloc.h: M_ARENA_MAX = -8, M_MMAP_MAX = -4, M_TRIM_THRESHOLD = -1
     assert libc.calls == [(-8, 1), (-4, 0), (-1, 2**31 - 1)]
+    monkeypatch.setattr(machine, "_retained", False)
     assert machine.retain_freed_memory(_FakeLibc(result=0)) is False  # mallopt refused
+    assert not machine.freed_memory_retained()
 
 
 def test_retain_freed_memory_opt_out_and_other_systems(monkeypatch):
