@@ -413,7 +413,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     # what `bodiff` does at start-up (BODIFF_MALLOC_DEFAULTS=1: glibc's defaults); each child
     # process (and the torch side) applies the same
-    retained = retain_freed_memory()
+    retain_freed_memory()  # the machine line says whether it applied
     if args.hour:
         args.sizes = args.sizes or [HOUR_FRAMES]
         args.steps = args.steps or 2
@@ -431,8 +431,6 @@ def main(argv: list[str] | None = None) -> int:
         return 0
 
     print(f"machine: {describe()}")
-    print("malloc: " + ("freed memory retained (machine.retain_freed_memory, bodiff's default)"
-                        if retained else "glibc defaults"))
     print(f"load average at start: {load_average():.1f}")
     print(f"float32 GEMM peak (1536^3 matmul): {gemm_peak_gflops():.0f} GFLOP/s")
     if args.compile_check:

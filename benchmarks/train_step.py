@@ -129,7 +129,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     # what `bodiff` does at start-up, before JAX's threads exist (BODIFF_MALLOC_DEFAULTS=1:
     # glibc's own allocator behaviour); it applies to the PyTorch side of the run as well
-    retained = retain_freed_memory()
+    retain_freed_memory()  # the machine line says whether it applied
 
     from bodiff_jax.models import DiTConfig, count_params, init_params
 
@@ -145,8 +145,6 @@ def main(argv=None) -> int:
                                                                model_config)))
     info = machine_info()
     print(f"machine: {info['describe']}")
-    print("malloc: " + ("freed memory retained (machine.retain_freed_memory, bodiff's default)"
-                        if retained else "glibc defaults"))
     print(f"model: DiT {args.model} ({n_params:,} parameters), batch {args.batch}, "
           f"window {model_config.window}; {args.rounds} rounds x {args.steps} steps")
 

@@ -27,6 +27,7 @@ import argparse
 import statistics
 import sys
 import time
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -36,6 +37,9 @@ from bodiff_jax.configs import recipes
 from bodiff_jax.machine import describe, load_average
 from bodiff_jax.models import DiTConfig, dit
 from bodiff_jax.models.layers import layer_norm, modulate
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # train_step, beside this file
+from train_step import make_batch
 
 WRITTEN = {"norm_modulate": dit.norm_modulate, "embed_tokens": dit.embed_tokens,
            "project_out": dit.project_out}
@@ -66,12 +70,8 @@ class Step:
         try:
             mesh = train.make_mesh(jax.devices()[:1])
             rep = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
-            m = cfg.model
-            rng = np.random.default_rng(0)
-            b = cfg.train.batch_size
-            self.batch = train.shard_batch(
-                {"x0": rng.uniform(-1, 1, (b, m.window, m.num_joints, m.feats)).astype(np.float32),
-                 "sparse": rng.normal(0, 1, (b, m.window, m.cond_dim)).astype(np.float32)}, mesh)
+            x0, sparse = make_batch(cfg.train.batch_size, cfg.model.window)
+            self.batch = train.shard_batch({"x0": x0, "sparse": sparse}, mesh)
             self.schedule = jax.device_put(np.asarray([1000, 100], np.int32), rep)
             train._cached_step_fns.cache_clear()  # a fresh step, traced with this variant
             opt, self.step_fn, _ = train._cached_step_fns(train._step_key(cfg), mesh)

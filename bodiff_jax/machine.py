@@ -83,7 +83,7 @@ def simd_summary(flags: frozenset[str] | None = None) -> str:
 
 def describe() -> str:
     """One line: OS, CPU and its SIMD flags, visible cores, load, JAX version, backend and
-    devices."""
+    devices, and whether `retain_freed_memory` applied."""
     import jax
 
     devices = jax.devices()
@@ -93,6 +93,7 @@ def describe() -> str:
         f"{os.cpu_count()} CPUs "
         f"visible, load average {load_average():.1f}; jax {jax.__version__} on "
         f"{jax.default_backend()} ({len(devices)} x {kinds}); Python {platform.python_version()}"
+        f"; malloc {'freed memory retained' if _retained else 'glibc defaults'}"
     )
 
 
@@ -174,16 +175,14 @@ def retain_freed_memory(libc=None) -> bool:
     its peak heap instead of returning it to the OS. `bodiff` calls it at start-up."""
     if os.environ.get(RETAIN_MEMORY_ENV, "") == "1" or platform.system() != "Linux":
         return False
-    if libc is None:
-        import ctypes
+    try:
+        if libc is None:
+            import ctypes
 
-        try:
             libc = ctypes.CDLL("libc.so.6")
-            mallopt = libc.mallopt
-        except (OSError, AttributeError):  # not glibc (e.g. musl)
-            return False
-    else:
         mallopt = libc.mallopt
+    except (OSError, AttributeError):  # not glibc (e.g. musl)
+        return False
     global _retained
     applied = all(mallopt(param, value) == 1 for param, value in (
         (_M_ARENA_MAX, 1), (_M_MMAP_MAX, 0), (_M_TRIM_THRESHOLD, 2**31 - 1)))

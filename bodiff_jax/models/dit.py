@@ -33,8 +33,8 @@ Training path. Under differentiation `embed_tokens` (cond_proj + concat + input_
 (B * W, 528) token tensor and its cotangent are never formed (K = J * F + 54 = 186 instead of
 528 in; N = J * out_channels instead of 528 out) and the written VJPs return the official
 layers' parameter gradients. Evaluated (sampling, evaluation, the parity tests) both are
-the official layers as written. The CPU recipe's 160 x 2 training step is 1.26x faster with
-the folds, the official one 1.03x (benchmarks/README.md).
+the official layers as written. The CPU recipe's 160 x 2 training step is 1.23x faster with
+the folds, the official one 1.02x (benchmarks/written_vjps.py, benchmarks/README.md).
 
 Parameter layout differs from the official state dict in one place, for speed: the adaLN
 modulation weights of all blocks live in one array `adaln.kernel` (D, depth, 6, D) so that the
@@ -221,7 +221,12 @@ class ConditionProjection(nnx.Module):
         self.kernel = nnx.Param(weight_init(init, groups, joints)(rngs.params(), (groups, joints)))
 
     def __call__(self, s: jax.Array) -> jax.Array:
-        return jnp.einsum("bwgf,gj->bwjf", s, self.kernel[...])  # (B, W, J, 18)
+        return project_condition(s, self.kernel[...])  # (B, W, J, 18)
+
+
+def project_condition(groups: jax.Array, kernel: jax.Array) -> jax.Array:
+    """cond_proj: (..., 3, 18) sparse feature groups, kernel (3, J) -> (..., J, 18)."""
+    return jnp.einsum("...gf,gj->...jf", groups, kernel)
 
 
 class DiTBlock(nnx.Module):
@@ -312,7 +317,7 @@ def embed_tokens(x_t, groups, cond_kernel, in_kernel, in_bias):
     (B * W, J * 24) token tensor through K = 528, and a backward that never forms the 528-wide
     token cotangent; the parameters' gradients are those of the official layers."""
     b, w = x_t.shape[:2]
-    cond = jnp.einsum("bwgf,gj->bwjf", groups, cond_kernel).astype(x_t.dtype)  # (B, W, J, 18)
+    cond = project_condition(groups, cond_kernel).astype(x_t.dtype)  # (B, W, J, 18)
     tokens = jnp.concatenate([x_t, cond], axis=-1).reshape(b, w, -1)  # (B, W, J * 24)
     return jnp.dot(tokens, in_kernel) + in_bias
 
