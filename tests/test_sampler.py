@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from bodiff_jax import inference
+from bodiff_jax import inference, window_plan
 from bodiff_jax.diffusion import sampler as SM
 from bodiff_jax.diffusion import schedule as S
 
@@ -152,7 +152,7 @@ def test_plan_covers_every_frame_and_aligns_the_last_window():
         eff = t + plan.front_pad
         assert real[-1] == eff - W and np.all(np.diff(real) > 0)
         assert np.all(plan.counts[:eff] >= 1) and np.all(plan.counts[eff:] == 0)
-        assert plan.padded_windows == inference.bucket_windows(plan.num_windows) >= plan.num_windows
+        assert plan.padded_windows == window_plan.bucket_windows(plan.num_windows) >= plan.num_windows
         assert plan.padded_windows % plan.chunk == 0
     assert inference.plan_windows(30, W, STRIDE).front_pad == 11
     np.testing.assert_array_equal(inference.plan_windows(70, W, STRIDE).starts, [0, 20, 29])
@@ -255,7 +255,7 @@ def test_chunked_windows_equal_one_chunk(num_frames, chunk):
 
 
 def test_bucket_windows():
-    assert [inference.bucket_windows(n) for n in (1, 16, 17, 19, 33, 319, 10_800)] == [
+    assert [window_plan.bucket_windows(n) for n in (1, 16, 17, 19, 33, 319, 10_800)] == [
         1,
         16,
         18,
@@ -265,7 +265,7 @@ def test_bucket_windows():
         11_264,
     ]
     for n in range(1, 5000, 7):
-        b = inference.bucket_windows(n)
+        b = window_plan.bucket_windows(n)
         assert n <= b <= 1.125 * n + 1
         assert b.bit_length() - ((b & -b).bit_length() - 1) <= 4  # at most 4 significant bits
 
