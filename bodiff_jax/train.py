@@ -39,7 +39,6 @@ import os
 import sys
 import time
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -61,11 +60,12 @@ from bodiff_jax import (
     skeleton,
     tracking,
     train_clock,
+    train_log,
 )
 from bodiff_jax.config import ExperimentConfig, TrainConfig
 from bodiff_jax.data.prepare import prepare_synthetic_default
 from bodiff_jax.data.splits import open_split
-from bodiff_jax.data.windows import WindowSampler
+from bodiff_jax.data.windows import Prefetcher, WindowSampler
 from bodiff_jax.errors import UserError
 from bodiff_jax.inference import sample_sequence
 from bodiff_jax.losses import LossFn, make_loss_fn
@@ -249,66 +249,6 @@ def shard_batch(batch: dict, mesh: Mesh) -> dict:
 # Logging helpers
 
 
-def _truncate_metrics(path: Path, step: int) -> int:
-    """Keeps the records of metrics.jsonl up to `step` (the step training resumes from), so
-    that the steps redone after a resume appear once; a torn last line (a kill mid-write) goes
-    too. Rewritten atomically; returns the number of records dropped."""
-    if not path.exists():
-        return 0
-    kept, dropped = [], 0
-    with open(path, encoding="utf-8", errors="replace") as f:
-        for line in f:
-            try:
-                rec = json.loads(line)
-                ok = isinstance(rec, dict) and int(rec["step"]) <= step and line.endswith("\n")
-            except (ValueError, KeyError, TypeError):
-                ok = False
-            if ok:
-                kept.append(line)
-            else:
-                dropped += 1
-    if dropped:
-        fileio.write_text(path, "".join(kept))
-    return dropped
-
-
-class _Logger:
-    """metrics.jsonl + TensorBoard (process 0 only). resume_step: records after it (written by
-    a run killed before its next checkpoint) are dropped from metrics.jsonl first."""
-
-    def __init__(self, workdir: Path, enabled: bool, resume_step: int = 0):
-        self.enabled = enabled
-        self._jsonl = None
-        self._tb = None
-        if not enabled:
-            return
-        _truncate_metrics(workdir / "metrics.jsonl", resume_step)
-        self._jsonl = open(workdir / "metrics.jsonl", "a")  # noqa: SIM115 - closed in close()
-        try:
-            from tensorboardX import SummaryWriter
-
-            # events after the resumed step (a killed run's) are purged as well
-            self._tb = SummaryWriter(logdir=str(workdir / "tb"), purge_step=resume_step + 1)
-        except ImportError:  # TensorBoard is optional
-            self._tb = None
-
-    def write(self, step: int, metrics: dict[str, float]) -> None:
-        if not self.enabled:
-            return
-        self._jsonl.write(json.dumps({"step": step, **metrics}) + "\n")
-        self._jsonl.flush()
-        if self._tb is not None:
-            for k, v in metrics.items():
-                self._tb.add_scalar(k, v, step)
-            self._tb.flush()
-
-    def close(self) -> None:
-        if self._jsonl is not None:
-            self._jsonl.close()
-        if self._tb is not None:
-            self._tb.close()
-
-
 def _mean_metrics(history: list[dict]) -> dict[str, float]:
     fetched = jax.device_get(history)
     return {k: float(np.mean([m[k] for m in fetched])) for k in fetched[0]}
@@ -383,33 +323,6 @@ def train_sampler(config: ExperimentConfig, split, batch_size: int,
     return WindowSampler(split, window=config.data.window, batch_size=batch_size,
                          seed=config.train.seed + 7919 * process_index,
                          augment=config.data.augment)
-
-
-class Prefetcher:
-    """The sampler's next batches drawn `depth` ahead in one background thread, so that the
-    host-side augmentation (tens of ms a batch of 64) runs while the device trains. The
-    batches and the sampler's state are those of `sampler.next()` (batch k is a pure function
-    of (seed, k); the state moves only when a batch is taken), so a checkpoint's data state
-    and a resumed run are the same with and without it."""
-
-    def __init__(self, sampler: WindowSampler, depth: int = 2):
-        self.sampler, self.depth = sampler, depth
-        self._pool = ThreadPoolExecutor(1, thread_name_prefix="bodiff-batches")
-        self._futures: dict[int, Any] = {}
-
-    def next(self) -> tuple[np.ndarray, ...]:
-        k = self.sampler.batch_index
-        for j in range(k, k + self.depth + 1):
-            if j not in self._futures:
-                self._futures[j] = self._pool.submit(self.sampler.batch, j)
-        for j in [j for j in self._futures if j < k]:  # (the sampler was moved back)
-            self._futures.pop(j).cancel()
-        out = self._futures.pop(k).result()
-        self.sampler.batch_index = k + 1
-        return out
-
-    def close(self) -> None:
-        self._pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _step_key(config: ExperimentConfig) -> ExperimentConfig:
@@ -631,7 +544,7 @@ def _train_and_evaluate(config: ExperimentConfig, workdir: Path, *, loss_fn, ini
                 out["val_ema/sample_mpjpe_cm"] = mpjpe
         return out
 
-    logger = _Logger(workdir, enabled=lead, resume_step=step)
+    logger = train_log.MetricsLogger(workdir, enabled=lead, resume_step=step)
     from tqdm.auto import tqdm
 
     budget = tc.time_budget_s

@@ -173,7 +173,8 @@ GROUPS: dict[str, tuple[str, ...]] = {
     "pipeline": ("bodiff_jax.inference", "bodiff_jax.window_plan", "bodiff_jax.losses",
                  "bodiff_jax.placement",
                  "bodiff_jax.eval_report", "bodiff_jax.convert", "bodiff_jax.checkpoint"),
-    "apps": ("bodiff_jax.train", "bodiff_jax.train_clock", "bodiff_jax.evaluate", "bodiff_jax.runs"),
+    "apps": ("bodiff_jax.train", "bodiff_jax.train_clock", "bodiff_jax.train_log", "bodiff_jax.evaluate",
+             "bodiff_jax.runs"),
     "commands": ("bodiff_jax.cli", "bodiff_jax.__main__", "bodiff_jax.commands"),
 }
 MAY_IMPORT: dict[str, set[str]] = {

@@ -20,11 +20,15 @@ sequence needs ``augment.span(W)`` frames to give one; the fields are then recom
 the augmented motion by FK on the split's own skeleton (estimated from its frames), and the
 augmentation's random numbers come from ``SeedSequence([seed, k, 1])``: still a pure
 function of ``(seed, batch_index)``.
+
+``Prefetcher(sampler)`` draws the next batches in a background thread (what training uses
+when the windows are augmented); its batches and state are the sampler's own.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -209,3 +213,30 @@ class WindowSampler:
 
     def __next__(self) -> tuple[np.ndarray, ...]:
         return self.next()
+
+
+class Prefetcher:
+    """The sampler's next batches drawn `depth` ahead in one background thread, so that the
+    host-side augmentation (tens of ms a batch of 64) runs while the device trains. The
+    batches and the sampler's state are those of `sampler.next()` (batch k is a pure function
+    of (seed, k); the state moves only when a batch is taken), so a checkpoint's data state
+    and a resumed run are the same with and without it."""
+
+    def __init__(self, sampler: WindowSampler, depth: int = 2):
+        self.sampler, self.depth = sampler, depth
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="bodiff-batches")
+        self._futures: dict[int, Any] = {}
+
+    def next(self) -> tuple[np.ndarray, ...]:
+        k = self.sampler.batch_index
+        for j in range(k, k + self.depth + 1):
+            if j not in self._futures:
+                self._futures[j] = self._pool.submit(self.sampler.batch, j)
+        for j in [j for j in self._futures if j < k]:  # (the sampler was moved back)
+            self._futures.pop(j).cancel()
+        out = self._futures.pop(k).result()
+        self.sampler.batch_index = k + 1
+        return out
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=True, cancel_futures=True)
