@@ -147,16 +147,23 @@ def test_fk_out_and_signal_from_bvh_agree(tmp_path, capsys):
     z_up, y_up = np.load(tmp_path / "fk.npy"), np.load(tmp_path / "y.npy")
     assert z_up.shape == (60, 54) and signal.signal_up_axis(z_up)[0] == 2
     np.testing.assert_allclose(signal.rotate_signal(y_up, signal.Y_UP_TO_Z_UP), z_up, atol=1e-6)
-    # the same motion as a Y-up BVH in centimetres -> the same Z-up signal
+    # the same motion as a Y-up BVH in centimetres -> the same Z-up signal, but for where the
+    # importer puts the take (feet on the floor, the first frame's pelvis above the origin):
+    # positions differ by one constant translation. 2e-4: the file's 6 decimals of degrees
+    # and centimetres through the retargeting's float64 fit.
     export.write_bvh(tmp_path / "m.bvh", local, offsets, trans, fps=60.0)
     assert signal.main(["--from", str(tmp_path / "m.bvh"), "--out", str(tmp_path / "b.npy")]) == 0
-    np.testing.assert_allclose(np.load(tmp_path / "b.npy"), z_up, atol=2e-4)
+    b = np.load(tmp_path / "b.npy")
+    np.testing.assert_allclose(b[:, :36], z_up[:, :36], atol=2e-4)  # rotations, their deltas
+    np.testing.assert_allclose(b[:, 45:], z_up[:, 45:], atol=2e-4)  # position deltas
+    shift = (b[:, 36:45] - z_up[:, 36:45]).reshape(-1, 3)
+    assert np.ptp(shift, axis=0).max() < 2e-4
     capsys.readouterr()
     assert signal.main(["--from", str(tmp_path / "m.bvh"), "--out", str(tmp_path / "b.txt")]) == 2
     assert signal.main(["--from", str(tmp_path / "m.bvh"), "--out", str(tmp_path / "c.npy"),
                         "--joints", "head,nope,right_wrist"]) == 2
     err = capsys.readouterr().err
-    assert "must end with .npy" in err and "no joint 'nope'" in err
+    assert "must end with .npy" in err and "'nope'" in err and "not a joint of the file" in err
 
 
 def test_signal_resamples_a_30_fps_bvh_to_60(tmp_path):
@@ -168,9 +175,11 @@ def test_signal_resamples_a_30_fps_bvh_to_60(tmp_path):
     assert out.shape == (60, 54)  # 31 frames at 30 fps = 61 at 60 fps, minus frame 0
     full = signal.rotate_signal(np.asarray(fk_signal(local, offsets, trans)),
                                 signal.Y_UP_TO_Z_UP)
-    # positions on the even frames are the file's own; interpolated ones are close
-    np.testing.assert_allclose(out[1::2, 36:45], full[1::2, 36:45], atol=1e-4)
-    np.testing.assert_allclose(out[:, 36:45], full[:, 36:45], atol=0.02)
+    # positions on the even frames are the file's own (up to the importer's one constant
+    # translation: floor and start); interpolated ones are close
+    shift = (out[1, 36:45] - full[1, 36:45])
+    np.testing.assert_allclose(out[1::2, 36:45] - shift, full[1::2, 36:45], atol=1e-4)
+    np.testing.assert_allclose(out[:, 36:45] - shift, full[:, 36:45], atol=0.02)
 
 
 def fk_signal(local, offsets, trans):

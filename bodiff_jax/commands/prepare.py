@@ -1,8 +1,15 @@
-"""`bodiff prepare`: AMASS (or the bundled synthetic set) -> training/test arrays.
+"""`bodiff prepare`: AMASS, a folder of BVH takes, or a bundled set -> training/test arrays.
 
     bodiff prepare --amass-root ~/data/amass --body-model ~/smplh/male/model.npz --out prepared/
-    bodiff prepare --synthetic                       # the bundled set, into the cache
+    bodiff prepare --bvh-root ~/mocap/takes --out prepared-mocap/
+    bodiff prepare --real                            # the bundled real-motion set, into the cache
     bodiff prepare --synthetic --out prepared-synth/
+
+BVH takes are read as they come (units, up axis, position channels and rig found from the file;
+--joint-map, --scale and --up where they cannot be), retargeted onto the SMPL body and prepared
+exactly as AMASS sequences are; a file that cannot be placed is reported and skipped.
+Split lists: <root>/splits/{train,test}_split.txt when present, else one take in ten is a test
+take.
 
 Resumable (run it again after an interruption: prepared sequences are not redone) and atomic.
 """
@@ -20,7 +27,7 @@ def _parser() -> argparse.ArgumentParser:
     _, examples, notes = C.split_doc(__doc__)
     p = C.make_parser(
         "bodiff prepare",
-        "Turn AMASS sequence .npz files (protocol 1) or the bundled synthetic set into\n"
+        "Turn AMASS sequence .npz files, a folder of BVH takes or a bundled set into\n"
         "memory-mapped training/test arrays (x0 local 6D, 54-D sparse signal, joint positions,\n"
         "head transforms). Resumable and atomic; prints a summary.", examples, notes=notes,
         parents=(C.progress_options(),))
@@ -44,6 +51,16 @@ def _parser() -> argparse.ArgumentParser:
         action="store_true",
         help="prepare the bundled synthetic motion set (generated on first use)",
     )
+    p.add_argument("--real", action="store_true",
+                   help="prepare the bundled real-motion set (Bandai Namco, retargeted)")
+    p.add_argument("--bvh-root", metavar="DIR",
+                   help="a folder of BVH takes (searched recursively)")
+    p.add_argument("--joint-map", metavar="FILE",
+                   help="BVH: a JSON object role -> joint name for joints the name rules miss")
+    p.add_argument("--scale", type=float, default=None, metavar="M",
+                   help="BVH: metres a file unit (default: from the skeleton's size)")
+    p.add_argument("--up", default="auto", metavar="AXIS",
+                   help="BVH: the files' up axis: auto (default), x, y, z, -x, -y or -z")
     p.add_argument(
         "--splits",
         metavar="protocol1|DIR",
@@ -67,9 +84,33 @@ def _run(args) -> int:
         if args.min_frames < 2:
             raise UserError(f"--min-frames must be >= 2, got {args.min_frames}")
         kwargs["min_frames"] = args.min_frames
-    if args.synthetic:
-        if args.amass_root:
-            raise UserError("--synthetic and --amass-root exclude each other")
+    sources = [n for n, v in (("--synthetic", args.synthetic), ("--real", args.real),
+                              ("--amass-root", args.amass_root), ("--bvh-root", args.bvh_root))
+               if v]
+    if len(sources) > 1:
+        raise UserError(f"{' and '.join(sources)} exclude each other")
+    if args.real:
+        from bodiff_jax.data import bandai
+
+        root = bandai.ensure_real_set(progress=kwargs["progress"])
+        out = args.out or str(prepare.default_prepared_dir(root))
+        summary = prepare.prepare_dataset(root, args.body_model or "default", out,
+                                          splits=bandai.real_splits(root), **kwargs)
+    elif args.bvh_root:
+        from bodiff_jax.data import bvh_rigs
+        from bodiff_jax.data.bvh_prepare import prepare_bvh_dataset
+
+        if not args.out:
+            raise UserError("give --out DIR for the prepared arrays")
+        if args.scale is not None and not args.scale > 0:
+            raise UserError(f"--scale must be > 0, got {args.scale}")
+        C.check_writable_dir(args.out, "--out")
+        joint_map = bvh_rigs.load_joint_map(args.joint_map) if args.joint_map else None
+        summary = prepare_bvh_dataset(args.bvh_root, args.out,
+                                      body_model=args.body_model or "default", scale=args.scale,
+                                      up=args.up, joint_map=joint_map, progress=kwargs["progress"],
+                                      min_frames=kwargs.get("min_frames"))
+    elif args.synthetic:
         from bodiff_jax.data import synthetic
 
         root = synthetic.ensure_default_set(progress=kwargs["progress"])
@@ -79,7 +120,7 @@ def _run(args) -> int:
         )
     else:
         if not args.amass_root:
-            raise UserError("give --amass-root DIR (or --synthetic for the bundled set)")
+            raise UserError("give --amass-root DIR, --bvh-root DIR, --real or --synthetic")
         if not args.body_model:
             raise UserError(
                 "give --body-model PATH (protocol 1: smplh/male/model.npz) or "

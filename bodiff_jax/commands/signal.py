@@ -3,17 +3,18 @@
 
     bodiff signal --from walk_poses.npz --out walk_sparse.npy
     bodiff signal --from take.bvh --out take_sparse.npy
-    bodiff signal --from take.bvh --joints Head,LeftHand,RightHand --scale 0.01 --out s.npy
+    bodiff signal --from take.bvh --joint-map my_rig.json --up y --out s.npy
     bodiff sample --checkpoint model.pt --input take_sparse.npy --out take_pred.npz
 
 AMASS: the `poses` / `trans` of the file at 60 fps (120 fps taken every second frame, other
 rates resampled) through the body model (--body-model: the SMPL-H model the data comes with;
-'default' = the built-in skeleton), as training data is prepared. BVH: forward kinematics of
-the file's skeleton; the head and wrist joints are found by name (SMPL names, or Head /
-LeftHand / RightHand and the like; --joints names them); the file's rest pose (every channel
-zero) is taken as the SMPL rest pose (standing, arms out, facing +Z, Y up), its world is
-turned from --bvh-up (default y, as BVH tools write) to the Z-up training world, lengths are
-multiplied by --scale (default 0.01: centimetres), and the frames resampled to 60 fps.
+'default' = the built-in skeleton), as training data is prepared. BVH: read as it comes
+(position channels on any joint, any rotation order, units and up axis from the skeleton,
+feet put on the floor; bodiff_jax/data/bvh.py), its joints found by name in the common rigs
+(--joint-map or --joints for the rest), retargeted onto the SMPL body by fitting bone
+directions and the head and hand orientations (whatever the file's rest pose), resampled to
+60 fps and prepared exactly as training data is (bodiff_jax/data/retarget.py). What was
+decided is printed.
 Frame 0 only feeds the first velocity: N frames in give N - 1 signal frames.
 
 The 54 columns: global 6D of head, left wrist, right wrist (first two columns of each
@@ -110,94 +111,44 @@ def to_training_frame(sparse: np.ndarray, up: str = "auto", *, where: str = "inp
 # Sources
 
 
-def find_bvh_joints(names, joints: str | None, path) -> list[int]:
-    """Indices of the head, left wrist and right wrist joints of a BVH skeleton."""
-    lower = [n.lower() for n in names]
+def signal_from_bvh(path, *, joints: str | None = None, joint_map: str | None = None,
+                    scale: float | None = None, up: str = "auto",
+                    say=lambda msg: None) -> np.ndarray:
+    """The (T, 54) training-frame signal of a BVH file: placed (units, up axis, floor),
+    retargeted onto the SMPL body and prepared as training data is (see the module docstring).
+    joints: "HEAD,LEFT,RIGHT" joint names; joint_map: a JSON file role -> joint name."""
+    from bodiff_jax.body_model import load_body_model
+    from bodiff_jax.data import bvh, bvh_rigs, retarget
+    from bodiff_jax.data.prepare import prepare_sequence
+
+    roles = bvh_rigs.load_joint_map(joint_map) if joint_map else {}
     if joints:
         wanted = [j.strip() for j in joints.split(",")]
         if len(wanted) != 3:
             raise UserError(f"--joints {joints!r}: give three names HEAD,LEFT,RIGHT")
-        out = []
-        for w in wanted:
-            if w not in names:
-                raise UserError(f"{path}: no joint {w!r} (joints: {', '.join(names)})")
-            out.append(list(names).index(w))
-        return out
-    out = []
-    for role, cands in BVH_JOINT_NAMES.items():
-        idx = next((lower.index(c) for c in cands if c in lower), None)
-        if idx is None:
-            raise UserError(f"{path}: no {role} joint among {', '.join(names)}; name them with "
-                            "--joints HEAD,LEFT,RIGHT")
-        out.append(idx)
-    return out
-
-
-def resample(rot: np.ndarray, pos: np.ndarray, fps: float, target: float = TRAINING_FPS):
-    """Tracked rotations (T, K, 3, 3) and positions (T, K, 3) from `fps` to `target`: linear
-    positions, rotations by normalized linear interpolation of quaternions (slerp to first
-    order; frames 1/fps apart)."""
-    if abs(fps - target) < 1e-6:
-        return rot, pos
-    import jax.numpy as jnp
-
-    from bodiff_jax.rotations import matrix_to_quaternion, quaternion_to_matrix
-
-    t_src = np.arange(rot.shape[0]) / fps
-    n_out = int(np.floor(t_src[-1] * target + 1e-3)) + 1  # a Frame Time rounded in the file
-    t_out = np.arange(n_out) / target
-    x = np.clip(t_out * fps, 0, rot.shape[0] - 1)
-    i0 = np.floor(x).astype(int)
-    i1 = np.minimum(i0 + 1, rot.shape[0] - 1)
-    w = (x - i0)[:, None]
-    p = pos[i0] * (1 - w[..., None]) + pos[i1] * w[..., None]
-    q = np.asarray(matrix_to_quaternion(jnp.asarray(rot)), np.float64)  # (T, K, 4)
-    q0, q1 = q[i0], q[i1]
-    q1 = np.where((np.sum(q0 * q1, -1, keepdims=True) < 0), -q1, q1)
-    qi = q0 * (1 - w[..., None]) + q1 * w[..., None]
-    qi /= np.linalg.norm(qi, axis=-1, keepdims=True)
-    r = np.asarray(quaternion_to_matrix(jnp.asarray(qi)), np.float64)
-    return r, p
-
-
-def signal_from_bvh(path, *, joints: str | None = None, scale: float = 0.01,
-                    up: str = "y", say=lambda msg: None) -> np.ndarray:
-    """The (T, 54) training-frame signal of a BVH file (see the module docstring)."""
-    import jax.numpy as jnp
-
-    from bodiff_jax import export
-    from bodiff_jax.kinematics import forward_kinematics
-    from bodiff_jax.tracking import sparse_from_tracked
-
+        roles.update(zip(("head", "left_wrist", "right_wrist"), wanted))
     try:
-        motion = export.read_bvh(path, scale=scale)
-    except OSError as err:
-        raise UserError(f"{path}: cannot read ({err})") from err
-    except ValueError as err:
+        scene = bvh.load_bvh(path, scale=scale, up=up, joint_map=roles)
+        motion = retarget.retarget(scene)
+    except (bvh.BvhError, bvh_rigs.JointMapError) as err:
         raise UserError(str(err)) from err
-    idx = find_bvh_joints(motion.names, joints, path)
-    rot, pos = forward_kinematics(jnp.asarray(motion.local_rotmats), jnp.asarray(motion.offsets),
-                                  motion.parents, jnp.asarray(motion.root_translation))
-    rot = np.asarray(rot, np.float64)[:, idx]
-    pos = np.asarray(pos, np.float64)[:, idx]
-    if up == "y":
-        rot = np.einsum("ij,tkjl->tkil", Y_UP_TO_Z_UP, rot)
-        pos = pos @ Y_UP_TO_Z_UP.T
-    elif up != "z":
-        raise UserError(f"--bvh-up must be y or z, got {up!r}")
-    fps = motion.fps
-    if not np.isfinite(fps) or fps <= 0:
-        raise UserError(f"{path}: Frame Time must be > 0")
-    if abs(fps - TRAINING_FPS) > 1e-3:
-        say(f"{path}: {fps:g} fps resampled to {TRAINING_FPS:g}")
-        rot, pos = resample(rot, pos, fps)
-    if rot.shape[0] < 2:
-        raise UserError(f"{path}: {rot.shape[0]} frame(s); need at least 2")
-    names = ", ".join(motion.names[i] for i in idx)
-    say(f"{path}: joints {names}; world turned from Y-up to Z-up" if up == "y"
-        else f"{path}: joints {names} (Z-up as given)")
-    return np.asarray(sparse_from_tracked(jnp.asarray(rot, jnp.float32),
-                                          jnp.asarray(pos, jnp.float32)), np.float32)
+    for note in scene.notes:
+        say(f"{path}: {note}")
+    worst = int(np.nanargmax(motion.error_cm))
+    say(f"{path}: retargeted onto SMPL, joint error {np.nanmean(motion.error_cm):.1f} cm on "
+        f"average (worst {motion.error_cm[worst]:.1f} cm at joint {worst}; includes the two "
+        "skeletons' different bone lengths)")
+    from bodiff_jax.data.amass import to_60fps
+
+    n = motion.pose_aa.shape[0]
+    poses, trans = to_60fps(motion.pose_aa.reshape(n, 66), motion.trans, motion.fps)
+    if abs(motion.fps - TRAINING_FPS) > 1e-3:
+        say(f"{path}: {motion.fps:g} fps resampled to {TRAINING_FPS:g}")
+    if poses.shape[0] < 2:
+        raise UserError(f"{path}: {poses.shape[0]} frame(s) at 60 fps; need at least 2")
+    out = prepare_sequence({"poses": poses, "trans": trans, "path": str(path)},
+                           load_body_model("default"))
+    return np.asarray(out["sparse"], np.float32)
 
 
 def signal_from_amass(path, body_model="default") -> np.ndarray:
@@ -230,9 +181,15 @@ def build_parser():
                    help="AMASS: 'default' or an SMPL-H .npz/.pkl")
     p.add_argument("--joints", default=None, metavar="HEAD,LEFT,RIGHT",
                    help="BVH: the head, left and right wrist joint names (default: by name)")
-    p.add_argument("--scale", type=float, default=0.01, help="BVH: file units -> metres")
-    p.add_argument("--bvh-up", choices=("y", "z"), default="y",
-                   help="BVH: the file's up axis")
+    p.add_argument("--joint-map", default=None, metavar="FILE",
+                   help="BVH: a JSON object role -> joint name for joints the name rules miss "
+                        "(roles: pelvis, chest, neck, head, left_/right_ collar, shoulder, "
+                        "elbow, wrist, hip, knee, ankle, foot)")
+    p.add_argument("--scale", type=float, default=None, metavar="M",
+                   help="BVH: metres a file unit (default: from the skeleton's size)")
+    p.add_argument("--up", default="auto", metavar="AXIS",
+                   help="BVH: the file's up axis, auto (default: where the head stands above "
+                        "the feet), x, y, z, -x, -y or -z")
     p.add_argument("--max-frames", type=int, default=None, metavar="N",
                    help="keep the first N signal frames")
     p.add_argument("--quiet", action="store_true", help="no messages")
@@ -254,12 +211,12 @@ def _main(argv: list[str] | None = None) -> int:
         raise UserError(f"--out {out}: must end with .npy")
     C.check_writable(out, "--out")
     C.positive("--max-frames", args.max_frames)
-    if not args.scale > 0:
+    if args.scale is not None and not args.scale > 0:
         raise UserError(f"--scale must be > 0, got {args.scale}")
     suffix = src.suffix.lower()
     if suffix == ".bvh":
-        sparse = signal_from_bvh(src, joints=args.joints, scale=args.scale, up=args.bvh_up,
-                                 say=say)
+        sparse = signal_from_bvh(src, joints=args.joints, joint_map=args.joint_map,
+                                 scale=args.scale, up=args.up, say=say)
     elif suffix == ".npz":
         sparse = signal_from_amass(src, args.body_model)
     else:
@@ -269,7 +226,7 @@ def _main(argv: list[str] | None = None) -> int:
     axis, ev = signal_up_axis(sparse)
     if axis != 2:
         say(f"warning: the result does not look Z-up (head-up vector Z {ev['head_up_z']:+.2f}, "
-            f"Y {ev['head_up_y']:+.2f}); check --bvh-up")
+            f"Y {ev['head_up_y']:+.2f}); check --up")
     write_npy(out, sparse)
     print(f"wrote {out}: {sparse.shape[0]} frames x 54 at {TRAINING_FPS:g} fps (Z-up)")
     return 0

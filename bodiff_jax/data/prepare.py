@@ -274,6 +274,7 @@ def _prepare_split(
     *,
     min_frames: int,
     progress: bool,
+    loader=load_amass_sequence,
 ) -> tuple[SplitSummary, list[tuple[str, Path, int, list[int]]]]:
     from tqdm.auto import tqdm
 
@@ -321,7 +322,7 @@ def _prepare_split(
         transient = False
         if reason is None:
             try:
-                seq = load_amass_sequence(src)
+                seq = loader(src)
                 if seq.num_frames < min_frames:
                     raise SkipSequence(
                         src, f"{seq.num_frames} frames at 60 fps (fewer than {min_frames})"
@@ -449,12 +450,18 @@ def prepare_dataset(
     splits: str | os.PathLike | Mapping[str, Sequence[str]] | None = None,
     min_frames: int = MIN_FRAMES,
     progress: bool = True,
+    loader=None,
+    loader_tag: str = "",
 ) -> PrepareSummary:
     """Prepare every listed sequence of every split (resumable, atomic) -> summary.
 
     amass_root: the folder holding ``CMU/``, ``BioMotionLab_NTroje/`` ... (or a synthetic root).
     body_model: a BodyModel, or a path / "default" for ``load_body_model``.
     splits: see :func:`resolve_splits` (default: the root's ``splits/`` lists, else protocol 1).
+    loader: path -> AmassSequence at 60 fps, raising SkipSequence / AmassFormatError for files
+      to skip (default: :func:`~bodiff_jax.data.amass.load_amass_sequence`; the BVH import
+      passes its own). loader_tag: what the loader does (its version and options): part of
+      the cache fingerprint, so that a change redoes the cached sequences.
     Raises ValueError when the root is not a folder or none of the listed files exists.
     """
     t0 = time.perf_counter()
@@ -481,17 +488,19 @@ def prepare_dataset(
             "MPI_HDM05/)"
         )
     model, model_desc = _load_body_model(body_model)
-    fingerprint = body_model_fingerprint(model)
+    fingerprint = body_model_fingerprint(model) + (f"+{loader_tag}" if loader_tag else "")
     if out.exists() and not out.is_dir():
         raise UserError(f"--out {out} exists and is not a folder")
     out.mkdir(parents=True, exist_ok=True)
     with fileio.exclusive_lock(out / LOCK, f"--out {out} (bodiff prepare)"):
         return _prepare_locked(root, out, lists, model, model_desc, fingerprint,
-                               min_frames=min_frames, progress=progress, t0=t0)
+                               min_frames=min_frames, progress=progress, t0=t0,
+                               loader=loader or load_amass_sequence)
 
 
 def _prepare_locked(root: Path, out: Path, lists, model, model_desc: str, fingerprint: str, *,
-                    min_frames: int, progress: bool, t0: float) -> PrepareSummary:
+                    min_frames: int, progress: bool, t0: float,
+                    loader=load_amass_sequence) -> PrepareSummary:
     owner = Ownership(out)
     scratch = owner.claim(SCRATCH)
     for entry in ("cache", "summary.json", *lists):  # refuse before any work
@@ -504,8 +513,8 @@ def _prepare_locked(root: Path, out: Path, lists, model, model_desc: str, finger
     summary = PrepareSummary(out_dir=str(out), amass_root=str(root), splits={})
     for split, rels in lists.items():
         s, entries = _prepare_split(
-            root, rels, split, model, fingerprint, out, min_frames=min_frames, progress=progress
-        )
+            root, rels, split, model, fingerprint, out, min_frames=min_frames, progress=progress,
+            loader=loader)
         if entries:
             s.consolidated = _consolidate(
                 out,
@@ -534,9 +543,19 @@ def default_prepared_dir(root: str | os.PathLike) -> Path:
     return root.parent / "prepared" / root.name
 
 
-def _up_to_date(root: Path, out: Path, fingerprint: str, min_frames: int) -> bool:
+def up_to_date(root: str | os.PathLike, out: str | os.PathLike, body_model, *,
+               splits: Mapping[str, Sequence[str]] | None = None,
+               min_frames: int = MIN_FRAMES, loader_tag: str = "") -> bool:
+    """Whether ``out`` holds every split of ``root`` prepared with this body model, list,
+    loader and min_frames (nothing would be redone)."""
+    fingerprint = body_model_fingerprint(body_model) + (f"+{loader_tag}" if loader_tag else "")
+    return _up_to_date(Path(root), Path(out), fingerprint, min_frames, splits)
+
+
+def _up_to_date(root: Path, out: Path, fingerprint: str, min_frames: int,
+                splits: Mapping[str, Sequence[str]] | None = None) -> bool:
     try:
-        lists = resolve_splits(root, None)
+        lists = resolve_splits(root, splits)
     except ValueError:
         return False
     for split, rels in lists.items():
