@@ -49,6 +49,7 @@ from bodiff_jax import config as config_lib
 from bodiff_jax import convert, fid, models, skeleton
 from bodiff_jax import metrics as metrics_lib
 from bodiff_jax.body_model import load_body_model
+from bodiff_jax.data.bandai import prepare_real_default
 from bodiff_jax.data.prepare import prepare_synthetic_default
 from bodiff_jax.data.prepare_store import body_model_fingerprint
 from bodiff_jax.data.splits import open_split
@@ -168,9 +169,12 @@ def load_model(checkpoint: str | os.PathLike, *, use_ema: bool = True):
 
 
 def resolve_data_dir(data_dir: str | os.PathLike | None, *, progress: bool = True) -> Path:
-    """A prepared data directory; None = the bundled synthetic set (built on first use)."""
-    if data_dir is None:
+    """A prepared data directory; None or "synthetic" = the bundled synthetic set, "real" =
+    the bundled real-motion set (each prepared on first use)."""
+    if data_dir is None or str(data_dir) == "synthetic":
         return Path(prepare_synthetic_default(progress=progress))
+    if str(data_dir) == "real":
+        return Path(prepare_real_default(progress=progress))
     path = Path(data_dir).expanduser()
     if not path.is_dir():
         raise ValueError(f"{path}: no such data directory (expected the --out of `bodiff "

@@ -18,6 +18,8 @@ from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from bodiff_jax import checkpoint as ckpt_lib
 from bodiff_jax import evaluate as E
 from bodiff_jax import machine
@@ -28,6 +30,8 @@ from bodiff_jax.data.prepare import prepare_dataset
 from bodiff_jax.data.splits import open_split
 from bodiff_jax.eval_report import EvalResult
 from bodiff_jax.metrics import metrics_markdown
+from bodiff_jax.smoothing import smooth_rotations
+from bodiff_jax.tracker_fit import fit_to_trackers
 
 __all__ = [
     "DEMO_EVAL_FRAMES",
@@ -261,6 +265,51 @@ def demo_model_options(options: E.EvalOptions, key: str, *, fit_trackers: bool =
     ours = key == "bodiffusion"
     return dataclasses.replace(options, fit_trackers=fit_trackers and ours,
                                smooth_sigma=smooth_sigma if ours else 0.0)
+
+
+def post_processing_label(smooth_sigma: float) -> str:
+    """How the post-processed rows were made, in words."""
+    filt = f"a {smooth_sigma:g}-frame Gaussian filter, then " if smooth_sigma else ""
+    return f"{filt}the tracker fit"
+
+
+def evaluate_raw_and_post(params, config, data: Path, options: E.EvalOptions, *, label: str,
+                          smooth_sigma: float, extractor=None, split: str = "test",
+                          keep_predictions=False, progress: bool = True) -> list[EvalResult]:
+    """[raw, post-processed] results of one model on data/split: the model is run once a
+    sequence; the second row is the same predictions after the Gaussian filter of
+    `smooth_sigma` frames (0 = none) and the tracker fit, the post-processing every method
+    gets alike. Rows are named "<label> (raw)" and "<label> (+ <post-processing>)"."""
+    import jax.numpy as jnp
+
+    raw_options = dataclasses.replace(options, fit_trackers=False, smooth_sigma=0.0)
+    model_predict = E.make_predictor(params, config, raw_options)
+    cache: dict[str, np.ndarray] = {}
+
+    def raw(seq, key):
+        name = str(seq.get("name"))
+        if name not in cache:
+            cache[name] = np.asarray(model_predict(seq, key), np.float32)
+        return cache[name]
+
+    def post(seq, key):
+        out = jnp.asarray(raw(seq, key))
+        if smooth_sigma:
+            out = smooth_rotations(out, smooth_sigma)
+        return fit_to_trackers(out, jnp.asarray(seq["sparse"], jnp.float32))
+
+    test = open_split(data, split)
+    post_options = dataclasses.replace(options, fit_trackers=True, smooth_sigma=smooth_sigma)
+    rows = []
+    for name, fn, opts in ((f"{label} (raw)", raw, raw_options),
+                           (f"{label} (+ {post_processing_label(smooth_sigma)})", post,
+                            post_options)):
+        result = E.evaluate_split(fn, test, method=name, options=opts,
+                                  fid_extractor=extractor, keep_predictions=keep_predictions,
+                                  progress=progress)
+        result.info["options"] = opts
+        rows.append(result)
+    return rows
 
 
 def tiny_synthetic_data() -> Path:

@@ -1,20 +1,25 @@
 """`bodiff demo`: the whole project in a few minutes on a CPU, from nothing.
 
-    bodiff demo                       # ~6-8 min on an idle 2-core CPU (budget 150 s a model)
+    bodiff demo                       # ~8 min on an idle 2-core CPU (budget 150 s a model)
     bodiff demo --budget-s 60         # quicker, worse models
-    bodiff demo --out runs/demo2 --data DATA   # a prepared AMASS directory instead
+    bodiff demo --data synthetic      # the bundled synthetic motion set instead
+    bodiff demo --out runs/demo2 --data DATA   # a prepared AMASS (or BVH) directory instead
 
 Steps (progress and elapsed time shown throughout):
-1. builds and prepares the bundled synthetic motion set (first run only: cached in
-   $BODIFF_CACHE or ~/.cache/bodiff_jax);
+1. prepares the bundled real-motion set (Bandai Namco Research motion capture retargeted onto
+   SMPL, bodiff_jax/data/bandai.py; first run only: cached in $BODIFF_CACHE or
+   ~/.cache/bodiff_jax);
 2. trains a small BoDiffusion (DiT 2 x 160, 855k parameters) for --budget-s seconds; at this
    size the network predicts x0 instead of the official eps (DiffusionConfig(predict="x0"):
    usable samples after minutes instead of hours; see bodiff_jax/configs/recipes.py);
 3. trains a small AvatarPoser (single frames, D 64, 2 layers, 120k parameters) as long;
-4. evaluates both on the synthetic test split: all 40 test sequences, each cropped to its first
-   --eval-frames frames (default 240 = 4 s; every synthetic sequence has at least that many,
-   and one length means one compiled sampler), BoDiffusion with the official 50-step sampler;
-   FID with the project's extractor (trained once, cached);
+4. evaluates both on the test split (the first --eval-sequences sequences, default 40, each
+   cropped to its first --eval-frames frames, default 240 = 4 s), BoDiffusion with the
+   official 50-step sampler; every method twice: its raw output, and the same post-processing
+   for both (a --smooth-frame Gaussian filter, then the tracker fit: wrists on the tracked
+   controllers, head and wrists at the tracked orientations); FID with the project's
+   extractor (trained once, cached); with the real set also the held-out style (elderly
+   people, never trained on), raw;
 5. prints the Table-1-style comparison (with the published numbers for reference), writes an
    animated GIF of one test sequence (ground truth, BoDiffusion, AvatarPoser side by side,
    tracked head and wrists marked), a still of it, and a per-joint error plot, and says where
@@ -38,6 +43,8 @@ from pathlib import Path
 
 DEFAULT_BUDGET_S = 150.0
 DEFAULT_EVAL_FRAMES = 240
+DEFAULT_EVAL_SEQUENCES = 40
+HELDOUT_EVAL_SEQUENCES = 20
 DEFAULT_FID_STEPS = 150
 _DEMO_NAMES = {"bodiffusion": "demo_bodiffusion", "avatarposer": "demo_avatarposer"}
 
@@ -51,20 +58,18 @@ def build_parser() -> argparse.ArgumentParser:
                    help="training wall time a model, seconds (default %(default)s)")
     p.add_argument("--out", default="runs/demo", metavar="DIR",
                    help="output directory (default %(default)s)")
-    p.add_argument("--data", default=None, metavar="DIR",
-                   help="a prepared data directory (default: the bundled synthetic set)")
+    p.add_argument("--data", default="real", metavar="real|synthetic|DIR",
+                   help="the bundled real-motion set (default), the bundled synthetic set, "
+                        "or a prepared data directory (`bodiff prepare --out`)")
     p.add_argument("--eval-frames", type=int, default=DEFAULT_EVAL_FRAMES, metavar="N",
                    help="crop each test sequence to N frames (0: whole sequences; default "
                         "%(default)s)")
-    p.add_argument("--eval-sequences", type=int, default=None, metavar="N",
-                   help="evaluate the first N test sequences (default: all)")
+    p.add_argument("--eval-sequences", type=int, default=DEFAULT_EVAL_SEQUENCES, metavar="N",
+                   help="evaluate the first N test sequences (0: all; default %(default)s)")
     p.add_argument("--steps", type=int, default=50, help="BoDiffusion sampling steps")
-    p.add_argument("--no-fit-trackers", action="store_true",
-                   help="evaluate BoDiffusion's raw samples (default: wrists put on the tracked "
-                        "controllers, head and wrists at the tracked orientations)")
     p.add_argument("--smooth", type=float, default=C.DEFAULT_SMOOTH_SIGMA, metavar="SIGMA",
-                   help="BoDiffusion: a Gaussian filter over frames of width SIGMA frames before "
-                        "the tracker fit (0 = off; default %(default)s)")
+                   help="the post-processed rows: a Gaussian filter over frames of width SIGMA "
+                        "frames before the tracker fit (0 = off; default %(default)s)")
     p.add_argument("--fid-steps", type=int, default=DEFAULT_FID_STEPS, metavar="N",
                    help="FID extractor training steps (cached; default %(default)s)")
     p.add_argument("--no-fid", action="store_true", help="skip the FID")
@@ -119,9 +124,11 @@ def _main(argv: list[str] | None = None) -> int:
         raise UserError(f"--budget-s must be > 0, got {args.budget_s}")
     if not 0 <= args.smooth < float("inf"):
         raise UserError(f"--smooth must be a number of frames >= 0, got {args.smooth}")
-    if args.data is not None and not Path(args.data).expanduser().is_dir():
-        raise UserError(f"--data {args.data}: no such directory (expected the --out of "
-                        "`bodiff prepare`)")
+    if args.data not in ("real", "synthetic") and not Path(args.data).expanduser().is_dir():
+        raise UserError(f"--data {args.data}: no such directory (expected real, synthetic or "
+                        "the --out of `bodiff prepare`)")
+    if args.eval_sequences is not None and args.eval_sequences < 0:
+        raise UserError(f"--eval-sequences must be >= 0, got {args.eval_sequences}")
     C.check_writable_dir(args.out, "--out")
     if not args.no_gif:
         from bodiff_jax.viz import require_matplotlib
@@ -148,13 +155,17 @@ def _main(argv: list[str] | None = None) -> int:
     clock.log(f"JAX {jax.__version__} on {jax.devices()[0].platform}; outputs in {out}")
 
     # 1. data -------------------------------------------------------------------------------
-    if args.data is not None:
-        data = E.resolve_data_dir(args.data)
-        clock.log(f"step 1/5: data: {data}")
-    else:
+    if args.data == "real" and not tiny:
+        clock.log("step 1/5: the bundled real-motion set (Bandai Namco Research, retargeted "
+                  "onto SMPL; prepared on first use, then cached)")
+        data = E.resolve_data_dir("real")
+    elif args.data in ("real", "synthetic"):
         clock.log("step 1/5: the synthetic motion set (generated and prepared on first use, "
                   "then cached)")
         data = runs.tiny_synthetic_data() if tiny else E.resolve_data_dir(None)
+    else:
+        data = E.resolve_data_dir(args.data)
+        clock.log(f"step 1/5: data: {data}")
     test = open_split(data, "test")
     clock.log(f"data ready: {data} ({len(open_split(data, 'train'))} train / {len(test)} "
               f"test sequences)")
@@ -166,8 +177,8 @@ def _main(argv: list[str] | None = None) -> int:
     for i, (key, label, model) in enumerate(specs):
         workdir = out / key
         _check_workdir(workdir, _DEMO_NAMES[key])
-        cfg = recipes.experiment_config(model, name=_DEMO_NAMES[key], data_root=args.data and
-                                       str(data), budget_s=args.budget_s, tiny_test=tiny,
+        cfg = recipes.experiment_config(model, name=_DEMO_NAMES[key], data_root=str(data),
+                                       budget_s=args.budget_s, tiny_test=tiny,
                                        seed=args.seed)
         if tiny:  # the tiny set lives in the cache, not at the default synthetic root
             cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, root=str(data)))
@@ -185,37 +196,46 @@ def _main(argv: list[str] | None = None) -> int:
             f" in {info['seconds']:.0f} s" if info.get("seconds") else " (reused)"))
 
     # 4. evaluation -------------------------------------------------------------------------
-    options = runs.demo_eval_options(steps=args.steps, max_sequences=args.eval_sequences,
+    options = runs.demo_eval_options(steps=args.steps, max_sequences=args.eval_sequences or None,
                                      max_frames=args.eval_frames, fid=not args.no_fid,
                                      fid_steps=args.fid_steps, seed=args.seed, tiny_test=tiny)
     count = len(test) if options.max_sequences is None else min(len(test),
                                                                 options.max_sequences)
     crop = f", first {options.max_frames} frames each" if options.max_frames else ""
-    clock.log(f"step 4/5: evaluating both on the test split ({count} sequences{crop})")
+    post = runs.post_processing_label(args.smooth)
+    clock.log(f"step 4/5: evaluating both on the test split ({count} sequences{crop}), raw and "
+              f"with the same post-processing ({post})")
     extractor = runs.fid_extractor(data, options)
     gif_name = test.names[0]
-    results = []
-    method_options = {}  # what each model was evaluated with (results.json records it)
+    heldout = "heldout" if (data / "heldout" / "meta.json").is_file() else None
+    results, held_results = [], []
+    method_options = {}  # what each row was evaluated with (results.json records it)
     for key in ("bodiffusion", "avatarposer"):
         label, params, cfg, _ = trained[key]
         t0 = time.monotonic()
-        # the tracker fit and the filter for BoDiffusion (the table's note says so)
-        method_options[key] = runs.demo_model_options(
-            options, key, fit_trackers=not args.no_fit_trackers, smooth_sigma=args.smooth)
-        result = runs.evaluate_model(params, cfg, data, method_options[key],
-                                     method=label, extractor=extractor, keep_predictions=True)
-        results.append(result)
-        clock.log(f"{label}: MPJPE {result.overall['mpjpe_cm']:.2f} cm, jitter "
-                  f"{result.overall['jitter_km_s3']:.2f} km/s^3 "
+        rows = runs.evaluate_raw_and_post(params, cfg, data, options, label=label,
+                                          smooth_sigma=args.smooth, extractor=extractor,
+                                          keep_predictions=True)
+        results.extend(rows)
+        for r in rows:
+            method_options[r.method] = r.info.get("options")
+        clock.log(f"{label}: MPJPE raw {rows[0].overall['mpjpe_cm']:.2f} cm / post-processed "
+                  f"{rows[1].overall['mpjpe_cm']:.2f} cm, jitter raw "
+                  f"{rows[0].overall['jitter_km_s3']:.2f} km/s^3 "
                   f"({time.monotonic() - t0:.0f} s)")
+        if heldout and not tiny:
+            held_opts = dataclasses.replace(options, max_sequences=HELDOUT_EVAL_SEQUENCES,
+                                            fid=False)
+            held_results.append(runs.evaluate_model(
+                params, cfg, data, held_opts, method=f"{label} (raw)", split=heldout))
+    # raw rows first, then the post-processed ones
+    results = [r for r in results if r.method.endswith("(raw)")] + \
+        [r for r in results if not r.method.endswith("(raw)")]
     trained_for = (f"{recipes.TINY_TEST_STEPS} steps" if tiny
                    else f"up to {args.budget_s:.0f} s")
     note = (f"Data `{data}`, test split, {count} sequence(s){crop}; BoDiffusion: official "
-            f"sampler, {options.steps} steps"
-            + (f", a {args.smooth:g}-frame Gaussian filter (bodiff_jax.smoothing)"
-               if args.smooth else "")
-            + ("" if args.no_fit_trackers else ", then the tracker fit (bodiff_jax.tracker_fit)")
-            + f"; AvatarPoser without IK; models trained {trained_for} each "
+            f"sampler, {options.steps} steps; every method raw and with the same "
+            f"post-processing ({post}); models trained {trained_for} each "
             f"(`bodiff demo`, {jax.devices()[0].platform}).")
     notes = [note]
     json_path, md_path = write_results(out, results, title="bodiff demo", notes=notes,
@@ -241,12 +261,17 @@ def _main(argv: list[str] | None = None) -> int:
         [[label, f"{info['params']:,}", info["steps"], info.get("seconds") or "-",
           runs.fmt(info.get("final_loss"), 4)]
          for label, _, _, info in trained.values()])
-    ours = metrics_lib.metrics_markdown({r.method: r.overall for r in results},
-                                        metrics_lib.TABLE1_COLUMNS)
+    columns = (*metrics_lib.TABLE1_COLUMNS, "hand_pe_cm", "lower_pe_cm")
+    ours = metrics_lib.metrics_markdown({r.method: r.overall for r in results}, columns)
+    held = (metrics_lib.metrics_markdown({r.method: r.overall for r in held_results},
+                                         [c for c in columns if c != "fid"])
+            if held_results else "")
     sections = [
         (notes[0] + f" Ground-truth jitter of these clips: {gt_jitter:.2f} km/s^3."
          + (" TINY TEST: the numbers mean nothing." if tiny else "") + "\n"),
         "## Ours (bodiff demo)\n", ours,
+        *((f"## Held-out style (elderly, never trained on; {HELDOUT_EVAL_SEQUENCES} "
+           "sequences, raw)\n", held) if held else ()),
         "## Training\n", training,
         "## Published (seed Table 1, AMASS protocol 1, days of GPU training)\n",
         runs.published_markdown(PUBLISHED_TABLE1, metrics_lib.TABLE1_COLUMNS),
@@ -257,9 +282,10 @@ def _main(argv: list[str] | None = None) -> int:
     fileio.write_text(files["table"], text)
     fileio.write_json(files["results"], {
         "data": str(data), "options": options, "budget_s": args.budget_s,
-        "methods": {r.method: {"overall": r.overall, "train": trained[k][3],
-                               "options": method_options[k]}
-                    for k, r in zip(("bodiffusion", "avatarposer"), results)},
+        "methods": {r.method: {"overall": r.overall,
+                               "train": trained[_key_of(r.method)][3],
+                               "options": method_options[r.method]} for r in results},
+        "heldout": {r.method: r.overall for r in held_results},
         "published": PUBLISHED_TABLE1, "gif_sequence": gif_name,
         "seconds": round(clock.elapsed(), 1), "machine": runs.machine_info()})
     print()
@@ -271,6 +297,10 @@ def _main(argv: list[str] | None = None) -> int:
           f"`bodiff evaluate --checkpoint {out / 'bodiffusion'}`, "
           f"`bodiff sample --checkpoint {out / 'bodiffusion'} --input FILE`)", flush=True)
     return 0
+
+
+def _key_of(method: str) -> str:
+    return "bodiffusion" if method.startswith("BoDiffusion") else "avatarposer"
 
 
 def _pictures(out: Path, test, results, name: str, options, args, tiny: bool) -> dict:
@@ -299,8 +329,9 @@ def _pictures(out: Path, test, results, name: str, options, args, tiny: bool) ->
             for n, p in r.predictions.items()]
         errors[r.method] = np.mean(per, axis=0)
     plot = viz.plot_per_joint_error(errors, out / "per_joint_error.png",
-                                    title="Per-joint position error, synthetic test split"
-                                    if args.data is None else "Per-joint position error")
+                                    title=f"Per-joint position error, {args.data} test split"
+                                    if args.data in ("real", "synthetic")
+                                    else "Per-joint position error")
     return {"gif": Path(gif), "gif_frame": Path(frame), "per_joint_plot": Path(plot)}
 
 

@@ -33,6 +33,7 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
+from bodiff_jax.data import bvh_rigs
 from bodiff_jax.geometry_np import rot_axis
 
 _AXES = {"X": 0, "Y": 1, "Z": 2}
@@ -380,8 +381,6 @@ def load_bvh(path: str | os.PathLike, *, scale: float | None = None, up: str = "
     axis "+Y" / "y", "+Z" / "z", "-X", ... joint_map: role -> joint name for joints the name
     rules do not find (roles: :data:`bodiff_jax.data.bvh_rigs.ROLES`).
     """
-    from bodiff_jax.data import bvh_rigs
-
     bvh = parse_bvh(path, text)
     where = bvh.path
     if not MIN_FPS <= bvh.fps <= MAX_FPS:

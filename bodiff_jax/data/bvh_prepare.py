@@ -23,7 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
-from bodiff_jax.data.amass import AmassFormatError, AmassSequence, to_60fps
+from bodiff_jax.data import bvh, bvh_rigs, prepare, retarget
+from bodiff_jax.data.amass import AmassFormatError, AmassSequence, read_split_file, to_60fps
 
 TEST_ONE_IN = 10
 
@@ -32,8 +33,6 @@ def load_bvh_sequence(path: str | os.PathLike, *, scale: float | None = None, up
                       joint_map: Mapping[str, str] | None = None) -> AmassSequence:
     """One BVH take as an AMASS sequence at 60 fps (poses (N, 66), trans (N, 3)); an unreadable
     or unplaceable file raises AmassFormatError naming it and the reason."""
-    from bodiff_jax.data import bvh, bvh_rigs, retarget
-
     try:
         scene = bvh.load_bvh(path, scale=scale, up=up, joint_map=joint_map)
         motion = retarget.retarget(scene)
@@ -49,8 +48,6 @@ def load_bvh_sequence(path: str | os.PathLike, *, scale: float | None = None, up
 
 def bvh_split_lists(root: str | os.PathLike) -> dict[str, list[str]]:
     """Split -> BVH paths relative to root (see the module docstring)."""
-    from bodiff_jax.data.amass import read_split_file
-
     root = Path(root)
     own = root / "splits"
     if (own / "train_split.txt").is_file() and (own / "test_split.txt").is_file():
@@ -75,8 +72,6 @@ def prepare_bvh_dataset(bvh_root: str | os.PathLike, out_dir: str | os.PathLike,
                         joint_map: Mapping[str, str] | None = None, progress: bool = True,
                         min_frames: int | None = None):
     """Prepare every BVH take under ``bvh_root`` into ``out_dir`` -> the PrepareSummary."""
-    from bodiff_jax.data import prepare, retarget
-
     def loader(path):
         return load_bvh_sequence(path, scale=scale, up=up, joint_map=joint_map)
 

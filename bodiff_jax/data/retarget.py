@@ -35,7 +35,7 @@ import dataclasses
 import numpy as np
 
 from bodiff_jax import geometry_np as gnp
-from bodiff_jax.data.bvh import BvhScene
+from bodiff_jax.data.bvh import BvhScene, path_between
 from bodiff_jax.skeleton import NUM_JOINTS, SMPL_PARENTS, default_rest_offsets
 
 _X, _Z = np.array([1.0, 0.0, 0.0]), np.array([0.0, 0.0, 1.0])
@@ -103,8 +103,6 @@ def _along(points: list[np.ndarray], fraction: float) -> np.ndarray:
 
 def target_positions(scene: BvhScene) -> np.ndarray:
     """(T, 22, 3) world targets for the SMPL joints (see the module docstring, step 1)."""
-    from bodiff_jax.data.bvh import path_between
-
     r, pos = scene.roles, scene.positions
     rest = default_rest_offsets()
     length = np.linalg.norm(rest, axis=-1)
