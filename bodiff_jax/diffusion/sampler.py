@@ -49,7 +49,7 @@ from bodiff_jax.diffusion.gaussian import (
 from bodiff_jax.diffusion.schedule import Schedule
 
 SAMPLERS = ("official", "ddim", "ddpm")
-FUSIONS = ("step", "end")
+FUSIONS = ("step", "end", "taper")
 OFFICIAL_NOISE_OFFSET = 50  # the literal of the official script: noise iff idx <= len(indices) - 50
 ModelFn = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
 
@@ -94,6 +94,10 @@ class StepOptions:
     # its t = 1 one and the call only adds its error (see docs/REFERENCE.md and the x0-path
     # test). Off for the official eps path.
     final_estimate: bool = False
+    # fusion="taper": each window's frames weighted by window_taper(window) in the per-step
+    # average (the official "step" fusion weights them alike, so the mix of windows changes
+    # abruptly where a window begins or ends: a seam every stride frames)
+    taper: bool = False
 
     def __post_init__(self):
         if self.rule not in SAMPLERS:
@@ -180,6 +184,13 @@ def _check_chunks(n_pad: int, chunk: int) -> int:
     return n_pad // chunk
 
 
+def window_taper(window: int) -> jax.Array:
+    """(W,) Hann weights sin^2(pi (k + 1) / (W + 1)), k = 0 .. W-1: 1 at the window's centre,
+    falling to ~0.006 at its ends (never 0: a frame that only one window covers keeps it)."""
+    k = jnp.arange(window, dtype=jnp.float32)
+    return jnp.sin(jnp.pi * (k + 1.0) / (window + 1.0)) ** 2
+
+
 def sample_fused(
     model_fn: ModelFn,
     sched: Schedule,
@@ -203,7 +214,14 @@ def sample_fused(
     frame_idx = starts[:, None] + jnp.arange(opts.window, dtype=starts.dtype)  # (n_pad, W)
     idx_chunks = frame_idx.reshape(n_chunks, opts.chunk, opts.window)
     w_chunks = weights.astype(x_init.dtype).reshape(n_chunks, opts.chunk)
-    inv_count = (1.0 / jnp.maximum(counts, 1.0)).astype(x_init.dtype)[:, None, None]  # (T_pad,1,1)
+    if opts.taper:  # per-frame weights within a window; the normaliser is their sum a frame
+        taper = window_taper(opts.window).astype(x_init.dtype)  # (W,)
+        norm = jnp.zeros(x_init.shape[0], x_init.dtype).at[frame_idx].add(
+            weights.astype(x_init.dtype)[:, None] * taper[None, :])
+        inv_count = jnp.where(norm > 0, 1.0 / jnp.where(norm > 0, norm, 1.0), 0.0)[:, None, None]
+    else:
+        taper = jnp.ones((opts.window,), x_init.dtype)
+        inv_count = (1.0 / jnp.maximum(counts, 1.0)).astype(x_init.dtype)[:, None, None]
     want_var = opts.may_add_noise
 
     def step(x, pos_i):
@@ -215,12 +233,13 @@ def sample_fused(
             x_w = x[idx]  # (chunk, W, J, C)
             out = model_fn(x_w, _model_t(t_orig, opts), sparse[idx])
             mean, var = step_proposal(sched, x_w, i, out, opts)
-            w4 = w[:, None, None, None]
+            w4 = w[:, None, None, None] * taper[None, :, None, None]  # (chunk, W, 1, 1)
             acc_mean = acc[0].at[idx].add(mean * w4)
             if not want_var:
                 return (acc_mean,), None
             var = jnp.broadcast_to(var, mean.shape)
-            return (acc_mean, acc[1].at[idx].add(var * w4)), None
+            # the variance of a weighted mean: sum w^2 var / (sum w)^2 (w = 1: sum var / n^2)
+            return (acc_mean, acc[1].at[idx].add(var * w4 * w4)), None
 
         def run_or_skip(acc, chunk):  # chunks of bucket padding alone cost nothing
             return jax.lax.cond(
@@ -300,7 +319,10 @@ def sample_independent(
 def run_sampler(
     model_fn, sched, x_init, sparse, starts, weights, counts, key, opts, *, fusion="step"
 ):
-    """Dispatch on fusion ("step" | "end"); see sample_fused."""
+    """Dispatch on fusion ("step" | "taper" | "end"); see sample_fused."""
+    if fusion == "taper":
+        return sample_fused(model_fn, sched, x_init, sparse, starts, weights, counts, key,
+                            dataclasses.replace(opts, taper=True))
     if fusion == "step":
         return sample_fused(model_fn, sched, x_init, sparse, starts, weights, counts, key, opts)
     if fusion == "end":
