@@ -192,7 +192,7 @@ def sample_sequence(
     eta: float = 0.0,
     init_noise=None,
     clip_x0: bool = True,
-    fusion: str = "step",
+    fusion: str | None = None,
     window_chunk: int | None = None,
     diffusion_config: DiffusionConfig | None = None,
     fast: bool = True,
@@ -204,8 +204,10 @@ def sample_sequence(
         of them). stride: frames between window starts (W = model_config.window).
     sampler: "official" | "ddim" | "ddpm"; eta: DDIM's noise scale.
     init_noise: (T, 22, 6) starting noise (default: drawn from key); clip_x0: clip the
-        predicted x0 to [-1, 1] at every step. fusion: "step" (official, fuse every step) or
-        "end" (windows independent, averaged at the end). window_chunk: windows per network
+        predicted x0 to [-1, 1] at every step. fusion: "step" (official, fuse every step),
+        "taper" (fuse every step, Hann-weighted within each window) or "end" (windows
+        independent, averaged at the end); None: the diffusion config's. window_chunk: windows
+        per network
         call (default 256 on CPU, 2048 on an accelerator; lower it to save memory).
     fast: a DiT runs on folded weights with the condition term computed once per sequence
         and the adaLN modulations once per step (FastDiTApply; equal to the reference path
@@ -217,6 +219,8 @@ def sample_sequence(
     if diffusion_config is None:  # the official process, with the model's own output layout
         diffusion_config = DiffusionConfig(
             learn_sigma=bool(getattr(model_config, "learn_sigma", True)))
+    if fusion is None:
+        fusion = diffusion_config.fusion
     return sample_with_apply(
         models.sampler_apply(model_config, fast=fast, compute_dtype=compute_dtype),
         params,

@@ -6,13 +6,16 @@
     python -m experiments.learning_curves --models bodiffusion   # one model
 
 Trains each of `bodiff demo`'s two models (BoDiffusion, DiT 2 x 160 predicting x0;
-AvatarPoser, single frames) ONCE on the bundled synthetic set, with a time budget of the last
+AvatarPoser, single frames) ONCE on the bundled real-motion set (--data synthetic: the
+synthetic set), with a time budget of the last
 mark (default 1200 s) and the learning-rate schedule laid over that whole budget as usual;
 the trainer saves a snapshot of the state when its training clock first passes each mark
 (`train.snapshot_at_s`; the clock stops while snapshots are written). Each snapshot is then
-evaluated as `bodiff demo` evaluates its final models: the synthetic test split, the first
-240 frames of every clip, BoDiffusion with the official 50-step sampler, the demo's Gaussian
-filter (--smooth) and the tracker fit, AvatarPoser without IK, no FID: MPJPE, MPJRE, H-PE, L-PE, jitter (and the ground truth's).
+evaluated as `bodiff demo` evaluates its final models: the test split (the first 40 clips,
+their first 240 frames), BoDiffusion with the official 50-step sampler, every model twice
+under the same conditions: raw, and with the same post-processing for both (the demo's
+Gaussian filter, --smooth, then the tracker fit); no FID: MPJPE, MPJRE, H-PE, L-PE, jitter (and
+the ground truth's).
 A snapshot at the last mark taken when the budget's schedule ended (about 2% before the
 budget, see train) is the final model; its training seconds are stated.
 
@@ -72,20 +75,19 @@ def build_parser() -> argparse.ArgumentParser:
                    help="which models (default: both)")
     p.add_argument("--out", default=str(DEFAULT_OUT), metavar="DIR",
                    help="run directory (default %(default)s)")
-    p.add_argument("--data", default=None, metavar="DIR",
-                   help="a prepared data directory (default: the bundled synthetic set)")
+    p.add_argument("--data", default="real", metavar="real|synthetic|DIR",
+                   help="the bundled real-motion set (default), the synthetic set or a "
+                        "prepared data directory")
     p.add_argument("--evaluate-only", action="store_true",
                    help="evaluate the snapshots already in --out again; train nothing")
     p.add_argument("--eval-frames", type=int, default=runs.DEMO_EVAL_FRAMES, metavar="N",
                    help="crop each test clip to N frames (0: whole clips; default %(default)s)")
-    p.add_argument("--eval-sequences", type=int, default=None, metavar="N",
-                   help="evaluate the first N test clips (default: all)")
+    p.add_argument("--eval-sequences", type=int, default=40, metavar="N",
+                   help="evaluate the first N test clips (0: all; default %(default)s)")
     p.add_argument("--steps", type=int, default=50, help="BoDiffusion sampling steps")
-    p.add_argument("--no-fit-trackers", action="store_true",
-                   help="evaluate BoDiffusion's raw samples (the demo's --no-fit-trackers)")
     p.add_argument("--smooth", type=float, default=DEFAULT_SMOOTH_SIGMA, metavar="SIGMA",
-                   help="BoDiffusion: the demo's Gaussian filter over frames before the "
-                        "tracker fit (0 = off; default %(default)s)")
+                   help="the post-processed rows: the demo's Gaussian filter over frames "
+                        "before the tracker fit (0 = off; default %(default)s)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--tiny-test", action="store_true",
                    help="toy models and data: checks the pipeline (the test suite); numbers "
@@ -132,7 +134,6 @@ def _train(key: str, label: str, cfg, workdir: Path, args) -> dict[str, Any] | N
 def _evaluate(key: str, label: str, workdir: Path, marks, data: Path, options, args
               ) -> list[dict[str, Any]]:
     rows = []
-    options = _model_options(options, key, args)
     for mark in marks:
         path = _snapshot_dir(workdir, mark)
         meta = train_clock.read_snapshot(path)
@@ -141,43 +142,44 @@ def _evaluate(key: str, label: str, workdir: Path, marks, data: Path, options, a
             continue
         params, cfg, _ = E.load_model(path)
         t0 = time.monotonic()
-        result = runs.evaluate_model(params, cfg, data, options, method=label,
-                                     progress=not args.quiet)
+        raw, post = runs.evaluate_raw_and_post(params, cfg, data, options, label=label,
+                                               smooth_sigma=args.smooth,
+                                               progress=not args.quiet)
         row = {"mark_s": mark, "train_s": meta["train_s"], "step": meta["step"],
                "lr": meta["lr"], "reached": meta["reached"], "eval_s":
-               round(time.monotonic() - t0, 1), **{k: result.overall[k] for k in TABLE_METRICS}}
+               round(time.monotonic() - t0, 1), **{k: raw.overall[k] for k in TABLE_METRICS},
+               **{f"post_{k}": post.overall[k] for k in TABLE_METRICS}}
         rows.append(row)
-        runs.say(f"[eval] {label} at {mark:g} s (step {row['step']}): MPJPE "
-                 f"{row['mpjpe_cm']:.2f} cm, H-PE {row['hand_pe_cm']:.2f} cm, jitter "
+        runs.say(f"[eval] {label} at {mark:g} s (step {row['step']}): MPJPE raw "
+                 f"{row['mpjpe_cm']:.2f} / post {row['post_mpjpe_cm']:.2f} cm, jitter raw "
                  f"{row['jitter_km_s3']:.2f} km/s^3 ({row['eval_s']:.0f} s)", args)
     return rows
 
 
-def _model_options(options, key: str, args):
-    return runs.demo_model_options(options, key, fit_trackers=not args.no_fit_trackers,
-                                   smooth_sigma=args.smooth)
-
-
-def curves_cross(models: dict[str, dict]) -> float | None:
-    """The first mark at which BoDiffusion's MPJPE is below AvatarPoser's (None: at none of
-    the marks both were evaluated at)."""
+def curves_cross(models: dict[str, dict], key: str = "mpjpe_cm") -> float | None:
+    """The first mark at which BoDiffusion's `key` (raw MPJPE; "post_mpjpe_cm": both
+    post-processed) is below AvatarPoser's (None: at none of the marks both were evaluated
+    at)."""
     if not {"bodiffusion", "avatarposer"} <= set(models):
         return None
-    ap = {r["mark_s"]: r["mpjpe_cm"] for r in models["avatarposer"]["snapshots"]}
+    ap = {r["mark_s"]: r[key] for r in models["avatarposer"]["snapshots"]}
     for row in models["bodiffusion"]["snapshots"]:
-        if row["mark_s"] in ap and row["mpjpe_cm"] < ap[row["mark_s"]]:
+        if row["mark_s"] in ap and row[key] < ap[row["mark_s"]]:
             return row["mark_s"]
     return None
 
 
 def _table(models: dict[str, dict]) -> str:
-    headers = ["Model", "mark [s]", "trained [s]", "step"] + [HEADERS[k] for k in TABLE_METRICS]
+    headers = ["Model", "rows", "mark [s]", "trained [s]", "step"] + [
+        HEADERS[k] for k in TABLE_METRICS]
     rows = []
     for entry in models.values():
-        for r in entry["snapshots"]:
-            rows.append([entry["label"], f"{r['mark_s']:g}",
-                         f"{r['train_s']:.0f}" + ("" if r["reached"] else " (end)"),
-                         runs.fmt(int(r["step"]))] + [runs.fmt(r[k]) for k in TABLE_METRICS])
+        for kind, prefix in (("raw", ""), ("post-processed", "post_")):
+            for r in entry["snapshots"]:
+                rows.append([entry["label"], kind, f"{r['mark_s']:g}",
+                             f"{r['train_s']:.0f}" + ("" if r["reached"] else " (end)"),
+                             runs.fmt(int(r["step"]))]
+                            + [runs.fmt(r[prefix + k]) for k in TABLE_METRICS])
     return runs.simple_table(headers, rows)
 
 
@@ -198,8 +200,11 @@ def plot_curves(models: dict[str, dict], path: Path, *, marks, title: str) -> Pa
         for entry in models.values():
             rows = entry["snapshots"]
             if rows:
-                ax.plot([r["train_s"] / 60.0 for r in rows], [r[key] for r in rows], "o-",
-                        label=entry["label"])
+                line, = ax.plot([r["train_s"] / 60.0 for r in rows], [r[key] for r in rows],
+                                "o-", label=f"{entry['label']} raw")
+                ax.plot([r["train_s"] / 60.0 for r in rows], [r["post_" + key] for r in rows],
+                        "s--", color=line.get_color(), alpha=0.7,
+                        label=f"{entry['label']} post-processed")
         if key == "jitter_km_s3":
             gt = [r["gt_jitter_km_s3"] for e in models.values() for r in e["snapshots"]]
             if gt:
@@ -244,12 +249,12 @@ def _main(args, argv: list[str]) -> int:
     start = runs.machine_facts()
     print(f"[machine at start] {start['cpu']}, AVX-512 {'yes' if start['avx512'] else 'no'}, "
           f"load {start['load_1min']:.2f}; {start['describe']}", flush=True)
-    if args.data is not None:
-        data = E.resolve_data_dir(args.data, progress=not args.quiet)
+    if args.tiny_test and args.data in ("real", "synthetic"):
+        data = runs.tiny_synthetic_data()
     else:
-        data = (runs.tiny_synthetic_data() if args.tiny_test
-                else E.resolve_data_dir(None, progress=not args.quiet))
-    options = runs.demo_eval_options(steps=args.steps, max_sequences=args.eval_sequences,
+        data = E.resolve_data_dir(args.data, progress=not args.quiet)
+    options = runs.demo_eval_options(steps=args.steps,
+                                     max_sequences=args.eval_sequences or None,
                                      max_frames=args.eval_frames, fid=False, seed=args.seed,
                                      tiny_test=args.tiny_test)
     specs = runs.demo_models(tiny_test=args.tiny_test)
@@ -270,36 +275,40 @@ def _main(args, argv: list[str]) -> int:
         label = specs[key][0]
         rows = _evaluate(key, label, out / key, marks, data, options, args)
         models[key] = {"label": label, "workdir": str(out / key), "train": trained.get(key),
-                       "eval_options": _model_options(options, key, args), "snapshots": rows}
+                       "eval_options": options, "smooth_sigma": args.smooth,
+                       "snapshots": rows}
         fileio.write_json(out / "results.json", results)  # so far (a long run)
     if not any(m["snapshots"] for m in models.values()):
         raise UserError(f"{out}: no snapshot to evaluate (train first: without "
                         "--evaluate-only)")
     cross = curves_cross(models)
+    cross_post = curves_cross(models, "post_mpjpe_cm")
     end = runs.machine_facts()
-    results.update(curves_cross_mark_s=cross, machine_end=end,
+    results.update(curves_cross_mark_s=cross, curves_cross_post_mark_s=cross_post,
+                   machine_end=end,
                    seconds=round(time.monotonic() - t0, 1))
     crop = (f"the first {options.max_frames} frames of each clip" if options.max_frames
             else "whole clips")
-    fit = (f", a {args.smooth:g}-frame Gaussian filter" if args.smooth else "") + (
-        "" if args.no_fit_trackers else ", then the tracker fit")
     note = (f"Data `{data}`, test split, {crop}; BoDiffusion: official sampler, "
-            f"{options.steps} steps{fit}; AvatarPoser without IK. Each model trained once "
+            f"{options.steps} steps; every model raw and with the same post-processing "
+            f"({runs.post_processing_label(args.smooth)}). Each model trained once "
             f"with a {marks[-1]:g} s budget (the lr schedule over all of it), snapshots at the "
             f"marks; \"(end)\": the run ended (its schedule done) before the mark. Machine at "
             f"start: {start['describe']}; AVX-512 {'yes' if start['avx512'] else 'no'}; at "
             f"the end load {end['load_1min']:.2f}."
             + (" TINY TEST: the numbers mean nothing." if args.tiny_test else ""))
-    cross_line = ("curves cross: BoDiffusion's MPJPE is below AvatarPoser's from the "
-                  f"{cross:g} s mark" if cross is not None else
-                  "curves cross: not at any mark (BoDiffusion's MPJPE is not below "
-                  "AvatarPoser's)")
+    def says(mark, what):
+        return (f"curves cross ({what}): BoDiffusion's MPJPE is below AvatarPoser's from the "
+                f"{mark:g} s mark" if mark is not None else
+                f"curves cross ({what}): not at any mark")
+
+    cross_line = says(cross, "raw") + ".\n" + says(cross_post, "same post-processing")
     text = (f"# Learning curves: BoDiffusion vs AvatarPoser\n\n{note}\n\n{_table(models)}\n"
             f"{cross_line}.\n")
     fileio.write_text(out / "table.md", text)
     plot = plot_curves(models, out / "learning_curves.png", marks=marks,
-                       title="Learning curves, synthetic test split" if args.data is None
-                       else "Learning curves")
+                       title=f"Learning curves, {args.data} test split"
+                       if args.data in ("real", "synthetic") else "Learning curves")
     fileio.write_json(out / "results.json", results)
     print()
     print(text, flush=True)  # the table and, last, the "curves cross" line

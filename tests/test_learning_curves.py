@@ -29,16 +29,20 @@ def test_learning_curves_tiny_end_to_end(tmp_path, monkeypatch, capsys):
             assert r["mpjpe_cm"] > 0 and r["gt_jitter_km_s3"] > 0
             assert set(lc.TABLE_METRICS) <= set(r)
         assert entry["train"]["steps"] == rows[1]["step"]  # the last snapshot: the final state
-    bod, ap = (results["models"][k]["eval_options"] for k in ("bodiffusion", "avatarposer"))
-    assert bod["fit_trackers"] and bod["smooth_sigma"] == lc.DEFAULT_SMOOTH_SIGMA > 0
-    assert not ap["fit_trackers"] and ap["smooth_sigma"] == 0  # as `bodiff demo` evaluates
+    # both models under the same conditions: one set of options, one filter width
+    bod, ap = (results["models"][k] for k in ("bodiffusion", "avatarposer"))
+    assert bod["eval_options"] == ap["eval_options"]
+    assert bod["smooth_sigma"] == ap["smooth_sigma"] == lc.DEFAULT_SMOOTH_SIGMA > 0
     for key in ("machine_start", "machine_end"):
         assert isinstance(results[key]["avx512"], bool) and results[key]["cpu"]
     table = (out / "table.md").read_text()
     body = [line for line in table.splitlines() if line.startswith("| ")][1:]
-    assert sorted((line.split(" | ")[0][2:], line.split(" | ")[1]) for line in body) == [
-        ("AvatarPoser", "2"), ("AvatarPoser", "4"), ("BoDiffusion", "2"), ("BoDiffusion", "4")]
-    assert "curves cross:" in printed and "[machine at start]" in printed
+    assert sorted((line.split(" | ")[0][2:], line.split(" | ")[1], line.split(" | ")[2])
+                  for line in body) == sorted(
+        (m, kind, mark) for m in ("AvatarPoser", "BoDiffusion")
+        for kind in ("raw", "post-processed") for mark in ("2", "4"))
+    assert "curves cross (raw):" in printed and "curves cross (same post-processing):" in \
+        printed and "[machine at start]" in printed
     assert "AVX-512" in printed and table in printed
     with Image.open(out / "learning_curves.png") as img:
         img.verify()

@@ -38,6 +38,10 @@ class DiffusionConfig:
         fewer training steps, which is what a few-minute CPU run needs: with eps, the x0
         estimate at large t is (x_t - sqrt(1 - abar) eps_hat) / sqrt(abar) and amplifies the
         eps error by 1 / sqrt(abar_999) ~ 156. Official weights need "eps".
+    fusion: how the sampler joins overlapping windows by default for this model: "step"
+        (official: the plain per-step mean), "taper" (a Hann-weighted per-step mean, no seams
+        where windows begin and end) or "end" (windows sampled apart, averaged at the end).
+        Stored with the checkpoint; a sampling call may override it.
     """
 
     num_timesteps: int = 1000
@@ -46,8 +50,12 @@ class DiffusionConfig:
     vb_weight: float = 1.0
     learn_sigma: bool = True
     predict: str = "eps"
+    fusion: str = "step"
 
     def __post_init__(self):
+        if self.fusion not in ("step", "taper", "end"):
+            raise ValueError(
+                f"DiffusionConfig.fusion must be step, taper or end, got {self.fusion!r}")
         if self.predict not in PREDICTIONS:
             raise ValueError(
                 f"DiffusionConfig.predict must be one of {PREDICTIONS}, got {self.predict!r}"
