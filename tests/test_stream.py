@@ -194,7 +194,8 @@ def test_npy_stream_output_in_device_frame_and_axis_angle(motion, tmp_path, caps
                            capsys)
     assert rc == 0, err
     header, arr = stream.read_npy_stream(out)
-    assert header["record_floats"] == 1 + 1 + 3 + 1 + 66 + 66
+    assert header["record_floats"] == 1 + 1 + 3 + 1 + 66 + 66 + 2  # + dropped, input_lost
+    assert header["version"] == 2 and np.all(arr["dropped"] == 0) and np.all(arr["input_lost"] == 0)
     assert arr["rot_aa"].shape == (7, 22, 3) and arr["positions"].shape == (7, 22, 3)
     np.testing.assert_array_equal(arr["frame"], np.arange(1, 8))
     np.testing.assert_allclose(arr["t"], np.arange(7) / 60, atol=1e-6)  # t - t0, float32
@@ -245,9 +246,12 @@ def test_udp_input_end_to_end(motion, capsys, monkeypatch):
         return src
 
     monkeypatch.setattr(stream, "UdpSource", preloaded)
-    rc, out, err = _run_main(["--udp", "127.0.0.1:0", "--idle-timeout", "0.5"], capsys)
+    # queued before the command reads: all due at once, so --overload queue to get every pose
+    rc, out, err = _run_main(["--udp", "127.0.0.1:0", "--idle-timeout", "0.5", "--overload",
+                              "queue"], capsys)
     assert rc == 0, err
     assert len(out.splitlines()) == 5 and "not UTF-8" in err and "no datagram for 0.5 s" in err
+    assert "listening on udp 127.0.0.1:" in err and "loopback only" in err
 
 
 def test_udp_refuses_non_loopback_hosts(capsys):

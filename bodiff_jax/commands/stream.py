@@ -41,7 +41,14 @@ from bodiff_jax.commands import _common as C
 from bodiff_jax.errors import UserError
 from bodiff_jax.vr import records, sinks, sources
 from bodiff_jax.vr.latency import LatencyMeter
-from bodiff_jax.vr.pipeline import StreamPipeline, run_frames, stream_records, warm_up
+from bodiff_jax.vr.pipeline import (
+    StreamPipeline,
+    StreamStats,
+    run_frames,
+    stream_batches,
+    stream_records,  # noqa: F401  (importable from here)
+    warm_up,
+)
 from bodiff_jax.vr.session import FORMATS
 from bodiff_jax.vr.sinks import read_npy_stream
 from bodiff_jax.vr.sources import UdpSource, parse_host_port
@@ -103,9 +110,19 @@ def _parser() -> argparse.ArgumentParser:
                    help="length of the --synthetic motion")
     i.add_argument("--realtime", action="store_true",
                    help="replay --input/--synthetic at its own speed (default: fast as possible)")
-    i.add_argument("--allow-remote", action="store_true", help="allow a non-loopback --udp host")
+    i.add_argument("--allow-remote", action="store_true",
+                   help="listen (--udp) on / send (--osc) to a non-loopback address. This "
+                   "exposes the stream: any host that can reach the --udp port can inject "
+                   "tracker poses (there is no authentication), and --osc sends the user's "
+                   "motion over the network. Default: loopback only")
     i.add_argument("--idle-timeout", type=float, default=None,
-                   help="UDP: stop after this many seconds without a datagram")
+                   help="stop after this many seconds without a usable record (UDP, stdin, "
+                   "--input): malformed input does not keep the stream alive")
+    i.add_argument("--overload", choices=("skip", "queue"), default=None,
+                   help="when frames come faster than the model: skip (only the newest due "
+                   "frame gets a pose, the others are dropped and counted: latency stays "
+                   "within about one model call) or queue (every frame, latency grows); "
+                   "default skip for --udp, queue for stdin, --input and --synthetic")
     i.add_argument("--input-format", default="auto", choices=FORMATS, help="record format")
     i.add_argument("--convention", default="openxr", choices=vr.CONVENTIONS,
                    help="device axes and quaternion conventions")
@@ -268,6 +285,11 @@ def _main(argv: list[str] | None = None) -> int:
         raise UserError(f"--input {args.input}: no such file")
     if args.calibration and not os.path.isfile(args.calibration):
         raise UserError(f"--calibration {args.calibration}: no such file")
+    if args.idle_timeout is not None and not (math.isfinite(args.idle_timeout)
+                                              and args.idle_timeout > 0):
+        parser.error(f"--idle-timeout must be a positive number of seconds, got "
+                     f"{args.idle_timeout}")
+    args.idle = sources.IdleClock(args.idle_timeout)
     osc = None
     try:
         adapter = build_adapter(args)
@@ -276,8 +298,8 @@ def _main(argv: list[str] | None = None) -> int:
                                   allow_remote=args.allow_remote)
         lsl = (sinks.LslSender(args.lsl, rotations=args.rotations, fps=args.fps)
                if args.lsl else None)
-        udp = (UdpSource(args.udp, allow_remote=args.allow_remote,
-                         idle_timeout=args.idle_timeout, on_message=say) if args.udp else None)
+        udp = (UdpSource(args.udp, allow_remote=args.allow_remote, idle=args.idle,
+                         on_message=say) if args.udp else None)
     except UserError:
         raise
     except (ValueError, OSError) as err:
@@ -312,23 +334,37 @@ def _main(argv: list[str] | None = None) -> int:
         return _run(args, adapter, streamer, udp, records.Messages(say), say, stack)
 
 
-def _open_lines(args, adapter, udp, say, stack) -> tuple[Iterable[tuple[str, str]], str]:
-    """(lines as (text, where), format) of the chosen input."""
+def _open_lines(args, adapter, udp, say, stack):
+    """(lines as (text, where), format, pending) of the chosen input; pending: a callable
+    (is more input waiting now?) for live inputs, else None."""
     fmt = args.input_format
     if args.input:
         fh = stack.enter_context(open(args.input, newline=""))  # noqa: SIM115
         if fmt == "auto" and args.input.lower().endswith(".csv"):
             fmt = "csv"
-        return records.numbered_lines(fh, args.input), fmt
+        lines = records.numbered_lines(fh, args.input)
+        if args.idle_timeout is None:
+            return lines, fmt, None
+        threaded = sources.ThreadedLines(lines, idle=args.idle, on_message=say)
+        return threaded, fmt, threaded.pending
     if args.synthetic is not None:
         lines = synthetic_session_lines(
             adapter, seed=args.synthetic, seconds=args.synthetic_seconds,
             calibration_seconds=args.calibrate, calibration_pose=args.calibration_pose)
-        return ((ln, f"synthetic:{n + 1}") for n, ln in enumerate(lines)), "jsonl"
+        return ((ln, f"synthetic:{n + 1}") for n, ln in enumerate(lines)), "jsonl", None
     if udp is not None:
-        say(f"listening on udp {udp.address[0]}:{udp.address[1]}")
-        return iter(udp), "jsonl"
-    return records.numbered_lines(sys.stdin, "stdin"), fmt
+        host, port = udp.address[0], udp.address[1]
+        if udp.remote:
+            say(f"listening on udp {host}:{port} (--allow-remote: NOT loopback only; any host "
+                "that can reach this port can inject tracker poses and so drive the avatar; "
+                "there is no authentication)")
+        else:
+            say(f"listening on udp {host}:{port} (loopback only: other machines cannot send; "
+                "--allow-remote to accept them)")
+        return iter(udp), "jsonl", udp.pending
+    threaded = sources.ThreadedLines(records.numbered_lines(sys.stdin, "stdin"), idle=args.idle,
+                                     on_message=say)
+    return threaded, fmt, threaded.pending
 
 
 def _open_writer(args, adapter, conv, stack):
@@ -353,7 +389,7 @@ def _run(args, adapter, streamer, udp, messages, say, stack) -> int:
     resampler = vr.Resampler(fps=args.fps, lookahead=lookahead, max_gap=args.max_gap,
                              normal_gap=min(0.05, args.max_gap),
                              on_message=lambda m: messages(m, "tracking changes"))
-    lines, fmt = _open_lines(args, adapter, udp, say, stack)
+    lines, fmt, pending = _open_lines(args, adapter, udp, say, stack)
 
     def saved(cal, report):
         if args.save_calibration:
@@ -368,11 +404,22 @@ def _run(args, adapter, streamer, udp, messages, say, stack) -> int:
     stack.callback(writer.close)
     meter = LatencyMeter()
     gif_positions: list[np.ndarray] = []
+    counts = sources.InputCounts()
+    stats = StreamStats(input=counts)
+    policy = args.overload or ("skip" if udp is not None else "queue")
+    if udp is not None or args.overload:
+        say(f"overload policy: {policy} (" + (
+            "frames due while the model is busy are dropped, only the newest gets a pose"
+            if policy == "skip" else "every frame gets a pose; latency grows under overload")
+            + ")")
     count = 0
     try:
-        frames = sources.device_frames(lines, rparser, resampler, fmt=fmt)
-        for rec in stream_records(pipeline, frames, max_records=args.max_frames,
-                                  pacer=sources.RealtimePacer() if args.realtime else None):
+        batches = sources.device_frame_batches(
+            lines, rparser, resampler, fmt=fmt, pending=pending, idle=args.idle, counts=counts,
+            kernel_dropped=(lambda: udp.kernel_dropped) if udp is not None else None)
+        for rec in stream_batches(pipeline, batches, policy=policy, max_records=args.max_frames,
+                                  pacer=sources.RealtimePacer() if args.realtime else None,
+                                  stats=stats, on_message=lambda m: messages(m, "overload")):
             writer.write(rec)
             if args.osc_sender is not None:
                 args.osc_sender.send(rec, conv)
@@ -383,7 +430,7 @@ def _run(args, adapter, streamer, udp, messages, say, stack) -> int:
             if args.gif:
                 gif_positions.append(conv.positions(rec))
             if not args.quiet and args.latency_every and count % args.latency_every == 0:
-                _log(meter.line(rec.frame))
+                _log(f"{meter.line(rec.frame)}; {stats.line()}")
     except KeyboardInterrupt:
         _log("interrupted")
     except BrokenPipeError:
@@ -396,7 +443,11 @@ def _run(args, adapter, streamer, udp, messages, say, stack) -> int:
 
     lat = ", ".join(f"{k} mean {v['mean_ms']:.1f} ms, p95 {v['p95_ms']:.1f} ms"
                     for k, v in meter.summary().items()) or "no frames"
-    _log(f"{count} poses; {lat}; input: {messages.summary()}")
+    kernel = ("" if counts.kernel_dropped is None
+              else f", {counts.kernel_dropped} datagrams dropped by the kernel")
+    _log(f"{count} poses; {lat}; {stats.dropped} frames dropped (overload, policy {policy}), "
+         f"{counts.missing} input records missing (timestamp gaps){kernel}; "
+         f"input: {messages.summary()}")
     if args.gif and gif_positions:
         from bodiff_jax.viz import animate_skeletons
 

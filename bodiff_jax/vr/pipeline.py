@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from collections.abc import Callable, Iterable, Iterator
+from typing import Any
 
 import numpy as np
 
@@ -28,7 +29,9 @@ class PoseRecord:
     """One output frame: frame index, time t (s), status (3,) int8 per device (vr.STATUS_NAMES),
     sparse (54,) the model input, local6d (22, 6), positions (22, 3) (training frame, head on
     the tracked head), compute_ms (Streamer.push until the pose is on the host), pipeline_ms
-    (device poses to pose record)."""
+    (device poses to pose record); dropped: frames skipped for overload so far (no pose),
+    input_lost: input records missing so far (timestamp gaps, or the kernel's count of
+    datagrams dropped when larger): `StreamStats`."""
 
     frame: int
     t: float
@@ -38,6 +41,8 @@ class PoseRecord:
     positions: np.ndarray
     compute_ms: float
     pipeline_ms: float
+    dropped: int = 0
+    input_lost: int = 0
 
 
 def pose_positions(local6d: np.ndarray, head_position: np.ndarray) -> np.ndarray:
@@ -77,6 +82,21 @@ class StreamPipeline:
         self._calib_buffer: list[DeviceFrame] = []
         self.calibration_report: dict | None = None
         self.calibrating = self.calibrate_seconds > 0
+        self.nonfinite = 0  # frames whose model input was not finite (skipped)
+
+    def skip(self, frame: DeviceFrame) -> None:
+        """A frame left out for overload: no model call and no pose, but the tracker signal
+        sees it (the next frame's velocities are still one frame's). While calibrating it is
+        calibrated on as usual (`push`)."""
+        if self.calibrating:
+            self.push(frame)
+            return
+        if frame.restart:
+            self.signal.reset()
+            self.streamer.reset()
+        rot, pos = self.adapter.joints_from_devices(frame.positions, frame.quats)
+        if np.all(np.isfinite(rot)) and np.all(np.isfinite(pos)):
+            self.signal.push(rot, pos)
 
     def push(self, frame: DeviceFrame) -> list[PoseRecord]:
         if self.calibrating:
@@ -137,15 +157,109 @@ class StreamPipeline:
             self.signal.reset()
             self.streamer.reset()
         rot, pos = self.adapter.joints_from_devices(frame.positions, frame.quats)
+        if not (np.all(np.isfinite(rot)) and np.all(np.isfinite(pos))):
+            return self._nonfinite(frame)
         sparse = self.signal.push(rot, pos)
         if sparse is None:
             return None
+        if not np.all(np.isfinite(sparse.astype(np.float32))):  # beyond float32's range
+            return self._nonfinite(frame)
         t_model = time.perf_counter()
         local6d = np.asarray(self.streamer.push(sparse.astype(np.float32)), np.float64)
         compute_ms = (time.perf_counter() - t_model) * 1e3
         positions = pose_positions(local6d, pos[0])
         return PoseRecord(frame.index, frame.t, frame.status.copy(), sparse, local6d, positions,
                           compute_ms, (time.perf_counter() - t_start) * 1e3)
+
+
+    def _nonfinite(self, frame: DeviceFrame) -> None:
+        """A frame whose joints or model input overflowed (the parser bounds device values, so
+        only an extreme calibration gets here): no pose; the signal starts again."""
+        self.nonfinite += 1
+        if self.nonfinite <= 3:
+            self._msg(f"frame {frame.index} (t={frame.t:.3f} s): the model input is not finite "
+                      "(device values out of range): no pose")
+        self.signal.reset()
+        return None
+
+
+@dataclasses.dataclass
+class StreamStats:
+    """Counts of a live stream: frames due (on the grid), poses out, frames dropped for
+    overload (no pose), the largest backlog (frames due at once), and the input's counts
+    (`sources.InputCounts`: records missing from timestamp gaps, kernel drops) when known."""
+
+    due: int = 0
+    poses: int = 0
+    dropped: int = 0
+    max_backlog: int = 0
+    input: Any = None
+
+    @property
+    def input_lost(self) -> int:
+        """Input records lost: the timestamp-gap count, or the kernel's count when larger."""
+        if self.input is None:
+            return 0
+        kernel = self.input.kernel_dropped or 0
+        return max(int(self.input.missing), int(kernel))
+
+    def line(self) -> str:
+        """A short progress part: '0 dropped (overload), 0 input lost'."""
+        return f"{self.dropped} dropped (overload), {self.input_lost} input lost"
+
+
+OVERLOAD_POLICIES = ("skip", "queue")
+
+
+def stream_batches(
+    pipeline: StreamPipeline,
+    batches: Iterable[list[DeviceFrame]],
+    *,
+    policy: str = "queue",
+    max_records: int | None = None,
+    pacer=None,
+    stats: StreamStats | None = None,
+    on_message: Callable[[str], None] | None = None,
+    behind_warning: int = 60,
+) -> Iterator[PoseRecord]:
+    """The records of batches of frames that became due together (`sources.device_frame_batches`).
+
+    policy "skip" (latency bounded): of a batch only the newest frame goes to the model, the
+    older ones are dropped (`StreamPipeline.skip`: no pose, counted in stats.dropped), so a
+    pose is never more than one model call behind the input. "queue": every frame goes to the
+    model (nothing dropped; when input comes faster than the model the latency grows, and a
+    backlog of `behind_warning` frames is reported). Stops (without finish) once
+    `max_records` are out. on_message: a callable(str) for the overload messages."""
+    if policy not in OVERLOAD_POLICIES:
+        raise ValueError(f"policy must be one of {OVERLOAD_POLICIES}, got {policy!r}")
+    stats = StreamStats() if stats is None else stats
+    say = on_message or (lambda m: None)
+    warned = False
+    for batch in batches:
+        stats.due += len(batch)
+        stats.max_backlog = max(stats.max_backlog, len(batch))
+        if policy == "skip" and len(batch) > 1 and not pipeline.calibrating:
+            stale, batch = batch[:-1], batch[-1:]
+            for frame in stale:
+                pipeline.skip(frame)
+            stats.dropped += len(stale)
+            say(f"overload: {len(stale) + 1} frames due at once at t={batch[0].t:.3f} s (input "
+                f"faster than the model): skipped to the newest, {len(stale)} without a pose "
+                f"({stats.dropped} dropped so far)")
+        elif len(batch) >= behind_warning and not warned:
+            warned = True
+            say(f"falling behind: {len(batch)} frames due at once at t={batch[-1].t:.3f} s "
+                "(input faster than the model; --overload skip keeps the latency bounded)")
+        for frame in batch:
+            if pacer is not None:
+                pacer.wait(frame.t)
+            for rec in pipeline.push(frame):
+                rec.dropped, rec.input_lost = stats.dropped, stats.input_lost
+                stats.poses += 1
+                yield rec
+                if max_records is not None and stats.poses >= max_records:
+                    return
+    yield from pipeline.finish()
 
 
 def stream_records(

@@ -29,8 +29,10 @@ UTF-8 make that one record a counted "malformed lines" skip (`Rejected` carries 
 a reader to the parser).
 
 Errors never stop a stream: a malformed line is reported with its line number and skipped; a
-device with a NaN/inf value, a zero quaternion or a malformed pose is treated as missing (and
-said so); out-of-order timestamps are dropped by the Resampler with a message. Messages go
+device with a NaN/inf value, a position beyond `MAX_POSITION_M`, a zero or overflowing
+quaternion or a malformed pose is treated as missing (and said so); out-of-order timestamps
+are dropped by the Resampler, and implausible ones (`resample.plausible_time`, a jump from the
+stream's clock) skipped by its `TimestampGuard`, with a message. Messages go
 through `Messages`, which caps repeats of one kind.
 """
 
@@ -62,6 +64,9 @@ POSE_FIELDS = ("px", "py", "pz", "qw", "qx", "qy", "qz")
 MAX_RECORD_BYTES = 65536
 MAX_JSON_DEPTH = 8
 MAX_INT_DIGITS = 20
+# A device position further than this (metres) from the origin is not tracking: a room-scale
+# space is tens of metres; 1e4 m leaves any offset room and keeps every product finite.
+MAX_POSITION_M = 1e4
 
 
 class Rejected(str):
@@ -307,7 +312,15 @@ class RecordParser:
             self.messages(f"{where}: {name} has a NaN or infinite value: treated as missing",
                           "NaN poses")
             return Sample(t, d, None, None, where)
+        if float(np.max(np.abs(p))) > MAX_POSITION_M:
+            self.messages(f"{where}: {name} position is more than {MAX_POSITION_M:g} m from the "
+                          "origin: treated as missing", "malformed poses")
+            return Sample(t, d, None, None, where)
         norm = float(np.linalg.norm(q))
+        if not math.isfinite(norm):
+            self.messages(f"{where}: {name} quaternion is too large to normalize: treated as "
+                          "missing", "malformed poses")
+            return Sample(t, d, None, None, where)
         if norm < 1e-6:
             self.messages(f"{where}: {name} quaternion has zero length: treated as missing",
                           "malformed poses")

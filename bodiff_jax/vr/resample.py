@@ -5,11 +5,17 @@
 interpolated across a gap (when the next sample is known) or held at its last good pose, for up
 to ``max_gap`` seconds, then flagged lost (still held). Every frame carries a status per device:
 ok / interpolated / held / lost (`STATUS_NAMES`). `resample_arrays` is the offline form.
+
+`TimestampGuard` stands in front of a live Resampler: a record whose time is not a plausible
+step from the stream's clock (1e308, a clock from another session, a forged jump) is held and
+skipped unless the next records confirm the new timeline, so one bad record never rebuilds the
+grid; it also counts the records missing from the input (timestamp gaps).
 """
 
 from __future__ import annotations
 
 import bisect
+import collections
 import dataclasses
 import math
 from collections.abc import Callable, Sequence
@@ -24,6 +30,20 @@ OK, INTERPOLATED, HELD, LOST = 0, 1, 2, 3
 
 _EPS_T = 1e-6  # seconds: timestamps this close are the same instant
 MAX_BUFFERED = 4096  # samples kept per device (the oldest go first): memory stays bounded
+# Largest |t| (seconds) taken as a clock: 317 years, so Unix time in seconds fits, and the
+# grid t0 + k / fps still resolves 1e-6 s (float64 spacing near 1e10 is 2e-6 s; near 1e308 a
+# whole frame step vanishes in rounding and the grid would never advance).
+MAX_ABS_TIME = 1e10
+
+
+def plausible_time(t: float) -> str | None:
+    """Why t (seconds) cannot be a stream clock, or None when it can."""
+    if not math.isfinite(t):
+        return f"timestamp {t!r} is not finite"
+    if abs(t) > MAX_ABS_TIME:
+        return (f"timestamp {t:.6g} s is beyond +-{MAX_ABS_TIME:g} s (not a clock; is "
+                "--time-unit right?)")
+    return None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -92,15 +112,26 @@ class Resampler:
         self._restart = False
         self._pending: list[DeviceFrame] = []
         self.dropped_out_of_order = 0
+        self.dropped_bad_time = 0
+        self._last_seen = [-math.inf] * 3  # the last sample of any kind (None included)
+        # frames one frames() / flush() call may emit: the clock moves at most max_jump past
+        # the grid (a longer jump restarts it), plus the lookahead; a bound on every loop
+        self._max_emit = int(math.ceil((self.max_jump + self.lookahead) * self.fps)) + 2
 
     @property
     def clock(self) -> float:
         return self._clock
 
     def add(self, t: float, device: int, position=None, quat=None, *, where: str = "") -> bool:
-        """Adds one sample; returns False if it was dropped (out of order)."""
+        """Adds one sample; returns False if it was dropped (out of order, or a time that
+        cannot be a clock: `plausible_time`)."""
         t = float(t)
         prefix = f"{where}: " if where else ""
+        why = plausible_time(t)
+        if why is not None:
+            self.dropped_bad_time += 1
+            self._msg(f"{prefix}{why}: dropped")
+            return False
         if t <= self._last_t[device] + _EPS_T * 0.5:
             self.dropped_out_of_order += 1
             self._msg(f"{prefix}{DEVICES[device]} timestamp {t:.6f} s is not after "
@@ -110,10 +141,7 @@ class Resampler:
         if self._t0 is not None and t > self._clock + self.max_jump:
             self._msg(f"{prefix}timestamps jump by {t - self._clock:.3f} s: restarting the frame "
                       "grid (every device must report again)")
-            self._pending.extend(self._emit(force=True))
-            self._samples = [[], [], []]
-            self._t0, self._k, self._restart = t, 0, True
-            self._waiting_reported = False
+            self._restart_grid(t)
         if self._t0 is None:
             self._t0 = t
         if position is not None and quat is not None:
@@ -122,7 +150,25 @@ class Resampler:
             if len(buf) > MAX_BUFFERED:  # a flood within the lookahead window
                 del buf[: len(buf) - MAX_BUFFERED]
         self._clock = max(self._clock, t)
+        self._last_seen[device] = t
         return True
+
+    def restart(self) -> None:
+        """Starts a new frame grid at the next sample (a new timeline, e.g. the sender's clock
+        was reset backwards): the frames due so far come out first, then every device must
+        report again; the sample times of the old timeline are forgotten."""
+        if self._t0 is None:
+            return
+        self._restart_grid(None)
+        self._last_t = [-math.inf] * 3
+        self._last_seen = [-math.inf] * 3
+        self._clock = -math.inf
+
+    def _restart_grid(self, t0: float | None) -> None:
+        self._pending.extend(self._emit(force=True))
+        self._samples = [[], [], []]
+        self._t0, self._k, self._restart = t0, 0, True
+        self._waiting_reported = False
 
     def _due(self, force: bool) -> bool:
         if self._t0 is None:
@@ -150,11 +196,19 @@ class Resampler:
 
     def _emit(self, force: bool) -> list[DeviceFrame]:
         out = []
-        while self._due(force):
+        for _ in range(self._max_emit):  # bounded: see _max_emit
+            if not self._due(force):
+                break
             f = self._make(self._t0 + self._k / self.fps)
             self._k += 1
             if f is not None:
                 out.append(f)
+        else:  # more frames due than the clock allows: skip the grid to the clock
+            k = math.floor((self._clock - self._t0) * self.fps) + 1
+            if k > self._k:
+                self._msg(f"t={self._clock:.3f} s: the frame grid fell {k - self._k} frames "
+                          "behind the clock: skipped ahead")
+                self._k = k
         return out
 
     def _make(self, tk: float) -> DeviceFrame | None:
@@ -213,13 +267,18 @@ class Resampler:
     def _report_status(self, d: int, status: int, tk: float, index: int) -> None:
         name = DEVICES[d]
         at = f"t={tk:.3f} s (frame {index})"
+        # tracking loss: records keep coming and say the device has no pose; an input gap: no
+        # record at all for a while (the sender paused, datagrams were lost: see the counts)
+        why = (" (no records: an input gap, not tracking loss)"
+               if tk - self._last_seen[d] > self.normal_gap else "")
         if status == HELD:
-            self._msg(f"{at}: {name} not tracked: holding its last pose (up to {self.max_gap:g} s)")
+            self._msg(f"{at}: {name} not tracked{why}: holding its last pose (up to "
+                      f"{self.max_gap:g} s)")
         elif status == INTERPOLATED:
-            self._msg(f"{at}: {name} missing: interpolating across the gap")
+            self._msg(f"{at}: {name} missing{why}: interpolating across the gap")
         elif status == LOST:
-            self._msg(f"{at}: {name} lost (no pose for more than {self.max_gap:g} s): holding its "
-                      "last pose, frames flagged 'lost'")
+            self._msg(f"{at}: {name} lost (no pose for more than {self.max_gap:g} s){why}: "
+                      "holding its last pose, frames flagged 'lost'")
         else:
             self._msg(f"{at}: {name} tracked again")
 
@@ -263,3 +322,118 @@ def status_counts(frames: Sequence[DeviceFrame]) -> dict[str, dict[str, int]]:
         for d, s in zip(DEVICES, f.status):
             counts[d][STATUS_NAMES[int(s)]] += 1
     return counts
+
+
+class TimestampGuard:
+    """Checks the time of each input record against the stream's clock before its samples go
+    to a Resampler: a pure function of the sequence of record times (no wall clock).
+
+    admit(t, item, where) -> (items to pass on now, whether to restart the grid before them).
+    A record is passed on when its time t is plausible (`plausible_time`) and within
+    `max_step` seconds of the clock (the latest time passed on) either way (a slightly earlier
+    one goes on for the Resampler to drop as out of order). A record further away is held:
+    when the next records continue from it (`confirm` distinct times in all, each within
+    max_step of the one before), the clock has moved: the held records are passed on, after a
+    forward pause of up to `restart_beyond` seconds as they are (the Resampler holds, then
+    loses the devices across the gap), else (a clock reset backwards, a longer jump) with
+    restart=True (a new grid). When instead a record arrives back on the
+    clock's timeline (or a different jump), the held ones are skipped with a message: a single
+    wild time (1e308, a forged jump) is never a new grid. A real pause longer than max_step
+    thus costs a delay of confirm - 1 records, not a frame.
+
+    It also counts the records missing from the input: once `min_intervals` steps between
+    records are known, a step of more than 1.5 x their median adds round(step / median) - 1
+    to `missing` (datagrams lost, or the sender paused: told apart from tracking loss, where
+    records keep coming). Per-device records of one instant (step 0) count as one record.
+    """
+
+    def __init__(self, *, max_step: float = 0.25, confirm: int = 3, restart_beyond: float = 5.0,
+                 min_intervals: int = 8, on_message: Callable[[str, str], None] | None = None):
+        if not (max_step > 0 and confirm >= 1 and restart_beyond >= max_step):
+            raise ValueError(f"need max_step > 0, confirm >= 1, restart_beyond >= max_step, got "
+                             f"{max_step}, {confirm}, {restart_beyond}")
+        self.max_step, self.confirm = float(max_step), int(confirm)
+        self.restart_beyond, self.min_intervals = float(restart_beyond), int(min_intervals)
+        self._msg = on_message or (lambda m, kind: None)
+        self.clock: float | None = None
+        self._held: list = []  # items of the records on a candidate timeline
+        self._held_times: list[float] = []  # their distinct times
+        self._held_where = ""
+        self._steps: collections.deque = collections.deque(maxlen=64)
+        self.skipped = 0  # records skipped (implausible or unconfirmed times)
+        self.missing = 0  # records missing from the input (timestamp gaps)
+        self.restarts = 0
+
+    _MAX_HELD = 64  # items held for a candidate timeline (a few records' samples)
+
+    def admit(self, t: float, item, where: str = "") -> tuple[list, bool]:
+        t = float(t)
+        prefix = f"{where}: " if where else ""
+        why = plausible_time(t)
+        if why is not None:
+            self.skipped += 1
+            self._msg(f"{prefix}{why}: skipped", "implausible timestamps")
+            return [], False
+        if self.clock is None:
+            self.clock = t
+            return [item], False
+        if abs(t - self.clock) <= self.max_step:
+            self._drop_held(f"the next record ({where or f't={t:.3f} s'}) is back on the clock")
+            self._count_gap(t - self.clock, t)
+            self.clock = max(self.clock, t)
+            return [item], False
+        # a jump: hold it as a candidate timeline, or continue one
+        if self._held_times and 0 <= t - self._held_times[-1] <= self.max_step:
+            if t - self._held_times[-1] > _EPS_T:
+                self._held_times.append(t)
+        else:
+            self._drop_held("a different jump followed")
+            self._held_times, self._held_where = [t], where
+        if len(self._held) < self._MAX_HELD:
+            self._held.append(item)
+        if len(self._held_times) < self.confirm:
+            return [], False
+        held, self._held = self._held, []
+        first, n = self._held_times[0], len(self._held_times)
+        self._held_times = []
+        jump = first - self.clock
+        if 0 < jump <= self.restart_beyond:  # a pause: the Resampler holds / loses the devices
+            self._msg(f"{prefix}the input resumed after a {jump:.3f} s gap ({n} records agree)",
+                      "input gaps")
+            self._count_gap(jump, first)
+            self.clock = t
+            return held, False
+        self._msg(f"{prefix}the clock moved {jump:+.3f} s (from {self.clock:.3f} to {first:.3f} "
+                  f"s; {n} records agree): restarting the frame grid", "clock jumps")
+        self.clock = t
+        self.restarts += 1
+        self._steps.clear()
+        return held, True
+
+    def _drop_held(self, reason: str) -> None:
+        if not self._held_times:
+            return
+        n = len(self._held_times)
+        self.skipped += len(self._held)
+        start = self._held_times[0]
+        self._msg(f"{self._held_where + ': ' if self._held_where else ''}timestamp {start:.6g} s "
+                  f"is {start - self.clock:+.6g} s from the stream's clock ({self.clock:.3f} s; "
+                  f"plausible: within {self.max_step:g} s) and {reason}: "
+                  f"{len(self._held)} record(s) skipped" + (f" ({n} times)" if n > 1 else ""),
+                  "implausible timestamps")
+        self._held, self._held_times = [], []
+
+    def _count_gap(self, step: float, t: float) -> None:
+        if step <= _EPS_T:
+            return
+        if len(self._steps) >= self.min_intervals:
+            typical = float(np.median(self._steps))
+            if step > 1.5 * typical:
+                lost = int(round(step / typical)) - 1
+                if lost > 0:
+                    self.missing += lost
+                    self._msg(f"t={t:.3f} s: {lost} input record(s) missing (a {step * 1e3:.0f} "
+                              f"ms gap at a {typical * 1e3:.1f} ms input interval: datagrams "
+                              "lost or the sender paused; not tracking loss)", "input gaps")
+                    return  # a gap is not a typical step
+        self._steps.append(step)

@@ -3,7 +3,8 @@
 One record a frame:
 * JSON lines (`JsonlWriter`): ``{"frame": k, "t": seconds, "status": {"head": "ok",
   "left": "held", "right": "ok"}, "rot6d": 22 x 6 (or "rot_aa": 22 x 3 with rotations "aa"),
-  "positions": 22 x 3, "compute_ms": model time}``. Rotations are local (root = global
+  "positions": 22 x 3, "compute_ms": model time, "dropped": frames skipped for overload so
+  far, "input_lost": input records lost so far}`` (the counts: `pipeline.StreamStats`). Rotations are local (root = global
   orientation in the training frame), 6D = the first two columns of R. Positions are metres in
   the training frame at the default skeleton's size (positions frame "training") or mapped back
   into the input convention's world at the user's size ("device").
@@ -11,7 +12,8 @@ One record a frame:
   length H, H bytes of UTF-8 JSON (fields and shapes, status names, joint names, t0, fps,
   frames), then one record per frame of ``record_floats`` little-endian float32 values: frame
   index, t - t0 (seconds), status (3 codes: 0 ok, 1 interpolated, 2 held, 3 lost), compute_ms,
-  rotations (22 x 6 or 22 x 3), positions (22 x 3). `read_npy_stream` reads it back.
+  rotations (22 x 6 or 22 x 3), positions (22 x 3), dropped, input_lost (version 2; version 1
+  ended at positions). `read_npy_stream` reads both (the header lists the fields).
 * OSC (`OscSender`, python-osc, the `osc` extra): one UDP message a frame to HOST:PORT at the
   address ``/bodiff/pose`` (``--osc-address``), arguments in this order: frame (int32), t
   (float32, seconds), status of head, left, right (3 int32: 0 ok, 1 interpolated, 2 held, 3
@@ -91,6 +93,8 @@ class JsonlWriter:
             key: np.round(self.conv.rot(rec), d).tolist(),
             "positions": np.round(self.conv.positions(rec), d).tolist(),
             "compute_ms": round(float(rec.compute_ms), 3),
+            "dropped": int(rec.dropped),
+            "input_lost": int(rec.input_lost),
         }
         self.stream.write(json.dumps(out, separators=(",", ":")) + "\n")
         self.stream.flush()
@@ -108,13 +112,13 @@ class NpyStreamWriter:
         self.rot_shape = [22, 6] if conv.rotations == "6d" else [22, 3]
         self.fields = [("frame", []), ("t", []), ("status", [3]), ("compute_ms", []),
                        ("rot6d" if conv.rotations == "6d" else "rot_aa", self.rot_shape),
-                       ("positions", [22, 3])]
+                       ("positions", [22, 3]), ("dropped", []), ("input_lost", [])]
         self.record_floats = sum(int(np.prod(s)) if s else 1 for _, s in self.fields)
         self.t0: float | None = None
 
     def _header(self, t0: float) -> bytes:
         head = {
-            "format": "bodiff-npy-stream", "version": 1, "dtype": "<f4",
+            "format": "bodiff-npy-stream", "version": 2, "dtype": "<f4",
             "record_floats": self.record_floats,
             "fields": [{"name": n, "shape": s} for n, s in self.fields],
             "status_names": list(STATUS_NAMES), "devices": list(DEVICES),
@@ -133,7 +137,8 @@ class NpyStreamWriter:
             self.stream.write(self._header(self.t0))
         vals = np.concatenate([
             [rec.frame, rec.t - self.t0], rec.status.astype(np.float64), [rec.compute_ms],
-            self.conv.rot(rec).reshape(-1), self.conv.positions(rec).reshape(-1)])
+            self.conv.rot(rec).reshape(-1), self.conv.positions(rec).reshape(-1),
+            [rec.dropped, rec.input_lost]])
         self.stream.write(vals.astype("<f4").tobytes())
         self.stream.flush()
 
