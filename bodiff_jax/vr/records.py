@@ -251,9 +251,8 @@ class RecordParser:
             self.messages(f"{where}: expected a JSON object, got {type(obj).__name__}: skipped",
                           "malformed lines")
             return []
-        t = self._time(obj, where)
-        if t is None:
-            return []
+        # the devices first: a record without any is skipped before its time is looked at
+        # (so a stray first record cannot decide whether the records carry times)
         if "device" in obj:
             name = obj["device"]
             d = DEVICE_ALIASES.get(str(name).lower()) if isinstance(name, str) else None
@@ -261,7 +260,8 @@ class RecordParser:
                 self.messages(f"{where}: unknown device {json.dumps(name)[:30]} (expected head, "
                               "left or right): skipped", "malformed lines")
                 return []
-            return [self._sample(t, d, obj, where)]
+            t = self._time(obj, where)
+            return [] if t is None else [self._sample(t, d, obj, where)]
         found = {}
         for key, value in obj.items():
             d = DEVICE_ALIASES.get(key.lower()) if isinstance(key, str) else None
@@ -270,6 +270,9 @@ class RecordParser:
         if not found:
             self.messages(f"{where}: no device poses (expected keys head, left, right, or a "
                           "'device' field): skipped", "malformed lines")
+            return []
+        t = self._time(obj, where)
+        if t is None:
             return []
         return [self._sample(t, d, found.get(d), where) for d in range(NUM_DEVICES)]
 
@@ -316,7 +319,8 @@ class RecordParser:
             self.messages(f"{where}: {name} position is more than {MAX_POSITION_M:g} m from the "
                           "origin: treated as missing", "malformed poses")
             return Sample(t, d, None, None, where)
-        norm = float(np.linalg.norm(q))
+        with np.errstate(over="ignore"):  # an overflowing norm is refused just below
+            norm = float(np.linalg.norm(q))
         if not math.isfinite(norm):
             self.messages(f"{where}: {name} quaternion is too large to normalize: treated as "
                           "missing", "malformed poses")

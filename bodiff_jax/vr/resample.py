@@ -400,7 +400,7 @@ class TimestampGuard:
         if 0 < jump <= self.restart_beyond:  # a pause: the Resampler holds / loses the devices
             self._msg(f"{prefix}the input resumed after a {jump:.3f} s gap ({n} records agree)",
                       "input gaps")
-            self._count_gap(jump, first)
+            self._count_gap(jump, first, learn=False)
             self.clock = t
             return held, False
         self._msg(f"{prefix}the clock moved {jump:+.3f} s (from {self.clock:.3f} to {first:.3f} "
@@ -423,7 +423,8 @@ class TimestampGuard:
                   "implausible timestamps")
         self._held, self._held_times = [], []
 
-    def _count_gap(self, step: float, t: float) -> None:
+    def _count_gap(self, step: float, t: float, *, learn: bool = True) -> None:
+        """Counts the records missing in a step; learn: the step may be a typical one."""
         if step <= _EPS_T:
             return
         if len(self._steps) >= self.min_intervals:
@@ -436,4 +437,5 @@ class TimestampGuard:
                               f"ms gap at a {typical * 1e3:.1f} ms input interval: datagrams "
                               "lost or the sender paused; not tracking loss)", "input gaps")
                     return  # a gap is not a typical step
-        self._steps.append(step)
+        if learn:
+            self._steps.append(step)
