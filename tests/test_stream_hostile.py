@@ -446,6 +446,8 @@ def test_fuzz_10000_hostile_datagrams_through_bodiff_stream(tmp_path):
     frames_out = [json.loads(s)["frame"] for s in out.read_text().splitlines()]
     _check_poses(frames_out, len(lines), seed, err)
     a, b = rss[len(lines) // 4], rss[len(lines) - 1]
+    summary = next((ln for ln in err_lines if " poses; " in ln), "")
+    print(f"seed {seed}: {summary.strip()}; RSS {a:.1f} -> {b:.1f} MiB")  # shown with -s
     # 7,500 hostile datagrams and 2,700 frames go by between the samples; per-frame state that
     # grew by even 4 KB a frame would add 10 MiB; allocator and JAX noise is a few MiB
     assert b - a < 10.0, f"seed {seed}: RSS grew from {a:.1f} to {b:.1f} MiB"
