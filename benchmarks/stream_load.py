@@ -7,7 +7,8 @@ a soak at a fixed rate (peak RSS and latency p95 at the start and at the end).
     python benchmarks/stream_load.py --soak --seconds 60 --size official
 
 The stream is `bodiff stream --udp`'s own loop, in this process (`sources.UdpSource` ->
-`device_frame_batches` -> `stream_batches` with the skip policy -> `StreamPipeline`), on a
+`device_frame_batches` -> `stream_batches` with the skip policy, --max-backlog 3 as the
+command's default -> `StreamPipeline`), on a
 Streamer with random weights (latency does not depend on the weights) of the demo size (the
 DiT `bodiff demo` trains, `recipes.bodiffusion_model()`, 160 x 2) or the official size (12 x
 384), in fast mode (one network call a frame), plain or with the tracker fit
@@ -18,7 +19,7 @@ a frame the model must run (the grid is 60 fps of the records' clock).
 
 Rate search: trials of --trial-seconds at rates from --start-rate up by x1.25 until one
 loses a frame (dropped by the skip policy, or missing from the input: kernel drops or
-timestamp gaps); the highest lossless rate is reported with the p95 latency (scheduled send
+timestamp gaps) in each of 1 + --retries attempts; the highest lossless rate is reported with the p95 latency (scheduled send
 to pose out) of that trial.
 
 Prints the machine line (`bodiff_jax.machine.describe`) and the load average: on a shared,
@@ -94,7 +95,7 @@ def make_streamer(size: str, fit: bool):
     return st, compile_s, models.count_params(params)
 
 
-def run_trial(streamer, path: str, rate: float, n: int, *, on_pose=None) -> dict:
+def run_trial(streamer, path: str, rate: float, n: int, *, keep: int = 3, on_pose=None) -> dict:
     """One run of the stream loop on `n` records sent at `rate`: counts and latencies."""
     from bodiff_jax import vr
     from bodiff_jax.vr import pipeline, records, sources
@@ -115,7 +116,7 @@ def run_trial(streamer, path: str, rate: float, n: int, *, on_pose=None) -> dict
     batches = sources.device_frame_batches(iter(src), parser, rs, fmt="jsonl", pending=src.pending,
                                            idle=idle, counts=counts,
                                            kernel_dropped=lambda: src.kernel_dropped)
-    for rec in pipeline.stream_batches(pipe, batches, policy="skip", stats=stats,
+    for rec in pipeline.stream_batches(pipe, batches, policy="skip", keep=keep, stats=stats,
                                        on_message=lambda m: msgs(m, "overload")):
         now = time.monotonic()
         latency.append((now - (start + rec.frame / rate)) * 1e3)
@@ -140,10 +141,14 @@ def rate_search(size: str, fit: bool, args, directory: str) -> None:
     while rate <= args.max_rate:
         n = max(int(rate * args.trial_seconds), 30)
         path, total = session_file(n / 60.0, directory)
-        r = run_trial(streamer, path, rate, total)
-        print(f"  {rate:7.1f} records/s ({total} records): {r['poses']} poses, {r['dropped']} "
-              f"dropped, {r['input_lost']} input lost (kernel {r['kernel']}); latency p95 "
-              f"{_p95(r['latency_ms']):.1f} ms", flush=True)
+        for attempt in range(args.retries + 1):  # a rate fails when every attempt lost frames
+            r = run_trial(streamer, path, rate, total, keep=args.max_backlog)
+            print(f"  {rate:7.1f} records/s ({total} records): {r['poses']} poses, "
+                  f"{r['dropped']} dropped, {r['input_lost']} input lost (kernel "
+                  f"{r['kernel']}); latency p95 {_p95(r['latency_ms']):.1f} ms"
+                  + (f" (attempt {attempt + 1})" if attempt else ""), flush=True)
+            if not r["lost"]:
+                break
         if r["lost"]:
             break
         best = r
@@ -169,7 +174,7 @@ def soak(args, directory: str) -> None:
     def on_pose(rec, now):
         if rec.frame == window:
             marks["start_peak"] = peak_rss_mib()
-    r = run_trial(streamer, path, args.rate, total, on_pose=on_pose)
+    r = run_trial(streamer, path, args.rate, total, keep=args.max_backlog, on_pose=on_pose)
     lat = r["latency_ms"]
     end_peak = peak_rss_mib()
     print(f"  {r['poses']} poses of {total} records; {r['dropped']} dropped, "
@@ -189,6 +194,11 @@ def main(argv=None) -> int:
                     help="rate search: seconds of input per trial")
     ap.add_argument("--start-rate", type=float, default=15.0, help="rate search: first rate")
     ap.add_argument("--max-rate", type=float, default=3000.0, help="rate search: last rate")
+    ap.add_argument("--retries", type=int, default=1,
+                    help="rate search: trials more at a rate that lost frames (a load spike "
+                    "on a shared machine is not the rate's limit)")
+    ap.add_argument("--max-backlog", type=int, default=3,
+                    help="the skip policy's frames kept of a batch (bodiff stream's default)")
     ap.add_argument("--soak", action="store_true", help="the soak instead of the rate search")
     ap.add_argument("--seconds", type=float, default=600.0, help="soak: duration")
     ap.add_argument("--rate", type=float, default=60.0, help="soak: records a second")

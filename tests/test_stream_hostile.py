@@ -222,6 +222,9 @@ def test_skip_policy_keeps_the_newest_frame_and_counts_the_rest(long_motion):
                                           policy="queue"))
     assert [r.frame for r in queued] == list(range(1, 12))
     np.testing.assert_array_equal(recs[2].sparse, queued[6].sparse)
+    two = list(pipeline.stream_batches(pipeline.StreamPipeline(FakeStreamer(), ad), batches,
+                                       policy="skip", keep=2))
+    assert [r.frame for r in two] == [1, 2, 6, 7, 8, 10, 11]  # the newest 2 of each batch
 
 
 def test_overload_over_udp_is_reported_apart_from_tracking_loss(long_motion, capsys,
@@ -451,3 +454,16 @@ def test_fuzz_10000_hostile_datagrams_through_bodiff_stream(tmp_path):
     # 7,500 hostile datagrams and 2,700 frames go by between the samples; per-frame state that
     # grew by even 4 KB a frame would add 10 MiB; allocator and JAX noise is a few MiB
     assert b - a < 10.0, f"seed {seed}: RSS grew from {a:.1f} to {b:.1f} MiB"
+
+
+def test_allow_remote_says_what_it_exposes(capsys):
+    with pytest.raises(SystemExit):
+        stream.main(["--help"])
+    help_text = " ".join(capsys.readouterr().out.split())
+    assert "any host that can reach the --udp port can inject tracker poses" in help_text
+    rc = _in_thread(stream.main, ["--random-tiny", "--steps", str(STEPS), "--udp", "0.0.0.0:0",
+                                  "--allow-remote", "--idle-timeout", "0.3"])
+    err = capsys.readouterr().err
+    assert rc == 0, err
+    assert "NOT loopback only; any host that can reach this port can inject" in err
+    assert "no datagram for 0.3 s" in err

@@ -19,6 +19,15 @@ weights (.pt / .npz). --out is written as the stream goes (flushed per record: i
 followed live, and an interrupted run leaves the complete records so far), not atomically. Bad input is reported on stderr and skipped; stderr also gets
 a running latency line every --latency-every frames and a summary at the end.
 
+No input record can stop the stream: a timestamp that is no clock (NaN, 1e308) or that jumps
+from the stream's clock without the next records following it is skipped (`vr.resample.
+TimestampGuard`), device values out of range are missing, and --idle-timeout ends a live input
+(UDP, stdin, --input) that sent nothing usable for that long. When frames come faster than the
+model runs, --overload skip (the UDP default) gives only the newest due frame a pose and drops
+the rest; dropped frames and input records lost (timestamp gaps, kernel drops) are counted in
+the progress line, the summary and each record (docs/STREAM_OUTPUT.md). --udp listens on
+loopback only unless --allow-remote (then any host can inject poses; the log says so).
+
 This module is the argument parsing and the wiring; the parts live in `bodiff_jax.vr`.
 """
 
@@ -119,10 +128,14 @@ def _parser() -> argparse.ArgumentParser:
                    help="stop after this many seconds without a usable record (UDP, stdin, "
                    "--input): malformed input does not keep the stream alive")
     i.add_argument("--overload", choices=("skip", "queue"), default=None,
-                   help="when frames come faster than the model: skip (only the newest due "
-                   "frame gets a pose, the others are dropped and counted: latency stays "
-                   "within about one model call) or queue (every frame, latency grows); "
-                   "default skip for --udp, queue for stdin, --input and --synthetic")
+                   help="when frames come faster than the model: skip (only the newest "
+                   "--max-backlog frames due get a pose, older ones are dropped and counted: "
+                   "latency stays within about that many model calls) or queue (every frame, "
+                   "latency grows); default skip for --udp, queue for stdin, --input and "
+                   "--synthetic")
+    i.add_argument("--max-backlog", type=int, default=3, metavar="N",
+                   help="--overload skip: frames due at once that still get a pose (a stall "
+                   "shorter than N frames loses none)")
     i.add_argument("--input-format", default="auto", choices=FORMATS, help="record format")
     i.add_argument("--convention", default="openxr", choices=vr.CONVENTIONS,
                    help="device axes and quaternion conventions")
@@ -277,6 +290,7 @@ def _main(argv: list[str] | None = None) -> int:
         parser.error("--realtime applies to --input or --synthetic")
     C.positive("--gif-frames", args.gif_frames)
     C.positive("--max-frames", args.max_frames)
+    C.positive("--max-backlog", args.max_backlog)
     C.check_animation_path(args.gif)
     C.check_writable(args.out, "--out")
     C.check_writable(args.save_calibration, "--save-calibration")
@@ -409,7 +423,8 @@ def _run(args, adapter, streamer, udp, messages, say, stack) -> int:
     policy = args.overload or ("skip" if udp is not None else "queue")
     if udp is not None or args.overload:
         say(f"overload policy: {policy} (" + (
-            "frames due while the model is busy are dropped, only the newest gets a pose"
+            f"of the frames due while the model is busy, the newest {args.max_backlog} get a "
+            "pose, older ones are dropped"
             if policy == "skip" else "every frame gets a pose; latency grows under overload")
             + ")")
     count = 0
@@ -417,7 +432,8 @@ def _run(args, adapter, streamer, udp, messages, say, stack) -> int:
         batches = sources.device_frame_batches(
             lines, rparser, resampler, fmt=fmt, pending=pending, idle=args.idle, counts=counts,
             kernel_dropped=(lambda: udp.kernel_dropped) if udp is not None else None)
-        for rec in stream_batches(pipeline, batches, policy=policy, max_records=args.max_frames,
+        for rec in stream_batches(pipeline, batches, policy=policy, keep=args.max_backlog,
+                                  max_records=args.max_frames,
                                   pacer=sources.RealtimePacer() if args.realtime else None,
                                   stats=stats, on_message=lambda m: messages(m, "overload")):
             writer.write(rec)

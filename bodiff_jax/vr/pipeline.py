@@ -221,31 +221,35 @@ def stream_batches(
     stats: StreamStats | None = None,
     on_message: Callable[[str], None] | None = None,
     behind_warning: int = 60,
+    keep: int = 1,
 ) -> Iterator[PoseRecord]:
     """The records of batches of frames that became due together (`sources.device_frame_batches`).
 
-    policy "skip" (latency bounded): of a batch only the newest frame goes to the model, the
-    older ones are dropped (`StreamPipeline.skip`: no pose, counted in stats.dropped), so a
-    pose is never more than one model call behind the input. "queue": every frame goes to the
+    policy "skip" (latency bounded): of a batch only the newest `keep` frames go to the model,
+    the older ones are dropped (`StreamPipeline.skip`: no pose, counted in stats.dropped), so a
+    pose is never more than about `keep` model calls behind the input, and a stall shorter
+    than keep frames costs no frame. "queue": every frame goes to the
     model (nothing dropped; when input comes faster than the model the latency grows, and a
     backlog of `behind_warning` frames is reported). Stops (without finish) once
     `max_records` are out. on_message: a callable(str) for the overload messages."""
     if policy not in OVERLOAD_POLICIES:
         raise ValueError(f"policy must be one of {OVERLOAD_POLICIES}, got {policy!r}")
+    if keep < 1:
+        raise ValueError(f"keep must be >= 1, got {keep}")
     stats = StreamStats() if stats is None else stats
     say = on_message or (lambda m: None)
     warned = False
     for batch in batches:
         stats.due += len(batch)
         stats.max_backlog = max(stats.max_backlog, len(batch))
-        if policy == "skip" and len(batch) > 1 and not pipeline.calibrating:
-            stale, batch = batch[:-1], batch[-1:]
+        if policy == "skip" and len(batch) > keep and not pipeline.calibrating:
+            stale, batch = batch[:-keep], batch[-keep:]
             for frame in stale:
                 pipeline.skip(frame)
             stats.dropped += len(stale)
-            say(f"overload: {len(stale) + 1} frames due at once at t={batch[0].t:.3f} s (input "
-                f"faster than the model): skipped to the newest, {len(stale)} without a pose "
-                f"({stats.dropped} dropped so far)")
+            say(f"overload: {len(stale) + keep} frames due at once at t={batch[-1].t:.3f} s "
+                f"(input faster than the model): skipped to the newest {keep}, {len(stale)} "
+                f"without a pose ({stats.dropped} dropped so far)")
         elif len(batch) >= behind_warning and not warned:
             warned = True
             say(f"falling behind: {len(batch)} frames due at once at t={batch[-1].t:.3f} s "
