@@ -95,7 +95,8 @@ def make_streamer(size: str, fit: bool):
     return st, compile_s, models.count_params(params)
 
 
-def run_trial(streamer, path: str, rate: float, n: int, *, keep: int = 3, on_pose=None) -> dict:
+def run_trial(streamer, path: str, rate: float, n: int, *, keep: int = 3, settle_s: float = 1.0,
+              on_pose=None) -> dict:
     """One run of the stream loop on `n` records sent at `rate`: counts and latencies."""
     from bodiff_jax import vr
     from bodiff_jax.vr import pipeline, records, sources
@@ -113,20 +114,29 @@ def run_trial(streamer, path: str, rate: float, n: int, *, keep: int = 3, on_pos
                                str(rate), path], stdout=subprocess.PIPE, text=True)
     start = float(sender.stdout.readline())
     latency = []
+    # losses count from frame `settle` on: the first push after a reset runs the whole cold
+    # chain (all steps, not the one warm call), a start-up cost every stream pays once
+    settle = max(5, int(round(rate * settle_s)))
+    base: list[int] | None = None
     batches = sources.device_frame_batches(iter(src), parser, rs, fmt="jsonl", pending=src.pending,
                                            idle=idle, counts=counts,
                                            kernel_dropped=lambda: src.kernel_dropped)
     for rec in pipeline.stream_batches(pipe, batches, policy="skip", keep=keep, stats=stats,
                                        on_message=lambda m: msgs(m, "overload")):
         now = time.monotonic()
-        latency.append((now - (start + rec.frame / rate)) * 1e3)
+        if base is None and rec.frame >= settle:
+            base = [rec.dropped, rec.input_lost]
+        if base is not None:
+            latency.append((now - (start + rec.frame / rate)) * 1e3)
         if on_pose is not None:
             on_pose(rec, now)
     sender.wait(timeout=60)
-    lost = stats.dropped + stats.input_lost + max(0, (n - 1) - stats.poses - stats.dropped)
-    return {"rate": rate, "poses": stats.poses, "dropped": stats.dropped,
-            "input_lost": stats.input_lost, "kernel": counts.kernel_dropped, "lost": lost,
-            "latency_ms": np.asarray(latency)}
+    base = base or [stats.dropped, stats.input_lost]
+    dropped, input_lost = stats.dropped - base[0], stats.input_lost - base[1]
+    never = max(0, (n - 1) - stats.poses - stats.dropped)  # frames neither posed nor dropped
+    return {"rate": rate, "poses": stats.poses, "dropped": dropped, "input_lost": input_lost,
+            "start_dropped": base[0], "kernel": counts.kernel_dropped,
+            "lost": dropped + input_lost + never, "latency_ms": np.asarray(latency)}
 
 
 def _p95(a) -> float:
@@ -143,8 +153,9 @@ def rate_search(size: str, fit: bool, args, directory: str) -> None:
         path, total = session_file(n / 60.0, directory)
         for attempt in range(args.retries + 1):  # a rate fails when every attempt lost frames
             r = run_trial(streamer, path, rate, total, keep=args.max_backlog)
-            print(f"  {rate:7.1f} records/s ({total} records): {r['poses']} poses, "
-                  f"{r['dropped']} dropped, {r['input_lost']} input lost (kernel "
+            print(f"  {rate:7.1f} records/s ({total} records): {r['poses']} poses; after the "
+                  f"first second {r['dropped']} dropped (before: {r['start_dropped']}), "
+                  f"{r['input_lost']} input lost (kernel "
                   f"{r['kernel']}); latency p95 {_p95(r['latency_ms']):.1f} ms"
                   + (f" (attempt {attempt + 1})" if attempt else ""), flush=True)
             if not r["lost"]:
@@ -190,7 +201,7 @@ def main(argv=None) -> int:
     ap.add_argument("--sizes", nargs="+", default=["demo", "official"],
                     choices=("demo", "official"), help="rate search: model sizes")
     ap.add_argument("--no-fit", action="store_true", help="rate search: fast mode only")
-    ap.add_argument("--trial-seconds", type=float, default=5.0,
+    ap.add_argument("--trial-seconds", type=float, default=6.0,
                     help="rate search: seconds of input per trial")
     ap.add_argument("--start-rate", type=float, default=15.0, help="rate search: first rate")
     ap.add_argument("--max-rate", type=float, default=3000.0, help="rate search: last rate")

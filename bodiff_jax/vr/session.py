@@ -27,7 +27,7 @@ from bodiff_jax.vr.records import (
     Sample,
     numbered_lines,
 )
-from bodiff_jax.vr.resample import DeviceFrame, Resampler
+from bodiff_jax.vr.resample import DeviceFrame, Resampler, TimestampGuard
 
 FORMATS = ("auto", "jsonl", "csv")
 
@@ -58,6 +58,23 @@ def feed(resampler: Resampler, samples: Iterable[Sample]) -> list[DeviceFrame]:
     return resampler.frames()
 
 
+def feed_guarded(guard: TimestampGuard, resampler: Resampler, samples: list[Sample],
+                 where: str = "") -> tuple[list[DeviceFrame], bool]:
+    """Adds the samples of one record (one time) through `guard` (a TimestampGuard: a wild
+    time is held, then skipped or confirmed as a new timeline) -> (the frames that became due,
+    whether the resampler took any sample: a record that moved the stream on)."""
+    if not samples:
+        return [], False
+    admitted, restart = guard.admit(samples[0].t, samples, where)
+    if restart:
+        resampler.restart()
+    took = False
+    for group in admitted:
+        for s in group:
+            took |= resampler.add(s.t, s.device, s.position, s.quat, where=s.where)
+    return (resampler.frames() if admitted else []), took
+
+
 def read_session(
     path: str | os.PathLike,
     *,
@@ -82,6 +99,7 @@ def read_session(
                           messages=messages)
     rs = Resampler(fps=fps, lookahead=max_gap, max_gap=max_gap,
                    on_message=lambda m: messages(f"{path}: {m}", "tracking changes"))
+    guard = TimestampGuard(on_message=lambda m, kind: messages(f"{path}: {m}", kind))
     frames: list[DeviceFrame] = []
     kind = "csv" if fmt == "csv" or (fmt == "auto" and path.lower().endswith(".csv")) else (
         None if fmt == "auto" else fmt)
@@ -95,7 +113,7 @@ def read_session(
                     continue
                 kind = sniff_format(path, line)
             parse = parser.parse_json if kind == "jsonl" else parser.parse_csv_line
-            frames.extend(feed(rs, parse(line, where)))
+            frames.extend(feed_guarded(guard, rs, parse(line, where), where)[0])
     frames.extend(rs.flush())
     if not frames:
         messages(f"{path}: no frames (no line with poses of all three devices)", "empty input")

@@ -24,7 +24,7 @@ from collections.abc import Callable, Iterable, Iterator
 
 from bodiff_jax.vr.records import RecordParser, Rejected
 from bodiff_jax.vr.resample import DeviceFrame, Resampler, TimestampGuard
-from bodiff_jax.vr.session import feed, sniff_format
+from bodiff_jax.vr.session import feed_guarded, sniff_format
 
 
 def parse_host_port(spec: str, *, allow_remote: bool = False) -> tuple[str, int]:
@@ -268,14 +268,10 @@ def device_frame_batches(
             if sniffed:
                 samples = (parser.parse_json(text, where) if fmt == "jsonl"
                            else parser.parse_csv_line(text, where))
-                if samples:
-                    admitted, restart = guard.admit(samples[0].t, samples, where)
-                    if restart:
-                        resampler.restart()
-                    for group in admitted:
-                        batch.extend(feed(resampler, group))
-                    if admitted and idle is not None:
-                        idle.touch()
+                due, took = feed_guarded(guard, resampler, samples, where)
+                batch.extend(due)
+                if took and idle is not None:  # a repeated or dropped time does not count
+                    idle.touch()
         if counts is not None:
             counts.skipped_times, counts.missing = guard.skipped, guard.missing
             counts.restarts = guard.restarts
