@@ -467,3 +467,31 @@ def test_allow_remote_says_what_it_exposes(capsys):
     assert rc == 0, err
     assert "NOT loopback only; any host that can reach this port can inject" in err
     assert "no datagram for 0.3 s" in err
+
+
+@pytest.mark.skipif(sources._SO_RXQ_OVFL is None, reason="SO_RXQ_OVFL is Linux's")
+def test_kernel_drops_are_counted_as_input_lost(long_motion):
+    lines = _lines(long_motion)
+    idle = sources.IdleClock(0.5)
+    src = sources.UdpSource("127.0.0.1:0", idle=idle)
+    # a buffer of a few KiB (the kernel's minimum) holds a handful of 400-byte records
+    src.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    counts = sources.InputCounts()
+    parser = records.RecordParser(quat_order="xyzw", messages=records.Messages())
+    batches = sources.device_frame_batches(iter(src), parser, vr.Resampler(), fmt="jsonl",
+                                           idle=idle, pending=src.pending, counts=counts,
+                                           kernel_dropped=lambda: src.kernel_dropped)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        for ln in lines[:200]:  # all sent before the first read: most cannot be kept
+            s.sendto(ln.encode(), src.address)
+        first = next(batches)
+        # the kernel tells its drop count on the datagrams queued after the drops
+        for ln in lines[200:]:
+            s.sendto(ln.encode(), src.address)
+        frames = first + [f for b in _in_thread(list, batches) for f in b]
+    # 200 sent at once into room for a handful (6 measured): well over 100 dropped
+    assert counts.kernel_dropped is not None and counts.kernel_dropped > 100, counts
+    # every record sent was received (a frame on the grid) or counted as dropped; the grid
+    # also holds frames across the gap the drops left, so at least that many frames
+    assert len(frames) >= len(lines) - counts.kernel_dropped - 1, (len(frames), counts)
+    assert pipeline.StreamStats(input=counts).input_lost >= counts.kernel_dropped

@@ -395,6 +395,15 @@ def _open_writer(args, adapter, conv, stack):
         "positions_frame": args.positions_frame})
 
 
+def _resampler_kind(msg: str) -> str:
+    """The message kind (counted in the summary) of a Resampler message."""
+    if "out of order" in msg:
+        return "out-of-order timestamps"
+    if "dropped" in msg and "timestamp" in msg:
+        return "implausible timestamps"
+    return "tracking changes"
+
+
 def _run(args, adapter, streamer, udp, messages, say, stack) -> int:
     offline = bool(args.input) or args.synthetic is not None
     lookahead = args.lookahead if args.lookahead is not None else (args.max_gap if offline else 0.0)
@@ -402,7 +411,7 @@ def _run(args, adapter, streamer, udp, messages, say, stack) -> int:
                                    time_unit=args.time_unit, input_fps=args.input_fps)
     resampler = vr.Resampler(fps=args.fps, lookahead=lookahead, max_gap=args.max_gap,
                              normal_gap=min(0.05, args.max_gap),
-                             on_message=lambda m: messages(m, "tracking changes"))
+                             on_message=lambda m: messages(m, _resampler_kind(m)))
     lines, fmt, pending = _open_lines(args, adapter, udp, say, stack)
 
     def saved(cal, report):
