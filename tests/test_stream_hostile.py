@@ -227,6 +227,20 @@ def test_skip_policy_keeps_the_newest_frame_and_counts_the_rest(long_motion):
     assert [r.frame for r in two] == [1, 2, 6, 7, 8, 10, 11]  # the newest 2 of each batch
 
 
+def test_a_gap_in_the_input_is_not_overload(long_motion):
+    lines = _lines(long_motion, 60)
+    del lines[20:32]  # 0.2 s without a record: the next one makes 13 frames due at once
+    parser = records.RecordParser(quat_order="xyzw", messages=records.Messages())
+    batches = list(sources.device_frame_batches(
+        ((ln, f"line {n}") for n, ln in enumerate(lines)), parser, vr.Resampler(), fmt="jsonl",
+        pending=lambda: False))
+    assert max(len(b) for b in batches) == 13
+    stats = pipeline.StreamStats()
+    recs = list(pipeline.stream_batches(pipeline.StreamPipeline(FakeStreamer(), _adapter(
+        "openxr")), batches, policy="skip", keep=1, stats=stats))
+    assert stats.dropped == 0 and [r.frame for r in recs] == list(range(1, 60))
+
+
 def test_overload_over_udp_is_reported_apart_from_tracking_loss(long_motion, capsys,
                                                                  monkeypatch, tmp_path):
     lines = _lines(long_motion, 60)

@@ -23,8 +23,8 @@ No input record can stop the stream: a timestamp that is no clock (NaN, 1e308) o
 from the stream's clock without the next records following it is skipped (`vr.resample.
 TimestampGuard`), device values out of range are missing, and --idle-timeout ends a live input
 (UDP, stdin, --input) that sent nothing usable for that long. When frames come faster than the
-model runs, --overload skip (the UDP default) gives only the newest due frame a pose and drops
-the rest; dropped frames and input records lost (timestamp gaps, kernel drops) are counted in
+model runs, --overload skip (the UDP default) gives poses to the frames of the newest
+--max-backlog records waiting and drops the older ones; dropped frames and input records lost (timestamp gaps, kernel drops) are counted in
 the progress line, the summary and each record (docs/STREAM_OUTPUT.md). --udp listens on
 loopback only unless --allow-remote (then any host can inject poses; the log says so).
 
@@ -128,14 +128,14 @@ def _parser() -> argparse.ArgumentParser:
                    help="stop after this many seconds without a usable record (UDP, stdin, "
                    "--input): malformed input does not keep the stream alive")
     i.add_argument("--overload", choices=("skip", "queue"), default=None,
-                   help="when frames come faster than the model: skip (only the newest "
-                   "--max-backlog frames due get a pose, older ones are dropped and counted: "
-                   "latency stays within about that many model calls) or queue (every frame, "
-                   "latency grows); default skip for --udp, queue for stdin, --input and "
-                   "--synthetic")
+                   help="when records come faster than the model: skip (of the records "
+                   "waiting, the frames of the newest --max-backlog get poses, older ones are "
+                   "dropped and counted: latency stays within about that many model calls) or "
+                   "queue (every frame, latency grows); default skip for --udp, queue for "
+                   "stdin, --input and --synthetic")
     i.add_argument("--max-backlog", type=int, default=3, metavar="N",
-                   help="--overload skip: frames due at once that still get a pose (a stall "
-                   "shorter than N frames loses none)")
+                   help="--overload skip: records waiting at once whose frames still get "
+                   "poses (a stall shorter than N records loses none)")
     i.add_argument("--input-format", default="auto", choices=FORMATS, help="record format")
     i.add_argument("--convention", default="openxr", choices=vr.CONVENTIONS,
                    help="device axes and quaternion conventions")
@@ -432,8 +432,8 @@ def _run(args, adapter, streamer, udp, messages, say, stack) -> int:
     policy = args.overload or ("skip" if udp is not None else "queue")
     if udp is not None or args.overload:
         say(f"overload policy: {policy} (" + (
-            f"of the frames due while the model is busy, the newest {args.max_backlog} get a "
-            "pose, older ones are dropped"
+            f"of the records waiting while the model is busy, the newest {args.max_backlog} "
+            "make poses, older ones' frames are dropped"
             if policy == "skip" else "every frame gets a pose; latency grows under overload")
             + ")")
     count = 0

@@ -225,8 +225,9 @@ def stream_batches(
 ) -> Iterator[PoseRecord]:
     """The records of batches of frames that became due together (`sources.device_frame_batches`).
 
-    policy "skip" (latency bounded): of a batch only the newest `keep` frames go to the model,
-    the older ones are dropped (`StreamPipeline.skip`: no pose, counted in stats.dropped), so a
+    policy "skip" (latency bounded): of a batch only the frames of the newest `keep` input
+    records (`sources.FrameBatch.record_starts`; of a plain list: the newest `keep` frames) go
+    to the model, the older ones are dropped (`StreamPipeline.skip`: no pose, counted in stats.dropped), so a
     pose is never more than about `keep` model calls behind the input, and a stall shorter
     than keep frames costs no frame. "queue": every frame goes to the
     model (nothing dropped; when input comes faster than the model the latency grows, and a
@@ -242,13 +243,17 @@ def stream_batches(
     for batch in batches:
         stats.due += len(batch)
         stats.max_backlog = max(stats.max_backlog, len(batch))
-        if policy == "skip" and len(batch) > keep and not pipeline.calibrating:
-            stale, batch = batch[:-keep], batch[-keep:]
+        # the backlog is of input records: frames one record made due at once (a gap in the
+        # input bridged) are no overload; a plain list counts each frame as a record's
+        starts = getattr(batch, "record_starts", None) or range(len(batch))
+        if policy == "skip" and len(starts) > keep and not pipeline.calibrating:
+            cut = starts[-keep]
+            stale, batch = batch[:cut], batch[cut:]
             for frame in stale:
                 pipeline.skip(frame)
             stats.dropped += len(stale)
-            say(f"overload: {len(stale) + keep} frames due at once at t={batch[-1].t:.3f} s "
-                f"(input faster than the model): skipped to the newest {keep}, {len(stale)} "
+            say(f"overload: {len(starts)} records waiting at t={batch[-1].t:.3f} s (input "
+                f"faster than the model): skipped to the newest {keep}, {len(stale)} frames "
                 f"without a pose ({stats.dropped} dropped so far)")
         elif len(batch) >= behind_warning and not warned:
             warned = True

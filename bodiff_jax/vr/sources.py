@@ -2,9 +2,13 @@
 a loopback socket, and the live loop from those lines to DeviceFrames.
 
 Every source yields ``(text, where)`` pairs, where names the line for messages ("stdin:12",
-"datagram 3 line 2"). `device_frames` parses them (`RecordParser`) and puts the samples on the
-frame grid (`Resampler`) as they arrive; `RealtimePacer` replays recorded frames at their own
-speed.
+"datagram 3 line 2"). `device_frames` parses them (`RecordParser`), checks each record's time
+(`TimestampGuard`) and puts the samples on the frame grid (`Resampler`) as they arrive;
+`device_frame_batches` yields the frames that became due together (after draining the input
+that is waiting), so that a consumer can skip to the newest under overload. Live sources
+(`UdpSource`, `ThreadedLines` for stdin or a FIFO) wait at most an `IdleClock`'s remaining
+time and say whether input is waiting (`pending()`); `RealtimePacer` replays recorded frames
+at their own speed.
 """
 
 from __future__ import annotations
@@ -222,6 +226,16 @@ class ThreadedLines:
 MAX_DRAIN = 256  # lines read at once while input is waiting (bounds a batch and its memory)
 
 
+class FrameBatch(list):
+    """Frames that became due together (a list), with `record_starts`: the index where the
+    frames of each input record that made frames due begin. Many frames from one record (a
+    gap in the input bridged at once) are not a backlog; frames of several records are."""
+
+    def __init__(self, frames=()):
+        super().__init__(frames)
+        self.record_starts: list[int] = []
+
+
 @dataclasses.dataclass
 class InputCounts:
     """What the input loop saw: records skipped for their time, records missing from the
@@ -245,9 +259,9 @@ def device_frame_batches(
     counts: InputCounts | None = None,
     kernel_dropped: Callable[[], int | None] | None = None,
 ) -> Iterator[list[DeviceFrame]]:
-    """Lists of the frames that became due together: after one line, or, with `pending` (a
-    callable: is more input waiting?), after every line waiting now (at most MAX_DRAIN), so
-    the consumer sees the backlog and can skip to the newest frame. The rest comes at the end
+    """`FrameBatch`es of the frames that became due together: after one line, or, with
+    `pending` (a callable: is more input waiting?), after every line waiting now (at most
+    MAX_DRAIN), so the consumer sees the backlog of records and can skip to the newest. The rest comes at the end
     of input. Each record's time goes through `guard` (a TimestampGuard; one is made when
     None) before its samples reach the resampler; `idle` is touched by every record that does.
     `counts` (an InputCounts) is kept up to date. fmt: "jsonl" | "csv" | "auto" (sniffed from
@@ -257,7 +271,7 @@ def device_frame_batches(
         guard = TimestampGuard(on_message=parser.messages)
     sniffed = fmt != "auto"
     it = iter(lines)
-    batch: list[DeviceFrame] = []
+    batch = FrameBatch()
     drained = 0
     for text, where in it:
         if isinstance(text, Rejected):
@@ -269,7 +283,9 @@ def device_frame_batches(
                 samples = (parser.parse_json(text, where) if fmt == "jsonl"
                            else parser.parse_csv_line(text, where))
                 due, took = feed_guarded(guard, resampler, samples, where)
-                batch.extend(due)
+                if due:
+                    batch.record_starts.append(len(batch))
+                    batch.extend(due)
                 if took and idle is not None:  # a repeated or dropped time does not count
                     idle.touch()
         if counts is not None:
@@ -283,8 +299,11 @@ def device_frame_batches(
         drained = 0
         if batch:
             yield batch
-            batch = []
-    batch.extend(resampler.flush())
+            batch = FrameBatch()
+    rest = resampler.flush()
+    if rest:
+        batch.record_starts.append(len(batch))
+        batch.extend(rest)
     if batch:
         yield batch
 
