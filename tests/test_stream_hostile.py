@@ -295,8 +295,9 @@ def hostile_datagram(rng: random.Random, valid: str, t_last: float) -> bytes:
         return bytes(rng.randrange(256) for _ in range(rng.randrange(1, 400)))
     if kind == 1:  # truncated JSON
         return valid[: rng.randrange(1, len(valid))].encode()
-    if kind == 2:  # oversized JSON (kept under 40 KB: a few of them must not fill the buffer)
-        return json.dumps({"t": t_last, "head": [0.5] * rng.randrange(1000, 6000)}).encode()
+    if kind == 2:  # oversized JSON, 5-15 KB (a record is ~400 B; a few of these queued must
+        # not fill a default 208 KiB socket buffer where the 4 MiB asked for is refused)
+        return json.dumps({"t": t_last, "head": [0.5] * rng.randrange(1000, 3000)}).encode()
     if kind == 3:  # wrong types
         return json.dumps(rng.choice([
             [1, 2, 3], "text", 42, None, True, {"t": "soon", "head": _pose(rng)},
@@ -319,7 +320,7 @@ def hostile_datagram(rng: random.Random, valid: str, t_last: float) -> bytes:
             {"t": t_last, "head": rec["head"]}, {"t": t_last}, {}, {"head": rec["head"]},
             {"t": t_last, "device": "left"}, {"t": t_last, "left": {"tracked": False}}])).encode()
     if kind == 9:  # deep nesting
-        depth = rng.choice([50, 3000, 8000])  # under the 64 KiB of a datagram
+        depth = rng.choice([50, 3000])  # 3,000 deep: 6 KB as brackets, 21 KB as objects
         return ("[" * depth + "]" * depth).encode() if rng.random() < 0.5 else (
             '{"t": 0, "head": ' + '{"a": ' * depth + "1" + "}" * depth + "}").encode()
     if kind == 10:  # huge numbers
