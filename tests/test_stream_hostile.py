@@ -128,6 +128,12 @@ def test_guard_counts_the_records_missing_from_the_input():
         g.admit(t, None)
         g.admit(t, None)  # per-device records of one instant are one record
     assert g.missing == 4 and msgs.counts["input gaps"] == 2
+    # per-device records a few ms apart: each device's own steps are compared, no gap
+    g = resample.TimestampGuard()
+    for k in range(60):
+        for d in range(3):
+            g.admit(k / 60 + d * 0.004, None, key=d)
+    assert g.missing == 0
 
 
 def test_out_of_range_values_never_reach_the_model(long_motion):

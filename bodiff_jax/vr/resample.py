@@ -342,9 +342,9 @@ class TimestampGuard:
     thus costs a delay of confirm - 1 records, not a frame.
 
     It also counts the records missing from the input: once `min_intervals` steps between
-    records are known, a step of more than 1.5 x their median adds round(step / median) - 1
-    to `missing` (datagrams lost, or the sender paused: told apart from tracking loss, where
-    records keep coming). Per-device records of one instant (step 0) count as one record.
+    records of one sender (`key`: whole frames, or one device's own records) are known, a step
+    of more than 1.5 x their median adds round(step / median) - 1 to `missing` (datagrams lost,
+    or the sender paused: told apart from tracking loss, where records keep coming).
     """
 
     def __init__(self, *, max_step: float = 0.25, confirm: int = 3, restart_beyond: float = 5.0,
@@ -359,14 +359,19 @@ class TimestampGuard:
         self._held: list = []  # items of the records on a candidate timeline
         self._held_times: list[float] = []  # their distinct times
         self._held_where = ""
-        self._steps: collections.deque = collections.deque(maxlen=64)
+        # per source (a device's own records, or whole frames): its last time and recent steps
+        self._last: dict = {}
+        self._steps: dict[object, collections.deque] = {}
+        self._held_key = None
         self.skipped = 0  # records skipped (implausible or unconfirmed times)
         self.missing = 0  # records missing from the input (timestamp gaps)
         self.restarts = 0
 
     _MAX_HELD = 64  # items held for a candidate timeline (a few records' samples)
 
-    def admit(self, t: float, item, where: str = "") -> tuple[list, bool]:
+    def admit(self, t: float, item, where: str = "", key=None) -> tuple[list, bool]:
+        """key: what sent the record, for the gap count (a device index for a per-device
+        record, None for a whole frame): the steps of one sender are compared."""
         t = float(t)
         prefix = f"{where}: " if where else ""
         why = plausible_time(t)
@@ -376,10 +381,11 @@ class TimestampGuard:
             return [], False
         if self.clock is None:
             self.clock = t
+            self._count_gap(key, t)
             return [item], False
         if abs(t - self.clock) <= self.max_step:
             self._drop_held(f"the next record ({where or f't={t:.3f} s'}) is back on the clock")
-            self._count_gap(t - self.clock, t)
+            self._count_gap(key, t)
             self.clock = max(self.clock, t)
             return [item], False
         # a jump: hold it as a candidate timeline, or continue one
@@ -388,7 +394,7 @@ class TimestampGuard:
                 self._held_times.append(t)
         else:
             self._drop_held("a different jump followed")
-            self._held_times, self._held_where = [t], where
+            self._held_times, self._held_where, self._held_key = [t], where, key
         if len(self._held) < self._MAX_HELD:
             self._held.append(item)
         if len(self._held_times) < self.confirm:
@@ -400,14 +406,15 @@ class TimestampGuard:
         if 0 < jump <= self.restart_beyond:  # a pause: the Resampler holds / loses the devices
             self._msg(f"{prefix}the input resumed after a {jump:.3f} s gap ({n} records agree)",
                       "input gaps")
-            self._count_gap(jump, first, learn=False)
+            self._count_gap(self._held_key, first, learn=False)
+            self._last[self._held_key] = t
             self.clock = t
             return held, False
         self._msg(f"{prefix}the clock moved {jump:+.3f} s (from {self.clock:.3f} to {first:.3f} "
                   f"s; {n} records agree): restarting the frame grid", "clock jumps")
         self.clock = t
         self.restarts += 1
-        self._steps.clear()
+        self._last, self._steps = {self._held_key: t}, {}
         return held, True
 
     def _drop_held(self, reason: str) -> None:
@@ -423,12 +430,18 @@ class TimestampGuard:
                   "implausible timestamps")
         self._held, self._held_times = [], []
 
-    def _count_gap(self, step: float, t: float, *, learn: bool = True) -> None:
-        """Counts the records missing in a step; learn: the step may be a typical one."""
-        if step <= _EPS_T:
+    def _count_gap(self, key, t: float, *, learn: bool = True) -> None:
+        """Counts the records of `key` missing before time t; learn: the step from its last
+        record may be a typical one."""
+        last = self._last.get(key)
+        if last is None or t > last:
+            self._last[key] = t
+        if last is None or t - last <= _EPS_T:  # the first, a repeat, or an earlier one
             return
-        if len(self._steps) >= self.min_intervals:
-            typical = float(np.median(self._steps))
+        step = t - last
+        steps = self._steps.setdefault(key, collections.deque(maxlen=64))
+        if len(steps) >= self.min_intervals:
+            typical = float(np.median(steps))
             if step > 1.5 * typical:
                 lost = int(round(step / typical)) - 1
                 if lost > 0:
@@ -438,4 +451,4 @@ class TimestampGuard:
                               "lost or the sender paused; not tracking loss)", "input gaps")
                     return  # a gap is not a typical step
         if learn:
-            self._steps.append(step)
+            steps.append(step)

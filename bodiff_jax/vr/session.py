@@ -65,7 +65,8 @@ def feed_guarded(guard: TimestampGuard, resampler: Resampler, samples: list[Samp
     whether the resampler took any sample: a record that moved the stream on)."""
     if not samples:
         return [], False
-    admitted, restart = guard.admit(samples[0].t, samples, where)
+    key = samples[0].device if len(samples) == 1 else None  # a per-device record: its device
+    admitted, restart = guard.admit(samples[0].t, samples, where, key)
     if restart:
         resampler.restart()
     took = False
