@@ -134,6 +134,12 @@ def test_guard_counts_the_records_missing_from_the_input():
         for d in range(3):
             g.admit(k / 60 + d * 0.004, None, key=d)
     assert g.missing == 0
+    # a sender at random times (junk that passes the clock check) has no rate to miss
+    rng = np.random.default_rng(0)
+    g = resample.TimestampGuard()
+    for t in np.sort(rng.uniform(0, 10, 200)):
+        g.admit(float(t), None, key=1)
+    assert g.missing == 0
 
 
 def test_out_of_range_values_never_reach_the_model(long_motion):
@@ -369,6 +375,14 @@ def _seed() -> int:
     return int(os.environ.get("BODIFF_FUZZ_SEED", "20261218"))
 
 
+def _check_counts(err, seed):
+    """With no datagram dropped by the kernel every valid record arrived: hostile ones must
+    not be counted as records missing from the input (a false gap report)."""
+    summary = next(ln for ln in err.splitlines() if " poses; " in ln)
+    if " 0 datagrams dropped by the kernel" in summary:
+        assert " 0 input records missing" in summary, f"seed {seed}: {summary}"
+
+
 def _check_poses(frames_out, n_valid, seed, err):
     want = set(range(1, n_valid))  # frame 0 never has a pose (no velocity yet)
     got = want & set(frames_out)
@@ -411,6 +425,7 @@ def test_fuzz_short_through_udp(long_motion, capsys, monkeypatch, tmp_path):
     assert "no usable record for 1 s" in err or "no datagram for 1 s" in err
     frames_out = [json.loads(s)["frame"] for s in out.read_text().splitlines()]
     _check_poses(frames_out, len(lines), seed, err)
+    _check_counts(err, seed)
 
 
 def _rss_mib(pid: int) -> float:
@@ -469,6 +484,7 @@ def test_fuzz_10000_hostile_datagrams_through_bodiff_stream(tmp_path):
     assert "no usable record for 2 s" in err or "no datagram for 2 s" in err, err[-2000:]
     frames_out = [json.loads(s)["frame"] for s in out.read_text().splitlines()]
     _check_poses(frames_out, len(lines), seed, err)
+    _check_counts(err, seed)
     a, b = rss[len(lines) // 4], rss[len(lines) - 1]
     summary = next((ln for ln in err_lines if " poses; " in ln), "")
     print(f"seed {seed}: {summary.strip()}; RSS {a:.1f} -> {b:.1f} MiB")  # shown with -s

@@ -344,7 +344,8 @@ class TimestampGuard:
     It also counts the records missing from the input: once `min_intervals` steps between
     records of one sender (`key`: whole frames, or one device's own records) are known, a step
     of more than 1.5 x their median adds round(step / median) - 1 to `missing` (datagrams lost,
-    or the sender paused: told apart from tracking loss, where records keep coming).
+    or the sender paused: told apart from tracking loss, where records keep coming), when the
+    sender's rate is steady (the steps' interquartile range at most half their median).
     """
 
     def __init__(self, *, max_step: float = 0.25, confirm: int = 3, restart_beyond: float = 5.0,
@@ -441,8 +442,9 @@ class TimestampGuard:
         step = t - last
         steps = self._steps.setdefault(key, collections.deque(maxlen=64))
         if len(steps) >= self.min_intervals:
-            typical = float(np.median(steps))
-            if step > 1.5 * typical:
+            q25, typical, q75 = (float(v) for v in np.percentile(steps, [25, 50, 75]))
+            # only a sender with a steady rate has a gap (records at random times have none)
+            if step > 1.5 * typical and q75 - q25 <= 0.5 * typical:
                 lost = int(round(step / typical)) - 1
                 if lost > 0:
                     self.missing += lost
