@@ -470,6 +470,8 @@ def _run(args, adapter, streamer, udp, messages, say, stack) -> int:
                     for k, v in meter.summary().items()) or "no frames"
     kernel = ("" if counts.kernel_dropped is None
               else f", {counts.kernel_dropped} datagrams dropped by the kernel")
+    if pipeline.nonfinite:
+        kernel += f", {pipeline.nonfinite} frames without a pose (non-finite model input)"
     _log(f"{count} poses; {lat}; {stats.dropped} frames dropped (overload, policy {policy}), "
          f"{counts.missing} input records missing (timestamp gaps){kernel}; "
          f"input: {messages.summary()}")
