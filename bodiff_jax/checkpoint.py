@@ -89,6 +89,10 @@ class Restored(NamedTuple):
 
 
 def _report(msg: str) -> None:
+    """One "[checkpoint]" line on stderr, from process 0 only (every process of a
+    multi-process run sees the same steps)."""
+    if jax.process_index() != 0:
+        return
     print(f"[checkpoint] {msg}", file=sys.stderr, flush=True)
 
 

@@ -11,9 +11,17 @@ Pieces, each usable on its own:
   `loss_fn(params, key, batch) -> (scalar loss, metrics)`; the loss of each model comes from
   `bodiff_jax.losses.make_loss_fn` (the diffusion loss for denoisers, AvatarPoser's L1 loss),
   the initial parameters from the model table (`bodiff_jax.models.init_params`).
-- Data parallel: a Mesh over all devices with one axis 'data'; the batch is sharded over it,
-  params / optimizer state replicated; `jax.distributed.initialize()` runs first when
-  BODIFF_MULTIHOST=1 or JAX_COORDINATOR_ADDRESS is set.
+- Data parallel: a Mesh over all devices (of all processes) with one axis 'data'; the batch is
+  sharded over it, params / optimizer state replicated. Several processes (hosts):
+  `train_and_evaluate(..., distributed=DistributedSettings)` (what `bodiff train
+  --coordinator --num-processes --process-id` passes), else the settings that
+  `bodiff_jax.distributed.resolve` finds in the environment (JAX_COORDINATOR_ADDRESS /
+  JAX_NUM_PROCESSES / JAX_PROCESS_ID, a SLURM step, Open MPI; BODIFF_MULTIHOST=1 leaves the
+  detection to JAX). The global batch is train.batch_size x jax.device_count() whatever the
+  number of processes: every process draws the same global batch of windows and feeds its
+  devices their rows, so one process with 2 devices and two with one each train alike.
+  Checkpoints are written once (Orbax; process 0 writes the manifest) and restore on any
+  number of processes / devices; logs, metrics and the progress bar come from process 0.
 
 The loop resumes from the newest complete checkpoint in `workdir/checkpoints` (see
 bodiff_jax.checkpoint), draws windows with a seeded `WindowSampler` whose state is
@@ -51,6 +59,7 @@ from jax.sharding import PartitionSpec as P
 
 from bodiff_jax import checkpoint as ckpt_lib
 from bodiff_jax import config as config_lib
+from bodiff_jax import distributed as dist_lib
 from bodiff_jax import (
     fileio,
     kinematics,
@@ -224,11 +233,17 @@ def make_eval_step(loss_fn: LossFn):
 # Devices
 
 
-def maybe_initialize_distributed() -> None:
-    """jax.distributed.initialize() when the environment asks for several processes."""
-    wanted = os.environ.get("BODIFF_MULTIHOST") == "1" or bool(
-        os.environ.get("JAX_COORDINATOR_ADDRESS"))
-    if wanted and not jax.distributed.is_initialized():
+def maybe_initialize_distributed(settings: dist_lib.DistributedSettings | None = None) -> None:
+    """jax.distributed.initialize when `settings` (default: `distributed.resolve` of the
+    environment) name several processes; with BODIFF_MULTIHOST=1 and nothing resolved, JAX's
+    own cluster detection (TPU pods, Kubernetes, ...). Raises UserError for bad settings."""
+    if jax.distributed.is_initialized():
+        return
+    if settings is None:
+        settings = dist_lib.resolve(environ=os.environ)
+    if settings.distributed:
+        dist_lib.initialize(settings)
+    elif os.environ.get("BODIFF_MULTIHOST") == "1":
         jax.distributed.initialize()
 
 
@@ -315,14 +330,17 @@ def _build_step_fns(loss_fn: LossFn, tc: TrainConfig, mesh: Mesh):
 
 
 def train_sampler(config: ExperimentConfig, split, batch_size: int,
-                  process_index: int = 0) -> WindowSampler:
-    """The training batches: windows of `split` with config.data.augment applied (off by
+                  process_index: int = 0, num_processes: int = 1) -> WindowSampler:
+    """The training batches of one process: its `batch_size` rows of each global batch of
+    batch_size x num_processes windows of `split`, with config.data.augment applied (off by
     default: the windows as prepared). The sampler's state is (seed, batch index) and batch k
-    feeds step k, so the windows and their augmentation at a step are a pure function of the
-    training seed, the process and the step: a resumed run draws what it would have drawn."""
-    return WindowSampler(split, window=config.data.window, batch_size=batch_size,
-                         seed=config.train.seed + 7919 * process_index,
-                         augment=config.data.augment)
+    feeds step k, so the windows at a step are a pure function of the training seed, the step
+    and the global batch size (not of how it is split over processes): a resumed run draws
+    what it would have drawn, with any number of processes. (The augmentation's random
+    numbers also depend on the process and the number of processes.)"""
+    return WindowSampler(split, window=config.data.window,
+                         batch_size=batch_size * num_processes, seed=config.train.seed,
+                         augment=config.data.augment, shard=(process_index, num_processes))
 
 
 def _step_key(config: ExperimentConfig) -> ExperimentConfig:
@@ -441,15 +459,19 @@ def _save_checked(store, step: int, state: TrainState, config: ExperimentConfig,
 def train_and_evaluate(config: ExperimentConfig, workdir: str | os.PathLike, *,
                        loss_fn: LossFn | None = None,
                        init_fn: Callable[[jax.Array], PyTree] | None = None,
-                       splits=None, restart: bool = False) -> TrainState:
+                       splits=None, restart: bool = False,
+                       distributed: dist_lib.DistributedSettings | None = None) -> TrainState:
     """Trains `config` in `workdir` (created; resumed if it holds checkpoints).
 
     loss_fn / init_fn / splits ((train, val) PreparedSplit-like) override the registry and the
     data config, for tests and custom experiments. restart: start again at step 0 when every
-    checkpoint step is damaged (refused otherwise). A second run on the same workdir is refused
-    (a lock naming the holder's pid; a dead holder's lock is taken over). Returns the final
-    TrainState."""
-    maybe_initialize_distributed()
+    checkpoint step is damaged (refused otherwise). distributed: the processes that train
+    together (default: resolved from the environment; see the module docstring); every
+    process calls this with the same config and workdir (a shared file system). A second run
+    on the same workdir is refused (a lock naming the holder's pid; a dead holder's lock is
+    taken over). A multi-process run whose collectives fail because another process stopped
+    raises distributed.PeerLostError. Returns the final TrainState."""
+    maybe_initialize_distributed(distributed)
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     lock = (fileio.exclusive_lock(workdir / WORKDIR_LOCK, f"workdir {workdir} (bodiff train)")
@@ -480,7 +502,8 @@ def _train_and_evaluate(config: ExperimentConfig, workdir: Path, *, loss_fn, ini
     key_init, key_train, key_eval = jax.random.split(jax.random.key(tc.seed), 3)
     train_split, val_split = splits if splits is not None else _open_splits(config)
     local_batch = tc.batch_size * jax.local_device_count()
-    sampler = train_sampler(config, train_split, local_batch, jax.process_index())
+    sampler = train_sampler(config, train_split, local_batch, jax.process_index(),
+                            jax.process_count())
 
     init = functools.partial(init_train_state, init_fn=init_fn, optimizer=optimizer)
     abstract = jax.eval_shape(init, key_init)
@@ -503,7 +526,9 @@ def _train_and_evaluate(config: ExperimentConfig, workdir: Path, *, loss_fn, ini
     if lead:
         n_params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(abstract.params))
         print(f"[train] {type(config.model).__name__} {n_params:,} parameters; "
-              f"{num_devices} device(s) ({jax.devices()[0].platform}); global batch "
+              f"{num_devices} device(s) ({jax.devices()[0].platform})"
+              + (f" over {jax.process_count()} processes" if jax.process_count() > 1 else "")
+              + "; global batch "
               f"{tc.batch_size * num_devices}; steps {step} -> {tc.num_steps}; compute "
               f"{resolve_compute_dtype(config, jax.devices()[0].platform)}"
               f"{' (auto)' if tc.compute_dtype == 'auto' else ''}", flush=True)
@@ -520,7 +545,9 @@ def _train_and_evaluate(config: ExperimentConfig, workdir: Path, *, loss_fn, ini
         if val_split is not None and tc.val_batches > 0:
             if not val_batches:
                 val = WindowSampler(val_split, window=config.data.window,
-                                    batch_size=local_batch, seed=tc.seed + 1)
+                                    batch_size=local_batch * jax.process_count(),
+                                    seed=tc.seed + 1,
+                                    shard=(jax.process_index(), jax.process_count()))
                 for _ in range(tc.val_batches):
                     x0, sparse = val.next()
                     val_batches.append(shard_batch({"x0": x0, "sparse": sparse}, mesh))
@@ -668,6 +695,17 @@ def _train_and_evaluate(config: ExperimentConfig, workdir: Path, *, loss_fn, ini
                 spent += snaps.save(marks, step, state, lr, seconds, reached, save_snapshot)
             if plan is not None:  # the summary line's seconds are training seconds
                 plan.pause(spent)
+    except Exception as err:
+        if (jax.process_count() > 1 and not isinstance(err, UserError)
+                and dist_lib.is_peer_failure(err)):
+            raise dist_lib.PeerLostError(
+                f"process {jax.process_index()} of {jax.process_count()}: lost the other "
+                f"training processes near step {step} (one stopped or crashed; its own log "
+                f"says why); "
+                + (f"the checkpoint of step {saved_step} is kept: " if saved_step >= 0
+                   else "no checkpoint was written: ")
+                + " ".join(str(err).split())[:300]) from err
+        raise
     finally:
         if batches is not sampler:
             batches.close()

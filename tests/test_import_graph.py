@@ -160,6 +160,7 @@ def test_the_checker_sees_a_circle_and_a_local_import(tmp_path):
 GROUPS: dict[str, tuple[str, ...]] = {
     "core": (
         "bodiff_jax", "bodiff_jax.errors", "bodiff_jax.fileio", "bodiff_jax.machine",
+        "bodiff_jax.distributed",
         "bodiff_jax.provenance",
         "bodiff_jax.rotations", "bodiff_jax.geometry_np", "bodiff_jax.skeleton",
         "bodiff_jax.kinematics", "bodiff_jax.tracking", "bodiff_jax.tracker_fit", "bodiff_jax.smoothing",

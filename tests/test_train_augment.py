@@ -55,14 +55,20 @@ def jax_fk_sparse(x0, trans):
 
 
 def test_off_gives_the_batches_of_the_pipeline_before_augmentation(split):
-    # the training loop at main built WindowSampler(split, window, batch, seed + 7919 * process)
+    # one process: the training loop at main built WindowSampler(split, window, batch, seed)
+    before = WindowSampler(split, window=W, batch_size=8, seed=3)
+    now = train.train_sampler(config(), split, 8)
+    assert now.augment is None
+    for k in (0, 1, 17):
+        for a, b in zip(now.batch(k), before.batch(k), strict=True):
+            np.testing.assert_array_equal(a, b)
+    # two processes: each takes its half of the one-process global batch of 16
+    whole = WindowSampler(split, window=W, batch_size=16, seed=3)
     for process in (0, 1):
-        before = WindowSampler(split, window=W, batch_size=8, seed=3 + 7919 * process)
-        now = train.train_sampler(config(), split, 8, process)
-        assert now.augment is None
-        for k in (0, 1, 17):
-            for a, b in zip(now.batch(k), before.batch(k), strict=True):
-                np.testing.assert_array_equal(a, b)
+        share = train.train_sampler(config(), split, 8, process, 2)
+        for k in (0, 17):
+            for a, b in zip(share.batch(k), whole.batch(k), strict=True):
+                np.testing.assert_array_equal(a, b[8 * process: 8 * process + 8])
     # and the default DataConfig has augmentation off
     assert not DataConfig().augment.active
 

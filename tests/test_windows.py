@@ -97,6 +97,25 @@ def test_deterministic_and_restore():
         r.restore({"seed": 1, "batch_index": 0})
 
 
+@pytest.mark.parametrize("mode", ["sequence", "frame"])
+def test_shards_split_the_global_batch_whatever_the_count(mode):
+    split = fake_split([60, 70, 45, 90])
+    whole = WindowSampler(split, window=41, batch_size=12, seed=5, mode=mode)
+    for count in (2, 3, 4):
+        shares = [WindowSampler(split, window=41, batch_size=12, seed=5, mode=mode,
+                                shard=(i, count)) for i in range(count)]
+        for k in (0, 3):
+            for f in range(2):  # x0, sparse
+                joined = np.concatenate([s.batch(k)[f] for s in shares])
+                np.testing.assert_array_equal(joined, whole.batch(k)[f])
+        assert shares[0].batch(0)[0].shape[0] == 12 // count
+        assert shares[-1].state() == whole.state()  # the state is (seed, batch index)
+    with pytest.raises(ValueError, match="equal shares"):
+        WindowSampler(split, window=41, batch_size=12, seed=5, shard=(0, 5))
+    with pytest.raises(ValueError, match="shard"):
+        WindowSampler(split, window=41, batch_size=12, seed=5, shard=(2, 2))
+
+
 def test_no_window_is_a_clear_error():
     with pytest.raises(ValueError, match="no sequence .* 41 frames .*longest 40"):
         WindowSampler(fake_split([40, 12]), window=41, batch_size=2, seed=0)

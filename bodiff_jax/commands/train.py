@@ -7,6 +7,9 @@
     bodiff train --config official --workdir runs/official --data prepared/p1 --quiet
     bodiff train --config runs/tiny/config.json --workdir runs/tiny   # a saved config
     bodiff train --config official --print-config                      # resolve, print, exit
+    bodiff train --config official --workdir /shared/run --data /shared/p1 \
+        --coordinator node0:1234 --num-processes 2 --process-id 0     # on each host, its id
+    srun bodiff train --config official --workdir /shared/run --data /shared/p1   # SLURM
 
 Every field of the config's dataclasses is an option `--<section>.<field>` (sections: name,
 model, diffusion, data, train) with hyphens (`--train.time-budget-s`; the field's own name
@@ -20,6 +23,13 @@ window, its augmentation) is refused (exit status 2) instead of overwritten.
 `bodiff train --config X --help` lists them with X's values. A plain argparse parser built from
 the dataclass fields (rather than tyro) keeps the options flat and the model section typed by
 whichever model config the chosen experiment uses.
+
+Several processes (hosts, or one process per GPU) train one model when each is started with
+the same config and --workdir (a shared file system) and --coordinator HOST:PORT (process
+0's address and a free port), --num-processes N and its own --process-id I; without the
+options they are taken from JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES / JAX_PROCESS_ID,
+a SLURM step (srun) or Open MPI (mpirun). The global batch is --train.batch-size x all
+devices; process 0 writes the logs, metrics and checkpoints' manifests (docs/distributed.md).
 """
 
 from __future__ import annotations
@@ -58,7 +68,39 @@ def _base_parser(add_help: bool) -> argparse.ArgumentParser:
     parser.add_argument("--restart", action="store_true",
                         help="start again at step 0 when every checkpoint step in --workdir is "
                              "damaged (refused otherwise)")
+    from bodiff_jax import distributed as D
+
+    group = parser.add_argument_group(
+        "several processes (default: JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES / "
+        "JAX_PROCESS_ID, SLURM, Open MPI; else one process)")
+    group.add_argument("--coordinator", metavar="HOST:PORT", default=None,
+                       help="address of process 0 and a free port, the same for all processes")
+    group.add_argument("--num-processes", type=int, metavar="N", default=None,
+                       help="number of processes training together")
+    group.add_argument("--process-id", type=int, metavar="I", default=None,
+                       help="this process's id, 0 <= I < N (process 0 is the coordinator)")
+    group.add_argument("--init-timeout-s", type=int, metavar="S",
+                       default=D.DEFAULT_INIT_TIMEOUT_S,
+                       help="seconds to wait for all processes to connect")
+    group.add_argument("--heartbeat-timeout-s", type=int, metavar="S",
+                       default=D.DEFAULT_HEARTBEAT_TIMEOUT_S,
+                       help="seconds of silence after which a process counts as dead (the "
+                            "others then stop)")
     return parser
+
+
+def distributed_settings(args: argparse.Namespace, environ=None):
+    """The DistributedSettings of parsed `bodiff train` options and `environ` (default
+    os.environ): bodiff_jax.distributed.resolve. Raises UserError naming the option."""
+    import os
+
+    from bodiff_jax import distributed as D
+
+    options = D.DistributedOptions(
+        coordinator=args.coordinator, num_processes=args.num_processes,
+        process_id=args.process_id, init_timeout_s=args.init_timeout_s,
+        heartbeat_timeout_s=args.heartbeat_timeout_s)
+    return D.resolve(options, os.environ if environ is None else environ)
 
 
 def _type_name(tp) -> str:
@@ -163,10 +205,22 @@ def check_resumable(cfg, workdir: str | Path) -> Path | None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """`bodiff train`: exit status 0, or 2 with one line on stderr for a user error."""
+    """`bodiff train`: exit status 0, or 2 with one line on stderr for a user error. In a
+    multi-process run that lost another process: one line and exit status 1 at once (the
+    distributed runtime's shutdown would otherwise wait for the lost process, then abort)."""
+    import os
+
+    from bodiff_jax import distributed as D
     from bodiff_jax.commands import _common
 
-    return _common.run_command("bodiff train", _main, argv)
+    try:
+        return _common.run_command("bodiff train", _main, argv)
+    except D.PeerLostError as err:
+        if _common.DEBUG:
+            raise
+        print(f"bodiff train: error: {_common.one_line(err)}", file=sys.stderr, flush=True)
+        sys.stdout.flush()
+        os._exit(1)
 
 
 def _main(argv: list[str]) -> int:
@@ -181,23 +235,33 @@ def _main(argv: list[str]) -> int:
         return 0
     if not args.workdir:
         raise UserError("--workdir is required (or --print-config)")
+    settings = distributed_settings(args)  # before any work: a bad id is one line
     if cfg.data.root is not None and not Path(cfg.data.root).expanduser().is_dir():
         raise UserError(f"--data {cfg.data.root}: no such directory (expected the --out of "
                         "`bodiff prepare`)")
     C.check_writable_dir(args.workdir, "--workdir")
     resumed = check_resumable(cfg, args.workdir)
-    if resumed is not None:
+    if resumed is not None and settings.process_id == 0:
         print(f"[train] resuming {args.workdir} from {resumed.name} (config checked)",
               file=sys.stderr, flush=True)
     from bodiff_jax import checkpoint as ckpt_lib
+    from bodiff_jax import distributed as D
     from bodiff_jax.train import train_and_evaluate
 
+    if settings.distributed:
+        if settings.process_id == 0:
+            print(f"[train] {settings.describe()}: waiting for all processes to connect "
+                  f"(up to {settings.init_timeout_s} s)", file=sys.stderr, flush=True)
+        D.initialize(settings)
     try:
-        state = train_and_evaluate(cfg, args.workdir, restart=args.restart)
+        state = train_and_evaluate(cfg, args.workdir, restart=args.restart,
+                                   distributed=settings)
     except ckpt_lib.CheckpointMismatchError as err:
         raise UserError(f"--workdir {args.workdir}: cannot resume: {err}") from err
-    print(f"[train] done at step {int(state.step)}; checkpoints in {args.workdir}/checkpoints")
+    if settings.process_id == 0:
+        print(f"[train] done at step {int(state.step)}; checkpoints in "
+              f"{args.workdir}/checkpoints")
     return 0
 
 
-__all__ = ["main", "resolve_config"]
+__all__ = ["distributed_settings", "main", "resolve_config"]

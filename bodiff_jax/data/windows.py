@@ -21,6 +21,14 @@ the augmented motion by FK on the split's own skeleton (estimated from its frame
 augmentation's random numbers come from ``SeedSequence([seed, k, 1])``: still a pure
 function of ``(seed, batch_index)``.
 
+``shard=(i, n)``: this process's share of a global batch split over ``n`` processes. The
+windows of batch ``k`` are drawn for the whole ``batch_size`` (the global batch) from
+``(seed, k)`` and process ``i`` takes rows ``i * B / n`` to ``(i + 1) * B / n``, so the global
+batch is the same whatever the number of processes (one process with 2 devices, two with one
+each). Augmented windows draw their augmentation per share (``SeedSequence([seed, k, 1, i,
+n])`` when ``n > 1``): the windows stay the same, the augmentation's random numbers depend on
+the number of processes.
+
 ``Prefetcher(sampler)`` draws the next batches in a background thread (what training uses
 when the windows are augmented); its batches and state are the sampler's own.
 """
@@ -81,11 +89,18 @@ class WindowSampler:
         in_memory: bool = False,
         augment: AugmentConfig | None = None,
         offsets: np.ndarray | None = None,
+        shard: tuple[int, int] = (0, 1),
     ):
         """offsets: the (22, 3) rest offsets of the split's skeleton, for augmentation
-        (None: estimated from the split's first frames)."""
+        (None: estimated from the split's first frames). shard (index, count): give this
+        share of each batch of `batch_size` windows (see the module docstring)."""
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        index, count = (int(v) for v in shard)
+        if count < 1 or not 0 <= index < count:
+            raise ValueError(f"shard must be (index, count) with 0 <= index < count, got {shard}")
+        if batch_size % count:
+            raise ValueError(f"batch_size {batch_size} does not split into {count} equal shares")
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
         unknown = [f for f in fields if f not in FIELDS]
@@ -96,7 +111,9 @@ class WindowSampler:
             raise TypeError(f"augment must be an AugmentConfig, got {type(augment).__name__}")
         self.augment = augment if augment is not None and augment.active else None
         self.window = int(window)
-        self.batch_size = int(batch_size)
+        self.batch_size = int(batch_size)  # of the global batch (all shares)
+        self.shard = (index, count)
+        self.shard_size = self.batch_size // count  # rows of this share: what batch() gives
         self.seed = int(seed)
         self.fields = tuple(fields)
         self.mode = mode
@@ -146,22 +163,26 @@ class WindowSampler:
 
     # ----------------------------------------------------------------- drawing
     def starts(self, batch_index: int) -> np.ndarray:
-        """(B,) int64 global start rows of batch ``batch_index`` (pure in (seed, index))."""
+        """(shard_size,) int64 global start rows of this share of batch ``batch_index`` (pure
+        in (seed, index, shard))."""
         rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence([self.seed, batch_index])))
         if self.mode == "sequence":
             seq = rng.integers(0, self.num_sequences, size=self.batch_size)
             local = rng.integers(0, self._seq_count[seq])  # per-element upper bound
-            return self._seq_first[seq] + local
-        k = rng.integers(0, self.num_windows, size=self.batch_size)  # global window id
-        seq = np.searchsorted(self._cum, k, side="right")
-        return self._seq_first[seq] + (k - (self._cum[seq] - self._seq_count[seq]))
+            starts = self._seq_first[seq] + local
+        else:
+            k = rng.integers(0, self.num_windows, size=self.batch_size)  # global window id
+            seq = np.searchsorted(self._cum, k, side="right")
+            starts = self._seq_first[seq] + (k - (self._cum[seq] - self._seq_count[seq]))
+        first = self.shard[0] * self.shard_size
+        return starts[first:first + self.shard_size]
 
     def batch(self, batch_index: int) -> tuple[np.ndarray, ...]:
         """The batch with this index (does not move the sampler)."""
         if self.augment is not None:
             return self._augmented(batch_index)
         rows = (self.starts(batch_index)[:, None] + self._ar).ravel()  # (B * W,)
-        shape = (self.batch_size, self.window)
+        shape = (self.shard_size, self.window)
         return tuple(
             np.asarray(np.take(self._arrays[f], rows, axis=0), dtype=np.float32).reshape(
                 shape + self._arrays[f].shape[1:]
@@ -171,13 +192,12 @@ class WindowSampler:
 
     def _augmented(self, batch_index: int) -> tuple[np.ndarray, ...]:
         rows = (self.starts(batch_index)[:, None] + self._ar).ravel()  # (B * S,)
-        shape = (self.batch_size, self._span)
+        shape = (self.shard_size, self._span)
         x0 = np.asarray(np.take(self._arrays["x0"], rows, axis=0), np.float32)
         trans = np.asarray(np.take(self._arrays["trans"], rows, axis=0), np.float32)
         root = trans.reshape(shape + (3,)) + self.offsets[0].astype(np.float32)  # root joint
-        rng = np.random.Generator(
-            np.random.PCG64(np.random.SeedSequence([self.seed, batch_index, 1]))
-        )
+        words = [self.seed, batch_index, 1] + (list(self.shard) if self.shard[1] > 1 else [])
+        rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence(words)))
         # FK of the whole body only when its positions (or the head pose) are asked for
         whole = {"positions", "head_global"} & set(self.fields)
         m = augment_motion(rng, x0.reshape(shape + (22, 6)), root, self.offsets, self.augment,
