@@ -27,9 +27,12 @@ count without a coordinator, a malformed HOST:PORT, an unreachable coordinator) 
 from __future__ import annotations
 
 import dataclasses
+import os
 import re
 import socket
+import sys
 from collections.abc import Mapping
+from typing import NoReturn
 
 from bodiff_jax.errors import UserError
 
@@ -39,6 +42,7 @@ __all__ = [
     "DistributedOptions",
     "DistributedSettings",
     "PeerLostError",
+    "exit_lost",
     "initialize",
     "is_peer_failure",
     "resolve",
@@ -100,6 +104,15 @@ def is_peer_failure(err: BaseException) -> bool:
     """Whether an exception raised by a JAX computation of a multi-process run says that
     another process is gone (the collectives' transport or the coordination service)."""
     return bool(_PEER_FAILURE.search(f"{type(err).__name__}: {err}"))
+
+
+def exit_lost(prog: str, err: PeerLostError) -> NoReturn:
+    """One "prog: error: ..." line on stderr and exit status 1 at once. After a peer is lost
+    the distributed runtime's shutdown (run at interpreter exit) would wait for it and then
+    abort with a native stack trace; nothing is left to save (the loop closed its files)."""
+    print(f"{prog}: error: {' '.join(str(err).split())}", file=sys.stderr, flush=True)
+    sys.stdout.flush()
+    os._exit(1)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -273,11 +286,41 @@ def resolve(options: DistributedOptions | None = None,
 # Starting JAX's distributed runtime
 
 
-def initialize(settings: DistributedSettings) -> bool:
+def _check_port_free(host: str, port: int, where: str, address: str) -> None:
+    """Process 0 binds the coordinator's port: one that another program listens on is a
+    UserError now rather than an abort inside JAX."""
+    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            probe.bind(("::" if ":" in host else "", port))
+        except OSError as err:
+            raise UserError(f"{where} {address}: port {port} cannot be opened on this host "
+                            f"(process 0 is the coordinator): {err.strerror or err}") from None
+
+
+def _watchdog(seconds: float, line: str):
+    """A daemon timer that prints `line` on stderr and ends the process with status 2 after
+    `seconds`, unless cancelled: JAX's own connect ends a failed wait with a native abort
+    (a stack trace) rather than an exception."""
+    import threading
+
+    def fire():
+        print(line, file=sys.stderr, flush=True)
+        os._exit(2)
+
+    timer = threading.Timer(seconds, fire)
+    timer.daemon = True
+    timer.start()
+    return timer
+
+
+def initialize(settings: DistributedSettings, prog: str = "bodiff") -> bool:
     """jax.distributed.initialize with `settings` (nothing for one process, or when it already
-    ran); returns whether this process is part of a multi-process run. An unresolvable host, a
-    coordinator that cannot be reached or processes that do not all connect within
-    settings.init_timeout_s are UserErrors naming the option or variable."""
+    ran); returns whether this process is part of a multi-process run. An unresolvable host
+    or, on process 0, a port in use raise UserError naming the option or variable; a
+    coordinator that cannot be reached, or processes that do not all connect, within
+    settings.init_timeout_s end the process with one "prog: error: ..." line and status 2
+    (the wait happens inside JAX, which cannot be interrupted)."""
     import jax
 
     if jax.distributed.is_initialized():
@@ -291,6 +334,19 @@ def initialize(settings: DistributedSettings) -> bool:
     except OSError as err:
         raise UserError(f"{where} {settings.coordinator}: cannot resolve host {host!r} "
                         f"({err})") from None
+    if settings.process_id == 0:
+        _check_port_free(host, port, where, settings.coordinator)
+        why = (f"not all {settings.num_processes} processes "
+               f"({settings.origin('num_processes')} {settings.num_processes}) connected to "
+               f"it within {settings.init_timeout_s} s")
+    else:
+        why = (f"the coordinator (process 0) was not reachable within "
+               f"{settings.init_timeout_s} s")
+    line = (f"{prog}: error: {where} {settings.coordinator}: {why} (this is process "
+            f"{settings.process_id}; --init-timeout-s sets the wait)")
+    if jax.config.jax_cpu_collectives_implementation is None:  # older JAX: no CPU collectives
+        jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    timer = _watchdog(settings.init_timeout_s, line)
     try:
         jax.distributed.initialize(
             coordinator_address=settings.coordinator, num_processes=settings.num_processes,
@@ -298,17 +354,11 @@ def initialize(settings: DistributedSettings) -> bool:
             local_device_ids=(list(settings.local_device_ids)
                               if settings.local_device_ids is not None else None),
             cluster_detection_method="deactivate",
-            initialization_timeout=settings.init_timeout_s,
+            initialization_timeout=settings.init_timeout_s + 60,  # the watchdog goes first
             heartbeat_timeout_seconds=settings.heartbeat_timeout_s)
     except Exception as err:  # noqa: BLE001 - the runtime's errors are not typed
-        first = " ".join(str(err).split())[:300]
-        if settings.process_id == 0:
-            why = (f"not all {settings.num_processes} processes "
-                   f"({settings.origin('num_processes')}) connected to it within "
-                   f"{settings.init_timeout_s} s, or its port is taken")
-        else:
-            why = f"the coordinator (process 0) was not reachable within {settings.init_timeout_s} s"
-        raise UserError(f"{where} {settings.coordinator}: {why} (process "
-                        f"{settings.process_id}; --init-timeout-s sets the wait): {first}"
-                        ) from None
+        raise UserError(line.split(": error: ", 1)[1] + ": "
+                        + " ".join(str(err).split())[:300]) from None
+    finally:
+        timer.cancel()
     return True

@@ -208,8 +208,6 @@ def main(argv: list[str] | None = None) -> int:
     """`bodiff train`: exit status 0, or 2 with one line on stderr for a user error. In a
     multi-process run that lost another process: one line and exit status 1 at once (the
     distributed runtime's shutdown would otherwise wait for the lost process, then abort)."""
-    import os
-
     from bodiff_jax import distributed as D
     from bodiff_jax.commands import _common
 
@@ -218,9 +216,7 @@ def main(argv: list[str] | None = None) -> int:
     except D.PeerLostError as err:
         if _common.DEBUG:
             raise
-        print(f"bodiff train: error: {_common.one_line(err)}", file=sys.stderr, flush=True)
-        sys.stdout.flush()
-        os._exit(1)
+        D.exit_lost("bodiff train", err)
 
 
 def _main(argv: list[str]) -> int:
@@ -252,7 +248,7 @@ def _main(argv: list[str]) -> int:
         if settings.process_id == 0:
             print(f"[train] {settings.describe()}: waiting for all processes to connect "
                   f"(up to {settings.init_timeout_s} s)", file=sys.stderr, flush=True)
-        D.initialize(settings)
+        D.initialize(settings, prog="bodiff train")
     try:
         state = train_and_evaluate(cfg, args.workdir, restart=args.restart,
                                    distributed=settings)
