@@ -375,6 +375,13 @@ def _cached_step_fns(key: ExperimentConfig, mesh: Mesh):
                            dataclasses.replace(key.train, compute_dtype=dtype), mesh)
 
 
+@functools.lru_cache(maxsize=4)
+def _cached_custom_step_fns(loss_fn: LossFn, tc: TrainConfig, mesh: Mesh):
+    """The step functions of a caller's loss_fn, reused by the next run with the same loss_fn
+    object (a resume, a longer run) instead of compiled again."""
+    return _build_step_fns(loss_fn, tc, mesh)
+
+
 # ---------------------------------------------------------------------------------------------
 # Resume, divergence and the workdir lock
 
@@ -406,6 +413,11 @@ def _resume_or_init(store, abstract, config: ExperimentConfig, init_state: Calla
         sampler.restore(restored.data_state)
     if lead:
         print(f"[train] resumed from step {restored.step} ({restored.path})", flush=True)
+        before = (restored.data_state or {}).get("global_batch")
+        if before is not None and int(before) != sampler.batch_size:
+            print(f"[train] note: the checkpoint was trained with a global batch of "
+                  f"{int(before)}, this run's is {sampler.batch_size} (train.batch_size x "
+                  f"{jax.device_count()} devices)", flush=True)
     return restored.state, restored
 
 
@@ -453,7 +465,7 @@ def _save_checked(store, step: int, state: TrainState, config: ExperimentConfig,
     verified steps out."""
     if not bool(_all_finite((state.params, state.ema_params))):
         raise _diverged(step, "non-finite parameters", restored)
-    store.save(step, state, config, sampler.state())
+    store.save(step, state, config, {**sampler.state(), "global_batch": sampler.batch_size})
 
 
 def train_and_evaluate(config: ExperimentConfig, workdir: str | os.PathLike, *,
@@ -496,7 +508,8 @@ def _train_and_evaluate(config: ExperimentConfig, workdir: Path, *, loss_fn, ini
     if loss_fn is None:
         optimizer, step_fn, eval_fn = _cached_step_fns(_step_key(config), mesh)
     else:
-        optimizer, step_fn, eval_fn = _build_step_fns(loss_fn, tc, mesh)
+        optimizer, step_fn, eval_fn = _cached_custom_step_fns(loss_fn, _step_key(config).train,
+                                                              mesh)
     init_fn = init_fn or make_init_fn(config)
 
     key_init, key_train, key_eval = jax.random.split(jax.random.key(tc.seed), 3)

@@ -3,8 +3,10 @@
     python distributed_worker.py --run WORKDIR STEPS OUT.npz [--run ...] \
         [--coordinator HOST:PORT --num-processes N --process-id I --heartbeat-timeout-s S]
 
-Each --run trains test_train's tiny DiT (no warm-up: every step a real update, loss logged
-every step) on its in-memory split to STEPS steps in WORKDIR (resuming what is there), then
+Each --run trains test_train's tiny config (no warm-up: every step a real update, loss logged
+every step) on its in-memory split to STEPS steps in WORKDIR (resuming what is there), with
+a linear model in place of the DiT (`linear_model`: what is tested is how processes share the
+work, and a DiT step takes tens of seconds to compile on a loaded CPU), then
 process 0 writes the parameters' leaves to OUT.npz (arr_0, arr_1, ... in tree order) and
 prints "DONE <step>". A run that loses its peers exits as `bodiff train` does (one line,
 status 1).
@@ -17,6 +19,25 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+
+def linear_model():
+    """(init_fn, loss_fn): x0 ~ sparse @ w + b, with noise drawn from the step's key added to
+    the target (so the key schedule matters), mean squared error."""
+    import jax
+    import jax.numpy as jnp
+
+    def init_fn(key):
+        return {"w": 0.05 * jax.random.normal(key, (54, 22 * 6)), "b": jnp.zeros((22 * 6,))}
+
+    def loss_fn(params, key, batch):
+        x0 = batch["x0"].reshape(batch["x0"].shape[:2] + (-1,))  # (B, W, 132)
+        pred = batch["sparse"] @ params["w"] + params["b"]
+        target = x0 + 0.01 * jax.random.normal(key, x0.shape)
+        mse = jnp.mean((pred - target) ** 2)
+        return mse, {"mse": mse}
+
+    return init_fn, loss_fn
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -43,10 +64,12 @@ def main(argv: list[str] | None = None) -> int:
 
     from bodiff_jax import train
 
+    init_fn, loss_fn = linear_model()
     for workdir, steps, out in args.run:
         cfg = tiny_config(warmup_steps=0, num_steps=int(steps), log_every=1, ckpt_every=1000)
         try:
             state = train.train_and_evaluate(cfg, workdir, splits=(MemorySplit(), None),
+                                             loss_fn=loss_fn, init_fn=init_fn,
                                              distributed=settings)
         except D.PeerLostError as err:
             D.exit_lost("distributed_worker", err)

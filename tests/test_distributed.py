@@ -2,7 +2,8 @@
 the one-line user errors of `bodiff train`, and real CPU processes on localhost (JAX's gloo
 collectives, one device each) against one process with two devices: the same losses and
 parameters, a one-process resume of a two-process checkpoint, and a clear exit of the
-survivor when its peer is killed. The process runs are marked `slow` except one core test.
+survivor when its peer is killed (~75 s in all on two loaded cores; the workers train a
+linear model under the tiny config, see distributed_worker.py).
 """
 
 from __future__ import annotations
@@ -287,7 +288,6 @@ def test_two_processes_train_as_one_and_resume_on_one(tmp_path):
     assert dir_bytes(step_two / "params") < 1.3 * dir_bytes(step_ref / "params")
 
 
-@pytest.mark.slow
 def test_killed_process_makes_the_other_exit_with_a_clear_error(tmp_path):
     wd = tmp_path / "wd"
     procs = start_workers([[str(wd), "100000", str(tmp_path / "never.npz")]], heartbeat_s=5,
