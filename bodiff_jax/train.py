@@ -440,6 +440,19 @@ def _refuse_mismatched_resume(workdir: Path, config: ExperimentConfig) -> None:
         return
 
 
+def _agreed(values: tuple, multi: bool) -> tuple:
+    """Process 0's `values` (bools, ints below 2**24, floats) on every process when `multi`:
+    the decisions taken from a clock (the budget's schedule and end, snapshot marks) must be
+    the same on all processes, or they would leave the loop at different steps and wait for
+    each other in a collective. `values` as they are in a one-process run."""
+    if not multi:
+        return tuple(values)
+    from jax.experimental import multihost_utils
+
+    out = np.asarray(multihost_utils.broadcast_one_to_all(np.asarray(values, np.float32)))
+    return tuple(type(v)(x) for v, x in zip(values, out.tolist(), strict=True))
+
+
 @jax.jit
 def _all_finite(tree) -> jax.Array:
     return jnp.all(jnp.asarray([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)]))
@@ -593,6 +606,7 @@ def _train_and_evaluate(config: ExperimentConfig, workdir: Path, *, loss_fn, ini
 
     def save_snapshot(store, at_step, at_state):
         _save_checked(store, at_step, at_state, config, sampler, restored)
+    multi = jax.process_count() > 1  # the clock's decisions are then process 0's (_agreed)
     total_steps = tc.num_steps if plan is None else plan.total_steps
     warmup_steps = tc.warmup_steps
     schedule = jax.device_put(np.asarray([total_steps, warmup_steps], np.int32), replicated)
@@ -633,9 +647,11 @@ def _train_and_evaluate(config: ExperimentConfig, workdir: Path, *, loss_fn, ini
             out_of_time = False
             if plan is not None:
                 now = time.monotonic()
-                if plan.wants_estimate(now, step):
+                if _agreed((plan.wants_estimate(now, step),), multi)[0]:
                     jax.block_until_ready(metrics)
-                    total_steps, warmup_steps = plan.estimate(time.monotonic(), step)
+                    total_steps, warmup_steps = _agreed(
+                        plan.estimate(time.monotonic(), step), multi)
+                    plan.total_steps, plan.warmup_steps = total_steps, warmup_steps
                     schedule = jax.device_put(
                         np.asarray([total_steps, warmup_steps], np.int32), replicated)
                     bar.total = total_steps
@@ -645,10 +661,10 @@ def _train_and_evaluate(config: ExperimentConfig, workdir: Path, *, loss_fn, ini
                         bar.write(f"[train] {plan.step_s * 1e3:.0f} ms a step{again}: the "
                                   f"budget fits ~{total_steps} steps; lr schedule laid over "
                                   f"{total_steps} steps (warm-up {warmup_steps})")
-                out_of_time = plan.out_of_time(now)
-            if snaps is not None and snaps.due(time.monotonic()):
+                out_of_time = _agreed((plan.out_of_time(now),), multi)[0]
+            if snaps is not None and _agreed((snaps.due(time.monotonic()),), multi)[0]:
                 jax.block_until_ready(metrics)  # the seconds of finished steps
-                seconds = snaps.elapsed(time.monotonic())
+                seconds = _agreed((snaps.elapsed(time.monotonic()),), multi)[0]
                 lr = float(lr_at(tc, step - 1, total_steps, warmup_steps, num_devices))
                 # a mark at or past the budget is the final state: wait for the budget's own
                 # decision (its clock was read a moment earlier) rather than save a step early
@@ -701,7 +717,7 @@ def _train_and_evaluate(config: ExperimentConfig, workdir: Path, *, loss_fn, ini
             _save_checked(store, step, state, config, sampler, restored)
         if snaps is not None and snaps.pending:  # the run ended at or before these marks
             lr = float(lr_at(tc, max(step - 1, 0), total_steps, warmup_steps, num_devices))
-            seconds = snaps.elapsed(time.monotonic())
+            seconds = _agreed((snaps.elapsed(time.monotonic()),), multi)[0]
             spent = 0.0
             for reached in (True, False):
                 marks = [m for m in snaps.pending if (m <= seconds) == reached]

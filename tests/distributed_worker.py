@@ -1,14 +1,15 @@
 """One training process of tests/test_distributed.py (run as a script, one JAX per process).
 
-    python distributed_worker.py --run WORKDIR STEPS OUT.npz [--run ...] \
+    python distributed_worker.py --run WORKDIR STEPS[:BUDGET_S] OUT.npz [--run ...] \
         [--coordinator HOST:PORT --num-processes N --process-id I --heartbeat-timeout-s S]
 
 Each --run trains test_train's tiny config (no warm-up: every step a real update, loss logged
-every step) on its in-memory split to STEPS steps in WORKDIR (resuming what is there), with
+every step) on its in-memory split to STEPS steps (or until BUDGET_S seconds of training) in
+WORKDIR (resuming what is there), with
 a linear model in place of the DiT (`linear_model`: what is tested is how processes share the
 work, and a DiT step takes tens of seconds to compile on a loaded CPU), then
-process 0 writes the parameters' leaves to OUT.npz (arr_0, arr_1, ... in tree order) and
-prints "DONE <step>". A run that loses its peers exits as `bodiff train` does (one line,
+process 0 writes the parameters' leaves to OUT.npz (arr_0, arr_1, ... in tree order); every
+process prints "DONE <step>". A run that loses its peers exits as `bodiff train` does (one line,
 status 1).
 """
 
@@ -66,7 +67,9 @@ def main(argv: list[str] | None = None) -> int:
 
     init_fn, loss_fn = linear_model()
     for workdir, steps, out in args.run:
-        cfg = tiny_config(warmup_steps=0, num_steps=int(steps), log_every=1, ckpt_every=1000)
+        steps, _, budget = steps.partition(":")
+        cfg = tiny_config(warmup_steps=0, num_steps=int(steps), log_every=1, ckpt_every=1000,
+                          time_budget_s=float(budget) if budget else None)
         try:
             state = train.train_and_evaluate(cfg, workdir, splits=(MemorySplit(), None),
                                              loss_fn=loss_fn, init_fn=init_fn,
@@ -76,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
         if jax.process_index() == 0:
             leaves = [np.asarray(x.addressable_data(0)) for x in jax.tree.leaves(state.params)]
             np.savez(out, *leaves)
-            print(f"DONE {int(state.step)}", flush=True)
+        print(f"DONE {int(state.step)}", flush=True)
     return 0
 
 

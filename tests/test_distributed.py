@@ -234,8 +234,12 @@ def finish(procs, timeout: float) -> list[tuple[int, str, str]]:
     return results
 
 
-def losses(workdir: Path) -> dict[int, float]:
-    records = [json.loads(ln) for ln in (workdir / "metrics.jsonl").read_text().splitlines()]
+def losses(workdir: Path, partial: bool = False) -> dict[int, float]:
+    """step -> loss of metrics.jsonl; partial: of a file being written (a last line cut)."""
+    lines = (workdir / "metrics.jsonl").read_text().splitlines()
+    if partial:
+        lines = lines[:-1]
+    records = [json.loads(ln) for ln in lines]
     return {r["step"]: r["loss"] for r in records if "loss" in r}
 
 
@@ -263,7 +267,7 @@ def test_two_processes_train_as_one_and_resume_on_one(tmp_path):
         assert rc == 0, err[-4000:]
     (_, out0, _), (_, out1, err1) = results
     assert f"DONE {K}" in out0 and "over 2 processes; global batch 16" in out0
-    assert "[train]" not in out1 and "DONE" not in out1  # logs from process 0 only
+    assert f"DONE {K}" in out1 and "[train]" not in out1  # logs from process 0 only
     assert "[checkpoint]" not in err1
     # one process, two devices: the same global batch of 16 windows at every step; then the
     # two-process workdir resumed by one process
@@ -288,13 +292,17 @@ def test_two_processes_train_as_one_and_resume_on_one(tmp_path):
     assert dir_bytes(step_two / "params") < 1.3 * dir_bytes(step_ref / "params")
 
 
-def test_killed_process_makes_the_other_exit_with_a_clear_error(tmp_path):
-    wd = tmp_path / "wd"
-    procs = start_workers([[str(wd), "100000", str(tmp_path / "never.npz")]], heartbeat_s=5,
+def test_budget_ends_both_at_one_step_then_a_killed_peer_ends_the_other(tmp_path):
+    # first a run with a time budget: the processes' clocks differ, process 0's decides (the
+    # lr schedule laid over the steps the budget fits, the last step) and both stop at the
+    # same step; then a run whose process 1 is killed
+    budget, wd = tmp_path / "budget", tmp_path / "wd"
+    procs = start_workers([[str(budget), "100000:4", str(tmp_path / "budget.npz")],
+                           [str(wd), "100000", str(tmp_path / "never.npz")]], heartbeat_s=5,
                           log_dir=tmp_path)
     try:
         deadline = time.monotonic() + 150
-        while not ((wd / "metrics.jsonl").is_file() and len(losses(wd)) >= 2):
+        while not ((wd / "metrics.jsonl").is_file() and len(losses(wd, partial=True)) >= 3):
             assert all(p.poll() is None for p, _, _ in procs), "a worker stopped early"
             assert time.monotonic() < deadline, "the two processes never trained"
             time.sleep(0.2)  # polling a file the trainer writes, bounded by the deadline
@@ -306,6 +314,10 @@ def test_killed_process_makes_the_other_exit_with_a_clear_error(tmp_path):
             if p.poll() is None:
                 p.kill()
     assert rc1 == -signal.SIGKILL
+    done = [[ln for ln in (tmp_path / f"worker{i}.out").read_text().splitlines()
+             if ln.startswith("DONE")] for i in range(2)]
+    assert len(done[0]) == 1 and done[0] == done[1], done  # the budgeted run: the same step
+    assert int(done[0][0].split()[1]) > 4  # and it trained past the estimate's first steps
     assert rc0 == 1, err0[-4000:]
     last = err0.strip().splitlines()[-1]
     assert last.startswith("distributed_worker: error: process 0 of 2: lost the other "
