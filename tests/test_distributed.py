@@ -2,8 +2,9 @@
 the one-line user errors of `bodiff train`, and real CPU processes on localhost (JAX's gloo
 collectives, one device each) against one process with two devices: the same losses and
 parameters, a one-process resume of a two-process checkpoint, and a clear exit of the
-survivor when its peer is killed (~75 s in all on two loaded cores; the workers train a
-linear model under the tiny config, see distributed_worker.py).
+survivor when its peer is killed. One pair of worker processes serves the module (see
+`Pair`): ~100 s in all on two cores loaded by other jobs (load average 11), ~80 s at 9; the
+workers train a linear model under the tiny config (see distributed_worker.py).
 """
 
 from __future__ import annotations
@@ -17,10 +18,14 @@ import sys
 import time
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
+from distributed_worker import linear_model
+from test_train import MemorySplit, tiny_config
 
 from bodiff_jax import distributed as D
+from bodiff_jax import train
 from bodiff_jax.commands import train as train_cmd
 from bodiff_jax.errors import UserError
 
@@ -259,16 +264,79 @@ def dir_bytes(path: Path) -> int:
     return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
 
 
-def test_two_processes_train_as_one_and_resume_on_one(tmp_path):
-    two, ref = tmp_path / "two", tmp_path / "ref"
-    results = finish(start_workers([[str(two), str(K), str(tmp_path / "two.npz")]],
-                                   log_dir=tmp_path), timeout=150)
-    for rc, out, err in results:
-        assert rc == 0, err[-4000:]
-    (_, out0, _), (_, out1, err1) = results
+class Pair:
+    """The two worker processes of the module, run once: K steps in `two`, then a budgeted
+    run in `budget`, then an endless run in `endless` (its process 1 is killed by a test)."""
+
+    def __init__(self, root: Path):
+        self.root = root
+        self.two, self.budget, self.endless = root / "two", root / "budget", root / "endless"
+        self.procs = start_workers([[str(self.two), str(K), str(root / "two.npz")],
+                                    [str(self.budget), "100000:4", str(root / "budget.npz")],
+                                    [str(self.endless), "100000", str(root / "never.npz")]],
+                                   heartbeat_s=5, log_dir=root)
+        self.results = None
+
+    def wait_until_endless_trains(self, timeout: float = 150) -> None:
+        """Bounded poll of the file the trainer writes (no event to wait on across
+        processes): the endless run has logged 3 steps."""
+        deadline = time.monotonic() + timeout
+        metrics = self.endless / "metrics.jsonl"
+        while not (metrics.is_file() and len(losses(self.endless, partial=True)) >= 3):
+            assert all(p.poll() is None for p, _, _ in self.procs), (
+                "a worker stopped early:\n" + (self.root / "worker0.err").read_text()[-3000:]
+                + (self.root / "worker1.err").read_text()[-3000:])
+            assert time.monotonic() < deadline, "the two processes never reached the 3rd run"
+            time.sleep(0.2)
+
+    def kill_one_and_finish(self) -> float:
+        """SIGKILL process 1, wait for both; the seconds process 0 took to exit."""
+        if self.results is None:
+            self.wait_until_endless_trains()
+            self.procs[1][0].send_signal(signal.SIGKILL)
+            killed_at = time.monotonic()
+            self.results = finish(self.procs, timeout=60)
+            self.exit_s = time.monotonic() - killed_at
+        return self.exit_s
+
+    def close(self) -> None:
+        for p, out, err in self.procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+            out.close()
+            err.close()
+
+
+@pytest.fixture(scope="module")
+def pair(tmp_path_factory):
+    pair = Pair(tmp_path_factory.mktemp("pair"))
+    yield pair
+    pair.close()
+
+
+def test_two_processes_budget_ends_both_at_one_step_and_a_killed_peer_ends_the_other(pair):
+    exit_s = pair.kill_one_and_finish()
+    (rc0, out0, err0), (rc1, out1, err1) = pair.results
+    assert rc1 == -signal.SIGKILL
+    assert rc0 == 1, err0[-4000:]
+    last = err0.strip().splitlines()[-1]
+    assert last.startswith("distributed_worker: error: process 0 of 2: lost the other "
+                           "training processes near step"), err0[-4000:]
+    assert exit_s < 45
+    # the budgeted run: the processes' clocks differ, process 0's decides (the lr schedule
+    # laid over the steps the budget fits, the last step): both stop at the same step
+    done = [[ln for ln in out.splitlines() if ln.startswith("DONE")] for out in (out0, out1)]
+    assert len(done[0]) == 2 and done[0] == done[1], done
+    assert int(done[0][1].split()[1]) > 4  # past the estimate's first steps
+    # logs from process 0 only
     assert f"DONE {K}" in out0 and "over 2 processes; global batch 16" in out0
-    assert f"DONE {K}" in out1 and "[train]" not in out1  # logs from process 0 only
-    assert "[checkpoint]" not in err1
+    assert "[train]" not in out1 and "[checkpoint]" not in err1
+
+
+def test_two_processes_train_as_one_and_resume_on_one(pair, tmp_path, capsys):
+    pair.kill_one_and_finish()  # the pair's CPU time is not shared with the runs below
+    two, ref = pair.two, tmp_path / "ref"
     # one process, two devices: the same global batch of 16 windows at every step; then the
     # two-process workdir resumed by one process
     proc = subprocess.run(
@@ -283,7 +351,7 @@ def test_two_processes_train_as_one_and_resume_on_one(tmp_path):
     assert sorted(l_two) == list(range(1, K + 3))  # every step once, across the two runs
     np.testing.assert_allclose([l_two[s] for s in range(1, K + 1)],
                                [l_ref[s] for s in range(1, K + 1)], rtol=1e-5, atol=0)
-    assert_params_close(tmp_path / "two.npz", tmp_path / "refK.npz")
+    assert_params_close(pair.root / "two.npz", tmp_path / "refK.npz")
     assert_params_close(tmp_path / "resumed.npz", tmp_path / "ref.npz")
     np.testing.assert_allclose(l_two[K + 2], l_ref[K + 2], rtol=1e-5, atol=0)
     # the replicated state is written once, not once per process
@@ -291,35 +359,15 @@ def test_two_processes_train_as_one_and_resume_on_one(tmp_path):
     assert (step_two / "bodiff_manifest.json").is_file()
     assert dir_bytes(step_two / "params") < 1.3 * dir_bytes(step_ref / "params")
 
-
-def test_budget_ends_both_at_one_step_then_a_killed_peer_ends_the_other(tmp_path):
-    # first a run with a time budget: the processes' clocks differ, process 0's decides (the
-    # lr schedule laid over the steps the budget fits, the last step) and both stop at the
-    # same step; then a run whose process 1 is killed
-    budget, wd = tmp_path / "budget", tmp_path / "wd"
-    procs = start_workers([[str(budget), "100000:4", str(tmp_path / "budget.npz")],
-                           [str(wd), "100000", str(tmp_path / "never.npz")]], heartbeat_s=5,
-                          log_dir=tmp_path)
-    try:
-        deadline = time.monotonic() + 150
-        while not ((wd / "metrics.jsonl").is_file() and len(losses(wd, partial=True)) >= 3):
-            assert all(p.poll() is None for p, _, _ in procs), "a worker stopped early"
-            assert time.monotonic() < deadline, "the two processes never trained"
-            time.sleep(0.2)  # polling a file the trainer writes, bounded by the deadline
-        procs[1][0].send_signal(signal.SIGKILL)
-        killed_at = time.monotonic()
-        (rc0, _, err0), (rc1, _, _) = finish(procs, timeout=60)
-    finally:
-        for p, _, _ in procs:
-            if p.poll() is None:
-                p.kill()
-    assert rc1 == -signal.SIGKILL
-    done = [[ln for ln in (tmp_path / f"worker{i}.out").read_text().splitlines()
-             if ln.startswith("DONE")] for i in range(2)]
-    assert len(done[0]) == 1 and done[0] == done[1], done  # the budgeted run: the same step
-    assert int(done[0][0].split()[1]) > 4  # and it trained past the estimate's first steps
-    assert rc0 == 1, err0[-4000:]
-    last = err0.strip().splitlines()[-1]
-    assert last.startswith("distributed_worker: error: process 0 of 2: lost the other "
-                           "training processes near step"), err0[-4000:]
-    assert time.monotonic() - killed_at < 45
+    # and on this process's devices (one, unless XLA_FLAGS says otherwise): another global batch
+    init_fn, loss_fn = linear_model()
+    cfg = tiny_config(warmup_steps=0, num_steps=K + 3, log_every=1, ckpt_every=1000)
+    capsys.readouterr()
+    state = train.train_and_evaluate(cfg, two, splits=(MemorySplit(), None), loss_fn=loss_fn,
+                                     init_fn=init_fn)
+    out = capsys.readouterr().out
+    assert int(state.step) == K + 3 and f"resumed from step {K + 2}" in out
+    if jax.device_count() != 2:
+        assert (f"the checkpoint was trained with a global batch of 16, this run's is "
+                f"{8 * jax.device_count()}") in out
+    assert sorted(losses(two)) == list(range(1, K + 4))
