@@ -6,10 +6,10 @@
         --model.width 96 --model.heads 4
     bodiff train --config official --workdir runs/official --data prepared/p1 --quiet
     bodiff train --config runs/tiny/config.json --workdir runs/tiny   # a saved config
-    bodiff train --config official --print-config                      # resolve, print, exit
     srun bodiff train --config official --workdir /shared/run --data /shared/p1   # SLURM
     bodiff train --config official --workdir /shared/run --data /shared/p1 \\
         --coordinator node0:1234 --num-processes 2 --process-id 0     # on each host, its id
+    bodiff train --config official --print-config                      # resolve, print, exit
 
 Every field of the config's dataclasses is an option `--<section>.<field>` (sections: name,
 model, diffusion, data, train) with hyphens (`--train.time-budget-s`; the field's own name
