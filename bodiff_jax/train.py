@@ -11,9 +11,17 @@ Pieces, each usable on its own:
   `loss_fn(params, key, batch) -> (scalar loss, metrics)`; the loss of each model comes from
   `bodiff_jax.losses.make_loss_fn` (the diffusion loss for denoisers, AvatarPoser's L1 loss),
   the initial parameters from the model table (`bodiff_jax.models.init_params`).
-- Data parallel: a Mesh over all devices with one axis 'data'; the batch is sharded over it,
-  params / optimizer state replicated; `jax.distributed.initialize()` runs first when
-  BODIFF_MULTIHOST=1 or JAX_COORDINATOR_ADDRESS is set.
+- Data parallel: a Mesh over all devices (of all processes) with one axis 'data'; the batch is
+  sharded over it, params / optimizer state replicated. Several processes (hosts):
+  `train_and_evaluate(..., distributed=DistributedSettings)` (what `bodiff train
+  --coordinator --num-processes --process-id` passes), else the settings that
+  `bodiff_jax.distributed.resolve` finds in the environment (JAX_COORDINATOR_ADDRESS /
+  JAX_NUM_PROCESSES / JAX_PROCESS_ID, a SLURM step, Open MPI; BODIFF_MULTIHOST=1 leaves the
+  detection to JAX). The global batch is train.batch_size x jax.device_count() whatever the
+  number of processes: every process draws the same global batch of windows and feeds its
+  devices their rows, so one process with 2 devices and two with one each train alike.
+  Checkpoints are written once (Orbax; process 0 writes the manifest) and restore on any
+  number of processes / devices; logs, metrics and the progress bar come from process 0.
 
 The loop resumes from the newest complete checkpoint in `workdir/checkpoints` (see
 bodiff_jax.checkpoint), draws windows with a seeded `WindowSampler` whose state is
@@ -51,6 +59,7 @@ from jax.sharding import PartitionSpec as P
 
 from bodiff_jax import checkpoint as ckpt_lib
 from bodiff_jax import config as config_lib
+from bodiff_jax import distributed as dist_lib
 from bodiff_jax import (
     fileio,
     kinematics,
@@ -224,11 +233,17 @@ def make_eval_step(loss_fn: LossFn):
 # Devices
 
 
-def maybe_initialize_distributed() -> None:
-    """jax.distributed.initialize() when the environment asks for several processes."""
-    wanted = os.environ.get("BODIFF_MULTIHOST") == "1" or bool(
-        os.environ.get("JAX_COORDINATOR_ADDRESS"))
-    if wanted and not jax.distributed.is_initialized():
+def maybe_initialize_distributed(settings: dist_lib.DistributedSettings | None = None) -> None:
+    """jax.distributed.initialize when `settings` (default: `distributed.resolve` of the
+    environment) name several processes; with BODIFF_MULTIHOST=1 and nothing resolved, JAX's
+    own cluster detection (TPU pods, Kubernetes, ...). Raises UserError for bad settings."""
+    if jax.distributed.is_initialized():
+        return
+    if settings is None:
+        settings = dist_lib.resolve(environ=os.environ)
+    if settings.distributed:
+        dist_lib.initialize(settings)
+    elif os.environ.get("BODIFF_MULTIHOST") == "1":
         jax.distributed.initialize()
 
 
@@ -315,14 +330,17 @@ def _build_step_fns(loss_fn: LossFn, tc: TrainConfig, mesh: Mesh):
 
 
 def train_sampler(config: ExperimentConfig, split, batch_size: int,
-                  process_index: int = 0) -> WindowSampler:
-    """The training batches: windows of `split` with config.data.augment applied (off by
+                  process_index: int = 0, num_processes: int = 1) -> WindowSampler:
+    """The training batches of one process: its `batch_size` rows of each global batch of
+    batch_size x num_processes windows of `split`, with config.data.augment applied (off by
     default: the windows as prepared). The sampler's state is (seed, batch index) and batch k
-    feeds step k, so the windows and their augmentation at a step are a pure function of the
-    training seed, the process and the step: a resumed run draws what it would have drawn."""
-    return WindowSampler(split, window=config.data.window, batch_size=batch_size,
-                         seed=config.train.seed + 7919 * process_index,
-                         augment=config.data.augment)
+    feeds step k, so the windows at a step are a pure function of the training seed, the step
+    and the global batch size (not of how it is split over processes): a resumed run draws
+    what it would have drawn, with any number of processes. (The augmentation's random
+    numbers also depend on the process and the number of processes.)"""
+    return WindowSampler(split, window=config.data.window,
+                         batch_size=batch_size * num_processes, seed=config.train.seed,
+                         augment=config.data.augment, shard=(process_index, num_processes))
 
 
 def _step_key(config: ExperimentConfig) -> ExperimentConfig:
@@ -357,6 +375,13 @@ def _cached_step_fns(key: ExperimentConfig, mesh: Mesh):
                            dataclasses.replace(key.train, compute_dtype=dtype), mesh)
 
 
+@functools.lru_cache(maxsize=4)
+def _cached_custom_step_fns(loss_fn: LossFn, tc: TrainConfig, mesh: Mesh):
+    """The step functions of a caller's loss_fn, reused by the next run with the same loss_fn
+    object (a resume, a longer run) instead of compiled again."""
+    return _build_step_fns(loss_fn, tc, mesh)
+
+
 # ---------------------------------------------------------------------------------------------
 # Resume, divergence and the workdir lock
 
@@ -388,6 +413,11 @@ def _resume_or_init(store, abstract, config: ExperimentConfig, init_state: Calla
         sampler.restore(restored.data_state)
     if lead:
         print(f"[train] resumed from step {restored.step} ({restored.path})", flush=True)
+        before = (restored.data_state or {}).get("global_batch")
+        if before is not None and int(before) != sampler.batch_size:
+            print(f"[train] note: the checkpoint was trained with a global batch of "
+                  f"{int(before)}, this run's is {sampler.batch_size} (train.batch_size x "
+                  f"{jax.device_count()} devices)", flush=True)
     return restored.state, restored
 
 
@@ -408,6 +438,19 @@ def _refuse_mismatched_resume(workdir: Path, config: ExperimentConfig) -> None:
             continue  # a damaged step: the restore reports it
         ckpt_lib.check_config(saved, config, root / str(step))
         return
+
+
+def _agreed(values: tuple, multi: bool) -> tuple:
+    """Process 0's `values` (bools, ints below 2**24, floats) on every process when `multi`:
+    the decisions taken from a clock (the budget's schedule and end, snapshot marks) must be
+    the same on all processes, or they would leave the loop at different steps and wait for
+    each other in a collective. `values` as they are in a one-process run."""
+    if not multi:
+        return tuple(values)
+    from jax.experimental import multihost_utils
+
+    out = np.asarray(multihost_utils.broadcast_one_to_all(np.asarray(values, np.float32)))
+    return tuple(type(v)(x) for v, x in zip(values, out.tolist(), strict=True))
 
 
 @jax.jit
@@ -435,21 +478,25 @@ def _save_checked(store, step: int, state: TrainState, config: ExperimentConfig,
     verified steps out."""
     if not bool(_all_finite((state.params, state.ema_params))):
         raise _diverged(step, "non-finite parameters", restored)
-    store.save(step, state, config, sampler.state())
+    store.save(step, state, config, {**sampler.state(), "global_batch": sampler.batch_size})
 
 
 def train_and_evaluate(config: ExperimentConfig, workdir: str | os.PathLike, *,
                        loss_fn: LossFn | None = None,
                        init_fn: Callable[[jax.Array], PyTree] | None = None,
-                       splits=None, restart: bool = False) -> TrainState:
+                       splits=None, restart: bool = False,
+                       distributed: dist_lib.DistributedSettings | None = None) -> TrainState:
     """Trains `config` in `workdir` (created; resumed if it holds checkpoints).
 
     loss_fn / init_fn / splits ((train, val) PreparedSplit-like) override the registry and the
     data config, for tests and custom experiments. restart: start again at step 0 when every
-    checkpoint step is damaged (refused otherwise). A second run on the same workdir is refused
-    (a lock naming the holder's pid; a dead holder's lock is taken over). Returns the final
-    TrainState."""
-    maybe_initialize_distributed()
+    checkpoint step is damaged (refused otherwise). distributed: the processes that train
+    together (default: resolved from the environment; see the module docstring); every
+    process calls this with the same config and workdir (a shared file system). A second run
+    on the same workdir is refused (a lock naming the holder's pid; a dead holder's lock is
+    taken over). A multi-process run whose collectives fail because another process stopped
+    raises distributed.PeerLostError. Returns the final TrainState."""
+    maybe_initialize_distributed(distributed)
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     lock = (fileio.exclusive_lock(workdir / WORKDIR_LOCK, f"workdir {workdir} (bodiff train)")
@@ -474,13 +521,15 @@ def _train_and_evaluate(config: ExperimentConfig, workdir: Path, *, loss_fn, ini
     if loss_fn is None:
         optimizer, step_fn, eval_fn = _cached_step_fns(_step_key(config), mesh)
     else:
-        optimizer, step_fn, eval_fn = _build_step_fns(loss_fn, tc, mesh)
+        optimizer, step_fn, eval_fn = _cached_custom_step_fns(loss_fn, _step_key(config).train,
+                                                              mesh)
     init_fn = init_fn or make_init_fn(config)
 
     key_init, key_train, key_eval = jax.random.split(jax.random.key(tc.seed), 3)
     train_split, val_split = splits if splits is not None else _open_splits(config)
     local_batch = tc.batch_size * jax.local_device_count()
-    sampler = train_sampler(config, train_split, local_batch, jax.process_index())
+    sampler = train_sampler(config, train_split, local_batch, jax.process_index(),
+                            jax.process_count())
 
     init = functools.partial(init_train_state, init_fn=init_fn, optimizer=optimizer)
     abstract = jax.eval_shape(init, key_init)
@@ -503,7 +552,9 @@ def _train_and_evaluate(config: ExperimentConfig, workdir: Path, *, loss_fn, ini
     if lead:
         n_params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(abstract.params))
         print(f"[train] {type(config.model).__name__} {n_params:,} parameters; "
-              f"{num_devices} device(s) ({jax.devices()[0].platform}); global batch "
+              f"{num_devices} device(s) ({jax.devices()[0].platform})"
+              + (f" over {jax.process_count()} processes" if jax.process_count() > 1 else "")
+              + "; global batch "
               f"{tc.batch_size * num_devices}; steps {step} -> {tc.num_steps}; compute "
               f"{resolve_compute_dtype(config, jax.devices()[0].platform)}"
               f"{' (auto)' if tc.compute_dtype == 'auto' else ''}", flush=True)
@@ -520,7 +571,9 @@ def _train_and_evaluate(config: ExperimentConfig, workdir: Path, *, loss_fn, ini
         if val_split is not None and tc.val_batches > 0:
             if not val_batches:
                 val = WindowSampler(val_split, window=config.data.window,
-                                    batch_size=local_batch, seed=tc.seed + 1)
+                                    batch_size=local_batch * jax.process_count(),
+                                    seed=tc.seed + 1,
+                                    shard=(jax.process_index(), jax.process_count()))
                 for _ in range(tc.val_batches):
                     x0, sparse = val.next()
                     val_batches.append(shard_batch({"x0": x0, "sparse": sparse}, mesh))
@@ -553,6 +606,7 @@ def _train_and_evaluate(config: ExperimentConfig, workdir: Path, *, loss_fn, ini
 
     def save_snapshot(store, at_step, at_state):
         _save_checked(store, at_step, at_state, config, sampler, restored)
+    multi = jax.process_count() > 1  # the clock's decisions are then process 0's (_agreed)
     total_steps = tc.num_steps if plan is None else plan.total_steps
     warmup_steps = tc.warmup_steps
     schedule = jax.device_put(np.asarray([total_steps, warmup_steps], np.int32), replicated)
@@ -593,9 +647,11 @@ def _train_and_evaluate(config: ExperimentConfig, workdir: Path, *, loss_fn, ini
             out_of_time = False
             if plan is not None:
                 now = time.monotonic()
-                if plan.wants_estimate(now, step):
+                if _agreed((plan.wants_estimate(now, step),), multi)[0]:
                     jax.block_until_ready(metrics)
-                    total_steps, warmup_steps = plan.estimate(time.monotonic(), step)
+                    total_steps, warmup_steps = _agreed(
+                        plan.estimate(time.monotonic(), step), multi)
+                    plan.total_steps, plan.warmup_steps = total_steps, warmup_steps
                     schedule = jax.device_put(
                         np.asarray([total_steps, warmup_steps], np.int32), replicated)
                     bar.total = total_steps
@@ -605,10 +661,10 @@ def _train_and_evaluate(config: ExperimentConfig, workdir: Path, *, loss_fn, ini
                         bar.write(f"[train] {plan.step_s * 1e3:.0f} ms a step{again}: the "
                                   f"budget fits ~{total_steps} steps; lr schedule laid over "
                                   f"{total_steps} steps (warm-up {warmup_steps})")
-                out_of_time = plan.out_of_time(now)
-            if snaps is not None and snaps.due(time.monotonic()):
+                out_of_time = _agreed((plan.out_of_time(now),), multi)[0]
+            if snaps is not None and _agreed((snaps.due(time.monotonic()),), multi)[0]:
                 jax.block_until_ready(metrics)  # the seconds of finished steps
-                seconds = snaps.elapsed(time.monotonic())
+                seconds = _agreed((snaps.elapsed(time.monotonic()),), multi)[0]
                 lr = float(lr_at(tc, step - 1, total_steps, warmup_steps, num_devices))
                 # a mark at or past the budget is the final state: wait for the budget's own
                 # decision (its clock was read a moment earlier) rather than save a step early
@@ -661,13 +717,24 @@ def _train_and_evaluate(config: ExperimentConfig, workdir: Path, *, loss_fn, ini
             _save_checked(store, step, state, config, sampler, restored)
         if snaps is not None and snaps.pending:  # the run ended at or before these marks
             lr = float(lr_at(tc, max(step - 1, 0), total_steps, warmup_steps, num_devices))
-            seconds = snaps.elapsed(time.monotonic())
+            seconds = _agreed((snaps.elapsed(time.monotonic()),), multi)[0]
             spent = 0.0
             for reached in (True, False):
                 marks = [m for m in snaps.pending if (m <= seconds) == reached]
                 spent += snaps.save(marks, step, state, lr, seconds, reached, save_snapshot)
             if plan is not None:  # the summary line's seconds are training seconds
                 plan.pause(spent)
+    except Exception as err:
+        if (jax.process_count() > 1 and not isinstance(err, UserError)
+                and dist_lib.is_peer_failure(err)):
+            raise dist_lib.PeerLostError(
+                f"process {jax.process_index()} of {jax.process_count()}: lost the other "
+                f"training processes near step {step} (one stopped or crashed; its own log "
+                f"says why); "
+                + (f"the checkpoint of step {saved_step} is kept: " if saved_step >= 0
+                   else "no checkpoint was written: ")
+                + " ".join(str(err).split())[:300]) from err
+        raise
     finally:
         if batches is not sampler:
             batches.close()
