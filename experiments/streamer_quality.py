@@ -30,7 +30,7 @@ COLUMNS = ("mpjpe_cm", "mpjre_deg", "jitter_km_s3", "gt_jitter_km_s3", "hand_pe_
 def streamer_predictor(params, config, mode: str):
     """A predictor for evaluate_split that streams the clip through a fresh Streamer."""
     def predict(seq, key):
-        s = Streamer.from_mode(params, config.model, mode, key=key,
+        s = Streamer.for_mode(params, config.model, mode, key=key,
                                diffusion_config=config.diffusion)
         return np.stack([np.asarray(s.push(f)) for f in np.asarray(seq["sparse"])])
     return predict
