@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from bodiff_jax import evaluate as E
-from bodiff_jax import fileio
+from bodiff_jax import fileio, runs
 from bodiff_jax.runs import machine_info
 
 DEFAULT_RUNS = Path("runs") / "experiments"
@@ -46,8 +46,12 @@ def base_parser(name: str, description: str) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog=f"python -m experiments.{name}", description=description,
         formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--data", default=None, metavar="DIR",
-                        help="prepared data directory (default: the bundled synthetic set)")
+    parser.add_argument("--data", default="real", metavar="real|synthetic|DIR",
+                        help="the bundled real-motion set (default), the synthetic set or a "
+                             "prepared data directory")
+    parser.add_argument("--smooth", type=float, default=1.0, metavar="SIGMA",
+                        help="the post-processed rows: a Gaussian filter of SIGMA frames "
+                             "before the tracker fit, the same for every method (default 1)")
     parser.add_argument("--out", default=None, metavar="DIR",
                         help=f"run directory (default: {DEFAULT_RUNS}/{name})")
     parser.add_argument("--budget-s", type=float, default=DEFAULT_BUDGET_S, metavar="S",
@@ -89,7 +93,18 @@ def run_dir(args, name: str) -> Path:
 
 
 def data_dir(args) -> Path:
+    if args.tiny_test and args.data in ("real", "synthetic"):
+        return runs.tiny_synthetic_data()
     return E.resolve_data_dir(args.data, progress=not args.quiet)
+
+
+def evaluate_rows(params, cfg, data: Path, options: E.EvalOptions, *, label: str, args,
+                  extractor=None):
+    """[raw, post-processed] results of one model (the same post-processing for every method:
+    runs.evaluate_raw_and_post with --smooth)."""
+    return runs.evaluate_raw_and_post(params, cfg, data, options, label=label,
+                                      smooth_sigma=args.smooth, extractor=extractor,
+                                      progress=not args.quiet)
 
 
 def eval_options(args, **overrides) -> E.EvalOptions:

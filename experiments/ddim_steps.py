@@ -80,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
         train_info = {"checkpoint": str(step_dir)}
     else:
         model = recipes.bodiffusion_model(size=args.size, tiny_test=args.tiny_test)
-        cfg = recipes.experiment_config(model, name="bodiffusion", data_root=args.data,
+        cfg = recipes.experiment_config(model, name="bodiffusion", data_root=str(data),
                                        budget_s=args.budget_s, size=args.size,
                                        tiny_test=args.tiny_test, batch_size=args.batch_size,
                                        lr=args.lr, seed=args.seed,
@@ -106,8 +106,10 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             seconds = time.monotonic() - t0
             results.append(result)
+            frames = sum(int(s["frames"]) for s in result.per_sequence)
             info[label] = {"sampler": sampler, "steps": steps, "overall": result.overall,
-                           "seconds": round(seconds, 2)}
+                           "seconds": round(seconds, 2), "frames": frames,
+                           "frames_per_s": round(frames / seconds, 1)}
             runs.say(f"[ddim_steps] {label}: MPJPE {result.overall['mpjpe_cm']:.2f} cm, "
                        f"jitter {result.overall['jitter_km_s3']:.2f} km/s^3 "
                        f"({seconds:.1f} s)", args)
@@ -117,10 +119,12 @@ def main(argv: list[str] | None = None) -> int:
     ours = {r.method: r.overall for r in results}
     failed = {k: v["error"] for k, v in info.items() if "error" in v}
     timing = runs.simple_table(
-        ["Sampler, steps", "reverse steps run", "sampling + metrics s"],
+        ["Sampler, steps", "reverse steps run", "sampling + metrics s", "frames/s"],
         [[label, _reverse_steps(v["sampler"], v["steps"]),
-          f"{v['seconds']:.1f}" + (" (failed)" if "error" in v else "")]
+          f"{v['seconds']:.1f}" + (" (failed)" if "error" in v else ""),
+          runs.fmt(v.get("frames_per_s"), 1)]
          for label, v in info.items()])
+    pareto = _pareto_plot(info, out / "pareto.png")
     sections = [
         f"Data: `{data}` (test split, {results[0].overall['num_sequences']} sequences"
         + (f", first {base.max_frames} frames each" if base.max_frames else "") + "); "
@@ -133,6 +137,9 @@ def main(argv: list[str] | None = None) -> int:
         *(["## Failed settings\n", "\n".join(f"- {e}" for e in failed.values())]
           if failed else []),
         "## Time\n", timing,
+        ("frames/s: test frames over the wall time of sampling them and their metrics, the "
+         "first compile of each setting included; the Pareto plot (pareto.png) is MPJPE "
+         "against it.\n" if pareto else ""),
         ("The paper samples with 50 DDIM steps (reported W = 41 protocol-1 result: MPJPE "
          "3.63 cm, Jitter 0.49 km/s^3).\n"),
     ]
@@ -140,6 +147,42 @@ def main(argv: list[str] | None = None) -> int:
                        results={"run": common.describe_run(args, data), "train": train_info,
                                 "options": base, "rows": info})
     return 0
+
+
+def _pareto_plot(info: dict, path) -> bool:
+    """pareto.png: MPJPE against frames/s, one line a sampler through its step counts."""
+    try:
+        from bodiff_jax.viz import require_matplotlib
+
+        require_matplotlib()
+    except Exception:  # noqa: BLE001  the plot is a bonus: keep the table
+        return False
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    from bodiff_jax import fileio
+
+    fig = Figure(figsize=(6, 4.2), dpi=100)
+    FigureCanvasAgg(fig)
+    ax = fig.subplots()
+    for sampler in dict.fromkeys(v["sampler"] for v in info.values()):
+        pts = [(v["frames_per_s"], v["overall"]["mpjpe_cm"], v["steps"]) for v in info.values()
+               if v["sampler"] == sampler and "overall" in v]
+        if not pts:
+            continue
+        xs, ys, ns = zip(*sorted(pts))
+        ax.plot(xs, ys, "o-", label=sampler)
+        for x, y, n in pts:
+            ax.annotate(str(n), (x, y), textcoords="offset points", xytext=(3, 3), fontsize=7)
+    ax.set_xscale("log")
+    ax.set_xlabel("frames/s (log)")
+    ax.set_ylabel("MPJPE [cm]")
+    ax.set_title("Sampling steps: accuracy against speed")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fileio.atomic_write(path, lambda f: fig.savefig(f, format="png"))
+    return True
 
 
 def vars_of(options: E.EvalOptions) -> dict:

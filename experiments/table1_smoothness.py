@@ -36,8 +36,9 @@ from bodiff_jax.published import PUBLISHED_NOTE, PUBLISHED_TABLE1
 from experiments import common
 
 NAME = "table1_smoothness"
-METHODS = ("bodiffusion", "single_frame", "sequence", "large")
-LABELS = {"bodiffusion": "BoDiffusion", **recipes.AVATARPOSER_LABELS}
+METHODS = ("bodiffusion", "single_frame", "sequence", "large", "unet")
+LABELS = {"bodiffusion": "BoDiffusion", **recipes.AVATARPOSER_LABELS,
+          "unet": "BoDiffusion-UNet"}
 
 
 def _parse_checkpoints(items: list[str]) -> dict[str, str]:
@@ -54,6 +55,8 @@ def _parse_checkpoints(items: list[str]) -> dict[str, str]:
 def model_for(key: str, args):
     if key == "bodiffusion":
         return recipes.bodiffusion_model(size=args.size, tiny_test=args.tiny_test)
+    if key == "unet":  # the supplementary's A.5 ablation: the DiT replaced by a UNet
+        return recipes.unet_model(size=args.size, tiny_test=args.tiny_test)
     return recipes.avatarposer_model(key, size=args.size, tiny_test=args.tiny_test)
 
 
@@ -87,23 +90,24 @@ def main(argv: list[str] | None = None) -> int:
             train_info = {"checkpoint": str(step_dir)}
         else:
             cfg = recipes.experiment_config(
-                model_for(key, args), name=key, data_root=args.data, budget_s=args.budget_s,
+                model_for(key, args), name=key, data_root=str(data), budget_s=args.budget_s,
                 size=args.size, tiny_test=args.tiny_test, batch_size=args.batch_size,
                 lr=args.lr, seed=args.seed,
                 train_steps=args.train_steps)
             params, cfg, train_info = runs.train_or_load(cfg, out / key, retrain=args.retrain,
                                                            label=label,
                                                            progress=not args.quiet)
-        result = runs.evaluate_model(params, cfg, data, options, method=label,
-                                       extractor=extractor, progress=not args.quiet)
-        write_results(out / key / "eval", [result], title=f"{label} on test",
-                        meta={"data": str(data), "options": options})
+        raw, post = common.evaluate_rows(params, cfg, data, options, label=label, args=args,
+                                         extractor=extractor)
+        write_results(out / key / "eval", [raw, post], title=f"{label} on test",
+                      meta={"data": str(data), "options": options})
         train_info["params"] = models.count_params(params)
-        results.append(result)
-        info[label] = {"overall": result.overall, "train": train_info,
+        results += [raw, post]
+        info[label] = {"overall": raw.overall, "post": post.overall, "train": train_info,
                        "model": type(cfg.model).__name__, "model_config": cfg.model}
 
-    ours = {r.method: r.overall for r in results}
+    ours = {r.method: r.overall for r in results if r.method.endswith("(raw)")}
+    ours_post = {r.method: r.overall for r in results if not r.method.endswith("(raw)")}
     training = runs.simple_table(
         ["Method", "parameters", "train steps", "train s", "final loss"],
         [[label, f"{v['train']['params']:,}", v["train"].get("steps", "-"),
@@ -115,8 +119,11 @@ def main(argv: list[str] | None = None) -> int:
         + (f", first {options.max_frames} frames each" if options.max_frames else "") + "); "
         f"BoDiffusion sampler {options.sampler}, {options.steps} steps; sizes: {args.size}"
         + (" (TINY TEST: numbers mean nothing)" if args.tiny_test else "") + ".\n",
-        "## Ours\n", metrics_markdown(ours, TABLE1_COLUMNS),
-        "## Ours, every metric\n", metrics_markdown(ours, ALL_COLUMNS),
+        "## Ours, raw\n", metrics_markdown(ours, TABLE1_COLUMNS),
+        f"## Ours, the same post-processing for every method "
+        f"({runs.post_processing_label(args.smooth)})\n",
+        metrics_markdown(ours_post, TABLE1_COLUMNS),
+        "## Ours, every metric\n", metrics_markdown({**ours, **ours_post}, ALL_COLUMNS),
         "## Training\n", training,
         "## Published (seed supplementary Table 1, protocol 1 on AMASS)\n",
         runs.published_markdown(PUBLISHED_TABLE1, TABLE1_COLUMNS),

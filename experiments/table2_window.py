@@ -56,7 +56,7 @@ def main(argv: list[str] | None = None) -> int:
     for w in windows:
         label = f"W = {w}"
         model = recipes.bodiffusion_model(size=args.size, window=w, tiny_test=args.tiny_test)
-        cfg = recipes.experiment_config(model, name=f"bodiffusion_w{w}", data_root=args.data,
+        cfg = recipes.experiment_config(model, name=f"bodiffusion_w{w}", data_root=str(data),
                                        budget_s=args.budget_s, size=args.size,
                                        tiny_test=args.tiny_test, batch_size=args.batch_size,
                                        lr=args.lr, seed=args.seed,
@@ -64,16 +64,18 @@ def main(argv: list[str] | None = None) -> int:
         params, cfg, train_info = runs.train_or_load(cfg, out / f"w{w}", retrain=args.retrain,
                                                        label=f"BoDiffusion {label}",
                                                        progress=not args.quiet)
-        result = runs.evaluate_model(params, cfg, data, options, method=label,
-                                       extractor=extractor, progress=not args.quiet)
-        write_results(out / f"w{w}" / "eval", [result], title=f"BoDiffusion {label}",
-                        meta={"data": str(data), "options": options, "window": w})
+        raw, post = common.evaluate_rows(params, cfg, data, options, label=label, args=args,
+                                         extractor=extractor)
+        write_results(out / f"w{w}" / "eval", [raw, post], title=f"BoDiffusion {label}",
+                      meta={"data": str(data), "options": options, "window": w})
         train_info["params"] = models.count_params(params)
-        results.append(result)
-        info[label] = {"window": w, "stride": default_stride(w), "overall": result.overall,
-                       "train": train_info, "model_config": cfg.model}
+        results += [raw, post]
+        info[label] = {"window": w, "stride": default_stride(w), "overall": raw.overall,
+                       "post": post.overall, "train": train_info, "model_config": cfg.model}
 
-    ours = {r.method: r.overall for r in results}
+    ours = {r.method.removesuffix(" (raw)"): r.overall for r in results
+            if r.method.endswith("(raw)")}
+    ours_post = {r.method: r.overall for r in results if not r.method.endswith("(raw)")}
     published = {f"W = {w}": v for w, v in PUBLISHED_TABLE2.items()}
     training = runs.simple_table(
         ["Window", "stride", "train steps", "train s", "final loss"],
@@ -84,7 +86,9 @@ def main(argv: list[str] | None = None) -> int:
         + (f", first {options.max_frames} frames each" if options.max_frames else "") + "); "
         f"sampler {options.sampler}, {options.steps} steps; sizes: {args.size}"
         + (" (TINY TEST: numbers mean nothing)" if args.tiny_test else "") + ".\n",
-        "## Ours\n", metrics_markdown(ours, TABLE1_COLUMNS, method_header="Window"),
+        "## Ours, raw\n", metrics_markdown(ours, TABLE1_COLUMNS, method_header="Window"),
+        f"## Ours, post-processed ({runs.post_processing_label(args.smooth)})\n",
+        metrics_markdown(ours_post, TABLE1_COLUMNS, method_header="Window"),
         "## Training\n", training,
         "## Published (seed supplementary Table 2, protocol 1 on AMASS)\n",
         runs.published_markdown(published, COLUMNS, header="Window"),

@@ -50,11 +50,15 @@ def test_experiment_runs_tiny(name, data, tmp_path, monkeypatch, capsys):
     assert table.startswith("# ") and table in capsys.readouterr().out
     if name == "table1_smoothness":
         assert set(results["methods"]) == {"BoDiffusion", "AvatarPoser, single frames"}
+        # raw rows and rows with the same post-processing for every method
+        assert "| BoDiffusion (raw) |" in table and "| AvatarPoser, single frames (+ " in table
         assert "FID (bodiff extractor)" in table and "FID (paper)" in table
     elif name == "table2_window":
         assert set(results["windows"]) == {"W = 1", "W = 41"}
     elif name == "ddim_steps":
         assert set(results["rows"]) == {"official 2", "ddim 2", "ddpm 2"}
+        assert all(r["frames_per_s"] > 0 for r in results["rows"].values())
+        assert (out / "pareto.png").is_file()
     elif name == "speed":
         assert all(m["forward"]["min_s"] > 0 for m in results["models"].values())
     elif name == "model_size":

@@ -15,6 +15,7 @@ from bodiff_jax.config import DataConfig, ExperimentConfig, TrainConfig
 from bodiff_jax.data.augment import AugmentConfig
 from bodiff_jax.diffusion.schedule import DiffusionConfig
 from bodiff_jax.models import AvatarPoserConfig, DiTConfig
+from bodiff_jax.models.unet import UNetConfig
 
 __all__ = [
     "AVATARPOSER_LABELS",
@@ -67,6 +68,17 @@ def bodiffusion_model(*, size: str = "cpu", window: int = 41, tiny_test: bool = 
     if size == "paper":
         return dataclasses.replace(DiTConfig.official(), window=window)
     return DiTConfig(width=CPU_DIT_WIDTH, depth=2, heads=4, window=window, learn_sigma=False)
+
+
+def unet_model(*, size: str = "cpu", window: int = 41, tiny_test: bool = False):
+    """UNet denoiser config (the BoDiffusion-UNet ablation): paper size UNetConfig() (21.7 M
+    parameters, like the official DiT), the CPU size with base 12 channels (0.78 M beside the
+    CPU DiT's 0.85 M), x0 prediction without learned variance as the CPU DiT."""
+    if size == "paper":
+        return UNetConfig(window=window)
+    base = 8 if tiny_test else 12
+    return UNetConfig(window=window, base_channels=base, norm_groups=4,
+                      num_head_channels=base, learn_sigma=False)
 
 
 AVATARPOSER_VARIANTS = ("single_frame", "sequence", "large")
