@@ -45,6 +45,7 @@ import jax
 import numpy as np
 
 from bodiff_jax import checkpoint as ckpt_lib
+from bodiff_jax.batch_inference import predict_sequences
 from bodiff_jax import config as config_lib
 from bodiff_jax import convert, fid, models, skeleton
 from bodiff_jax import metrics as metrics_lib
@@ -59,6 +60,7 @@ from bodiff_jax.placement import place_prediction
 
 __all__ = [
     "EvalOptions",
+    "ModelPredictor",
     "cache_dir",
     "check_body_model",
     "evaluate_checkpoint",
@@ -90,6 +92,9 @@ class EvalOptions:
       fid_window / fid_stride: the windows compared; fid_max_train_windows: subsample of the
       training split the extractor sees.
     seed: sampling key (sequence i uses fold_in(key(seed), i)).
+    batched: predict `batch_sequences` sequences at a time through a predictor's
+      `predict_many` (make_predictor's has one; the same metrics up to float32 rounding);
+      False: one `predict` call a sequence.
     """
 
     steps: int = 50
@@ -106,8 +111,13 @@ class EvalOptions:
     fid_stride: int = 10
     fid_max_train_windows: int = 4000
     seed: int = 0
+    batched: bool = True
+    batch_sequences: int = 64
 
     def __post_init__(self):
+        if self.batch_sequences < 1:
+            raise ValueError(f"EvalOptions.batch_sequences must be >= 1, got "
+                             f"{self.batch_sequences}")
         if self.steps < 1:
             raise ValueError(f"EvalOptions.steps must be >= 1, got {self.steps}")
         if self.stride is not None and self.stride < 1:
@@ -137,19 +147,39 @@ class EvalOptions:
 Predictor = Callable[[Mapping[str, Any], jax.Array], Any]  # (sequence dict, key) -> (T, 22, 6)
 
 
+@dataclasses.dataclass(frozen=True)
+class ModelPredictor:
+    """`make_predictor`'s predictor: called with (sequence dict, key) it predicts one sequence
+    (`inference.predict_sequence`); `predict_many(seqs, keys)` predicts several at once
+    (`batch_inference.predict_sequences`: few compiled programs, windows of several sequences
+    in one network call, spread over `devices`, default jax.local_devices()). Both read only
+    the sequences' "sparse" field and give the same result up to float32 rounding."""
+
+    params: Any
+    config: Any
+    options: EvalOptions
+    rest_offsets: Any = None
+    devices: Any = None
+
+    def _kwargs(self) -> dict[str, Any]:
+        o = self.options
+        return {"steps": o.steps, "stride": o.stride, "sampler": o.sampler,
+                "ik_steps": o.ik_steps, "rest_offsets": self.rest_offsets,
+                "fit_trackers": o.fit_trackers, "smooth_sigma": o.smooth_sigma}
+
+    def __call__(self, seq, key):
+        return predict_sequence(self.params, self.config, seq["sparse"], key, **self._kwargs())
+
+    def predict_many(self, seqs: Sequence[Mapping[str, Any]], keys: Sequence[jax.Array]):
+        return predict_sequences(self.params, self.config, [s["sparse"] for s in seqs], keys,
+                                 devices=self.devices, **self._kwargs())
+
+
 def make_predictor(params, config, options: EvalOptions = EvalOptions(), *,
-                   rest_offsets=None) -> Predictor:
-    """A predictor for `evaluate_split`: (sequence dict, key) -> (T, 22, 6); it reads only
-    the sequence's "sparse" field."""
-
-    def predict(seq, key):
-        return predict_sequence(params, config, seq["sparse"], key, steps=options.steps,
-                                stride=options.stride, sampler=options.sampler,
-                                ik_steps=options.ik_steps, rest_offsets=rest_offsets,
-                                fit_trackers=options.fit_trackers,
-                                smooth_sigma=options.smooth_sigma)
-
-    return predict
+                   rest_offsets=None, devices=None) -> Predictor:
+    """A predictor for `evaluate_split`: (sequence dict, key) -> (T, 22, 6), with a batched
+    `predict_many` (ModelPredictor); it reads only the sequence's "sparse" field."""
+    return ModelPredictor(params, config, options, rest_offsets, devices)
 
 
 def load_model(checkpoint: str | os.PathLike, *, use_ema: bool = True):
@@ -275,6 +305,11 @@ def check_body_model(split, body_model) -> str | None:
     return None
 
 
+def _cropped(raw: Mapping[str, Any], max_frames: int | None) -> dict[str, Any]:
+    stop = len(raw["sparse"]) if max_frames is None else max_frames
+    return {k: (np.asarray(v[:stop]) if hasattr(v, "shape") else v) for k, v in raw.items()}
+
+
 def evaluate_split(
     predict: Predictor,
     split,
@@ -313,17 +348,40 @@ def evaluate_split(
     t0 = time.monotonic()
     bar = tqdm(range(count), desc=f"evaluate {method}", disable=not progress,
                file=sys.stderr, dynamic_ncols=True, mininterval=1.0, unit="seq")
-    for i in bar:
-        raw = split.sequence(i)
-        name = str(raw.get("name", f"seq_{i:04d}"))
-        stop = len(raw["sparse"]) if options.max_frames is None else options.max_frames
-        seq = {k: (np.asarray(v[:stop]) if hasattr(v, "shape") else v) for k, v in raw.items()}
+    many = getattr(predict, "predict_many", None) if options.batched else None
+    block = options.batch_sequences if many is not None else 1
+    ready: list[tuple[int, dict[str, Any], np.ndarray]] = []
+
+    def predicted(i):  # (i, seq, pred6d) of the next sequences, `block` predicted at a time
+        seq = _cropped(split.sequence(i), options.max_frames)
+        name = str(seq.get("name", f"seq_{i:04d}"))
         frames = int(seq["sparse"].shape[0])
         if frames < metrics_lib.MIN_FRAMES:
             _say(f"[eval] {name}: {frames} frames, skipped (the jitter needs "
                  f"{metrics_lib.MIN_FRAMES})", progress)
+            return None
+        if many is None:
+            return seq, predict(seq, jax.random.fold_in(key, i))
+        if not ready:  # predict this sequence and the next block - 1 together
+            todo = []
+            for j in range(i, min(count, i + block)):
+                sj = seq if j == i else _cropped(split.sequence(j), options.max_frames)
+                if int(sj["sparse"].shape[0]) >= metrics_lib.MIN_FRAMES:
+                    todo.append((j, sj))
+            outs = many([s for _, s in todo], [jax.random.fold_in(key, j) for j, _ in todo])
+            ready.extend((j, s, o) for (j, s), o in zip(todo, outs))
+        j, s, out = ready.pop(0)
+        assert j == i, (j, i)
+        return s, out
+
+    for i in bar:
+        got = predicted(i)
+        if got is None:
             continue
-        pred6d = np.asarray(predict(seq, jax.random.fold_in(key, i)), np.float32)
+        seq, pred = got
+        name = str(seq.get("name", f"seq_{i:04d}"))
+        frames = int(seq["sparse"].shape[0])
+        pred6d = np.asarray(pred, np.float32)
         if pred6d.shape != (frames, 22, 6):
             raise ValueError(f"{method}: prediction for {name} has shape {pred6d.shape}, "
                              f"expected ({frames}, 22, 6)")

@@ -120,12 +120,18 @@ def fit_frames(local_6d, sparse, offsets, opts: TrackerFit):
         _, delta = jax.lax.scan(frame, d0, (rot, tracked_pos))
         rot = jax.vmap(_posed)(rot, delta.reshape(rot.shape[0], len(FIT_JOINTS), 3))
     if opts.orient:
-        glob, _ = kinematics.forward_kinematics(rot, offsets)
-        parents = jnp.stack([glob[:, _NECK], glob[:, _WRIST_PARENTS[0]],
-                             glob[:, _WRIST_PARENTS[1]]], axis=1)  # (T, 3, 3, 3)
-        local = jnp.swapaxes(parents, -1, -2) @ tracked_rot  # parent^T @ tracked global
-        rot = rot.at[:, np.asarray(skeleton.TRACKED_JOINTS)].set(local)
+        rot = _orient(rot, tracked_rot, offsets)
     return rotations.matrix_to_sixd(rot)
+
+
+def _orient(rot, tracked_rot, offsets):
+    """Local rotations (T, 22, 3, 3) with the head and wrists set so that their global
+    rotations are the tracked ones (T, 3, 3, 3)."""
+    glob, _ = kinematics.forward_kinematics(rot, offsets)
+    parents = jnp.stack([glob[:, _NECK], glob[:, _WRIST_PARENTS[0]],
+                         glob[:, _WRIST_PARENTS[1]]], axis=1)  # (T, 3, 3, 3)
+    local = jnp.swapaxes(parents, -1, -2) @ tracked_rot  # parent^T @ tracked global
+    return rot.at[:, np.asarray(skeleton.TRACKED_JOINTS)].set(local)
 
 
 def _bucket(n: int) -> int:
@@ -134,6 +140,25 @@ def _bucket(n: int) -> int:
         return n
     shift = n.bit_length() - 4
     return -(-n >> shift) << shift
+
+
+def _check(local_6d, sparse):
+    """(local_6d (T, 22, 6) float32, sparse (T, 54) float32) checked, or a ValueError."""
+    local_6d = np.asarray(local_6d, np.float32)
+    if local_6d.ndim != 3 or local_6d.shape[1:] != (skeleton.NUM_JOINTS, 6):
+        raise ValueError(f"local_6d must have shape (T, 22, 6), got {local_6d.shape}")
+    sparse = tracking.check_sparse(sparse, where="fit_to_trackers(sparse)",
+                                   frames=local_6d.shape[0])
+    return local_6d, sparse
+
+
+def _offsets(rest_offsets) -> np.ndarray:
+    """(22, 3) float32 rest offsets (None: the SMPL default skeleton), or a ValueError."""
+    offsets = np.asarray(skeleton.default_rest_offsets() if rest_offsets is None
+                         else rest_offsets, np.float32)
+    if offsets.shape != (skeleton.NUM_JOINTS, 3):
+        raise ValueError(f"rest_offsets must have shape (22, 3), got {offsets.shape}")
+    return offsets
 
 
 def fit_to_trackers(local_6d, sparse, rest_offsets=None, *,
@@ -145,15 +170,8 @@ def fit_to_trackers(local_6d, sparse, rest_offsets=None, *,
     local_6d: (T, 22, 6) predicted local rotations (root first); sparse: (T, 54) the signal
     they were predicted from; rest_offsets: (22, 3) (default: the SMPL default skeleton).
     """
-    local_6d = np.asarray(local_6d, np.float32)
-    if local_6d.ndim != 3 or local_6d.shape[1:] != (skeleton.NUM_JOINTS, 6):
-        raise ValueError(f"local_6d must have shape (T, 22, 6), got {local_6d.shape}")
-    sparse = tracking.check_sparse(sparse, where="fit_to_trackers(sparse)",
-                                   frames=local_6d.shape[0])
-    offsets = np.asarray(skeleton.default_rest_offsets() if rest_offsets is None
-                         else rest_offsets, np.float32)
-    if offsets.shape != (skeleton.NUM_JOINTS, 3):
-        raise ValueError(f"rest_offsets must have shape (22, 3), got {offsets.shape}")
+    local_6d, sparse = _check(local_6d, sparse)
+    offsets = _offsets(rest_offsets)
     t = local_6d.shape[0]
     size = _bucket(t)
     idx = np.minimum(np.arange(size), t - 1)  # pad by repeating the last frame

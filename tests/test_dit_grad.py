@@ -175,3 +175,75 @@ def test_dit_gradient_with_written_vjps_equals_plain_autodiff(monkeypatch):
         scale = float(jnp.max(jnp.abs(a))) + 1e-12
         np.testing.assert_allclose(np.asarray(b) / scale, np.asarray(a) / scale, atol=2e-5,
                                    err_msg=jax.tree_util.keystr(path))
+
+
+FLOAT64_SCRIPT = r"""
+import json
+import jax
+jax.config.update("jax_enable_x64", True)
+import jax.numpy as jnp
+import numpy as np
+from bodiff_jax.models import DiTConfig, denoise, dit, init_params
+from bodiff_jax.models.layers import layer_norm, modulate, norm_modulate
+
+rng = np.random.default_rng(0)
+r = lambda *s: jnp.asarray(rng.normal(size=s), jnp.float64)
+out = {}
+
+def rel(a, b):
+    return float(jnp.max(jnp.abs(a - b)) / (jnp.max(jnp.abs(b)) + 1e-300))
+
+def check(name, fn, ref, args):
+    y, vjp = jax.vjp(fn, *args)
+    y0, vjp0 = jax.vjp(ref, *args)
+    cot = r(*y.shape)
+    grads = [(g.dtype.name, rel(g, h)) for g, h in zip(vjp(cot), vjp0(cot))]
+    out[name] = {"dtype": y.dtype.name, "value": rel(y, y0), "grads": grads}
+
+plain_nm = lambda x, s, c, eps=1e-6: modulate(layer_norm(x, eps), s, c)
+check("norm_modulate", norm_modulate, plain_nm, (r(3, 5, 16), r(3, 1, 16), r(1, 1, 16)))
+check("embed_tokens", dit.embed_tokens, dit.embed_tokens.fun,
+      (r(2, 5, 4, 3), r(2, 5, 3, 5), r(3, 4), r(4 * 8, 16), r(16)))
+check("project_out", dit.project_out, dit.project_out.fun,
+      (r(2, 5, 16), r(16, 4 * 7), r(4 * 7), r(7, 6), r(6)))
+
+cfg = DiTConfig(width=32, depth=2, heads=4, window=9, final_layer="adaln")
+params = jax.tree.map(lambda a: a.astype(jnp.float64), init_params(jax.random.key(1), cfg))
+x_t, sparse, wts = r(3, 9, 22, 6), r(3, 9, 54), r(3, 9, 22, 12)
+t = jnp.asarray([5, 500, 999])
+loss = lambda p: jnp.sum(wts * denoise(p, cfg, x_t, t, sparse))
+dit.SCAN_MIN_DEPTH = 1  # the block stack through run_blocks' written VJP as well
+v1, g1 = jax.value_and_grad(loss)(params)
+dit.SCAN_MIN_DEPTH = 10**9
+dit.norm_modulate, dit.embed_tokens = plain_nm, dit.embed_tokens.fun
+dit.project_out = dit.project_out.fun
+v0, g0 = jax.value_and_grad(loss)(params)
+out["dit"] = {"dtype": sorted({g.dtype.name for g in jax.tree.leaves(g1)}),
+              "value": float(abs(v1 - v0) / abs(v0)),
+              "grads": max(rel(b, a) for a, b in zip(jax.tree.leaves(g0), jax.tree.leaves(g1)))}
+print("RESULT" + json.dumps(out))
+"""
+
+
+def test_written_vjps_are_exact_in_float64():
+    """With float64 inputs every written backward (norm_modulate, embed_tokens, project_out,
+    run_blocks) computes in float64: its cotangents and the whole DiT's parameter gradients
+    equal plain autodiff's to 1e-10 relative (a float32 step anywhere would leave ~1e-7; the
+    written and autodiff formulas only differ in float64 summation order, ~1e-15)."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[1]
+    proc = subprocess.run([sys.executable, "-c", FLOAT64_SCRIPT], cwd=repo, capture_output=True,
+                          text=True, timeout=300, check=False)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    res = json.loads(next(ln for ln in proc.stdout.splitlines()
+                          if ln.startswith("RESULT")).removeprefix("RESULT"))
+    for name in ("norm_modulate", "embed_tokens", "project_out"):
+        assert res[name]["dtype"] == "float64" and res[name]["value"] < 1e-10, name
+        for dtype, err in res[name]["grads"]:
+            assert dtype == "float64" and err < 1e-10, (name, res[name]["grads"])
+    assert res["dit"]["dtype"] == ["float64"]
+    assert res["dit"]["value"] < 1e-10 and res["dit"]["grads"] < 1e-10, res["dit"]

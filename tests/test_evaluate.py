@@ -6,6 +6,7 @@ and training config (so the compiled train step and sampler are shared with test
 test_experiments.py when they run in the same process), 2 sampling steps, 60-frame clips.
 """
 
+import dataclasses
 import json
 
 import jax
@@ -19,6 +20,7 @@ from bodiff_jax.data.prepare import prepare_dataset
 from bodiff_jax.data.splits import open_split
 from bodiff_jax.eval_report import EvalResult, write_results
 from bodiff_jax.inference import default_stride, predict_sequence
+from bodiff_jax.metrics import METRIC_KEYS
 from bodiff_jax.placement import place_prediction
 
 TINY = E.EvalOptions(steps=2, max_sequences=1, max_frames=60, fid=False)
@@ -211,3 +213,40 @@ def test_results_markdown_and_atomic_json(tmp_path):
     text = md.read_text()
     assert "| a | 10 |" in text and "Jitter [km/s^3]" in text
     assert not list(tmp_path.glob(".*.tmp"))  # no temporaries left
+
+
+class _CroppedSplit:
+    """The test split's sequences cut to several lengths (one shorter than a window)."""
+
+    def __init__(self, split, lengths):
+        self.split, self.lengths = split, lengths
+
+    def __len__(self):
+        return len(self.lengths)
+
+    def sequence(self, i):
+        raw = self.split.sequence(i % len(self.split))
+        n = self.lengths[i]
+        return {**{k: v[:n] for k, v in raw.items() if hasattr(v, "shape")},
+                "name": f"cut_{i}_{n}"}
+
+
+def test_batched_evaluation_matches_the_per_sequence_path(checkpoint, data):
+    # a trained tiny model, smoothing and the tracker fit on, five lengths in 2 batches
+    params, cfg, _ = E.load_model(checkpoint)
+    split = _CroppedSplit(open_split(data, "test"), [30, 89, 96, 61, 90])
+    base = E.EvalOptions(steps=2, fid=False, fit_trackers=True, smooth_sigma=1.0,
+                         batch_sequences=3)
+    results = [E.evaluate_split(E.make_predictor(params, cfg, opts), split, options=opts,
+                                progress=False)
+               for opts in (dataclasses.replace(base, batched=False), base)]
+    one, many = results
+    assert [r["frames"] for r in many.per_sequence] == split.lengths
+    # the same noise, windows and fits: only float32 rounding of GEMMs and 24 x 24 solves of
+    # other batch sizes differs (measured: poses within 5e-7), far below 1e-6 cm / deg
+    for a, b in zip(one.per_sequence, many.per_sequence, strict=True):
+        assert a["name"] == b["name"]
+        for k in METRIC_KEYS:
+            assert abs(a[k] - b[k]) <= 1e-6 * max(1.0, abs(a[k])), (a["name"], k)
+    for k in METRIC_KEYS:
+        assert abs(one.overall[k] - many.overall[k]) <= 1e-6 * max(1.0, abs(one.overall[k])), k

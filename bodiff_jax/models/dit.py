@@ -270,8 +270,10 @@ def block_forward(p: dict[str, jax.Array], x: jax.Array, mod: jax.Array, heads: 
 
 def _mm(x: jax.Array, kernel: jax.Array) -> jax.Array:
     """x @ kernel with x cast to the kernel's dtype (bfloat16 kernels: mixed-precision
-    training), accumulated and returned in float32; a plain f32 matmul for f32 kernels."""
-    return jnp.dot(x.astype(kernel.dtype), kernel, preferred_element_type=jnp.float32)
+    training), accumulated and returned in float32; a plain matmul in the kernel's dtype for
+    float32 and float64 kernels (a float32 accumulator would round float64 gradients)."""
+    acc = jnp.promote_types(kernel.dtype, jnp.float32)
+    return jnp.dot(x.astype(kernel.dtype), kernel, preferred_element_type=acc)
 
 
 # ------------------------------------------------------------------------------------------
