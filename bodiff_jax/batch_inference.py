@@ -36,7 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bodiff_jax import models, rotations, tracking
+from bodiff_jax import kinematics, models, rotations, skeleton, tracking
 from bodiff_jax import inference as inf
 from bodiff_jax import tracker_fit as tf
 from bodiff_jax.diffusion import sampler as sampler_lib
@@ -48,6 +48,7 @@ from bodiff_jax.window_plan import (_largest_divisor_at_most, bucket_windows,
 __all__ = ["fit_to_trackers_many", "pack_windows", "predict_sequences", "sample_sequences",
            "smooth_many"]
 
+skeleton_parents = np.asarray(skeleton.SMPL_PARENTS)
 FIT_CHUNK = 256  # frames per tracker-fit call
 FIT_GROUP = 16  # sequences vmapped together in the tracker fit
 
@@ -211,17 +212,60 @@ def smooth_many(seqs: Sequence[np.ndarray], sigma: float, *, devices=None) -> li
 # --------------------------------------------------------------------------- tracker fit
 
 
+# The upper chain below spine2 (joint 6): every joint whose position the fit's residual reads
+# (head 15, wrists 20 / 21) or whose rotation it corrects (FIT_JOINTS), by tree level.
+_SPINE2, _LEVELS = 6, ((9,), (12, 13, 14), (15, 16, 17), (18, 19), (20, 21))
+_FIT_INDEX = {j: k for k, j in enumerate(tf.FIT_JOINTS)}
+
+
+def _chain_residual(delta_flat, rot, base, offsets, tracked_pos, opts):
+    """tracker_fit._residual of one frame, with the forward kinematics of the joints the
+    correction cannot move (pelvis .. spine2: `base` = their global rotation and position of
+    spine2) done once a frame instead of in every Gauss-Newton iteration and tangent; the
+    same products in the same order for the joints it can move."""
+    r6, p6 = base
+    corr = rot[np.asarray(tf.FIT_JOINTS)] @ rotations.axis_angle_to_matrix(
+        delta_flat.reshape(len(tf.FIT_JOINTS), 3))  # corrected local rotations (8, 3, 3)
+    glob, pos = {_SPINE2: r6}, {_SPINE2: p6}
+    for level in _LEVELS:
+        for j in level:
+            parent = int(skeleton_parents[j])
+            pos[j] = pos[parent] + (glob[parent] @ offsets[j][:, None])[:, 0]
+            if j in _FIT_INDEX:
+                glob[j] = glob[parent] @ corr[_FIT_INDEX[j]]
+    head = pos[15]
+    wrists = jnp.stack([pos[20] - head + tracked_pos[0], pos[21] - head + tracked_pos[0]])
+    err = (wrists - tracked_pos[1:]).reshape(-1) / opts.pos_scale
+    return jnp.concatenate([err, delta_flat / opts.prior_scale])
+
+
+def _gauss_newton_chain(d, rot, base, offsets, tracked_pos, opts):
+    n = d.shape[0]
+
+    def step(d, _):
+        r = _chain_residual(d, rot, base, offsets, tracked_pos, opts)
+        jac = jax.jacfwd(_chain_residual)(d, rot, base, offsets, tracked_pos, opts)
+        d = d - jnp.linalg.solve(jac.T @ jac + 1e-6 * jnp.eye(n, dtype=d.dtype), jac.T @ r)
+        return d, None
+
+    d, _ = jax.lax.scan(step, d, None, length=opts.steps)
+    return d
+
+
 def _fit_chunk_one(local_6d, sparse, offsets, d0, opts: tf.TrackerFit):
     """fit_frames on one chunk of one sequence, started from correction d0; (out, last d)."""
     rot = rotations.sixd_to_matrix(local_6d)
     tracked_rot, tracked_pos = tf._tracked(sparse)
     d_last = d0
     if opts.steps:
+        glob, pos = kinematics.forward_kinematics(rot, offsets)  # the fixed part, once
+        base = (glob[:, _SPINE2], pos[:, _SPINE2])
+
         def frame(d_prev, xs):
-            d = tf._gauss_newton(d_prev, xs[0], offsets, xs[1], opts)
+            d = _gauss_newton_chain(d_prev, xs[0], xs[1], offsets, xs[2], opts)
             return d, d
 
-        d_last, delta = jax.lax.scan(frame, d0, (rot, tracked_pos))
+        d_last, delta = jax.lax.scan(frame, d0, (rot, base, tracked_pos))
         rot = jax.vmap(tf._posed)(rot, delta.reshape(rot.shape[0], len(tf.FIT_JOINTS), 3))
     if opts.orient:
         rot = tf._orient(rot, tracked_rot, offsets)
