@@ -122,8 +122,8 @@ class EvalOptions:
             raise ValueError(f"EvalOptions.steps must be >= 1, got {self.steps}")
         if self.stride is not None and self.stride < 1:
             raise ValueError(f"EvalOptions.stride must be >= 1 or None, got {self.stride}")
-        if self.sampler not in ("official", "ddim", "ddpm"):
-            raise ValueError(f"EvalOptions.sampler must be official|ddim|ddpm, got "
+        if self.sampler not in ("official", "ddim", "ddpm", "dpmpp2m"):
+            raise ValueError(f"EvalOptions.sampler must be official|ddim|ddpm|dpmpp2m, got "
                              f"{self.sampler!r}")
         for name in ("max_sequences", "max_frames"):
             value = getattr(self, name)

@@ -161,7 +161,8 @@ def sampling_options(*, steps: int = 50, stride: bool = True) -> argparse.Argume
                    help="respaced diffusion steps")
     g.add_argument("--sampler", choices=SAMPLERS, default=SAMPLERS[0],
                    help="reverse process: official (ancestral posterior mean, the official "
-                        "test script's), ddim, ddpm")
+                        "test script's), ddim, ddpm, dpmpp2m (DPM-Solver++(2M): "
+                        "second order, deterministic)")
     if stride:
         g.add_argument("--stride", type=int, default=None, metavar="N",
                        help="frames between window starts (default 20 at W = 41, else W // 2)")

@@ -22,6 +22,14 @@ Step rules (`rule`), each a pure function of one chunk of windows:
 - "ddim": improved-diffusion's ddim_sample: eps re-derived from the (clipped) x0,
   x_{t-1} = sqrt(abar_{t-1}) x0 + sqrt(1 - abar_{t-1} - sigma^2) eps + sigma z,
   sigma = eta sqrt((1 - abar_{t-1}) / (1 - abar_t)) sqrt(1 - abar_t / abar_{t-1}).
+- "dpmpp2m": DPM-Solver++(2M) (Lu et al. 2022, the multistep second-order solver of the
+  diffusion ODE in data prediction), deterministic. The windows' (clipped) x0 predictions are
+  fused per frame, then with alpha = sqrt(abar), sigma = sqrt(1 - abar), lambda =
+  log(alpha / sigma) and h = lambda_{t-1} - lambda_t:
+      x_{t-1} = (sigma_{t-1} / sigma_t) x_t - alpha_{t-1} expm1(-h) D,
+      D = x0_t (first and last step), else (1 + 1/(2r)) x0_t - x0_prev / (2r), r = h_prev / h;
+  the first-order step is exactly DDIM's (eta 0), the last one lands on x0_t. For eps or x0
+  networks alike (x0 comes from p_mean_variance).
 
 `fusion="end"` is the paper's alternative: every window runs its own chain (its own state,
 its own noise) and the windows' final samples are averaged once at the end.
@@ -48,7 +56,7 @@ from bodiff_jax.diffusion.gaussian import (
 )
 from bodiff_jax.diffusion.schedule import Schedule
 
-SAMPLERS = ("official", "ddim", "ddpm")
+SAMPLERS = ("official", "ddim", "ddpm", "dpmpp2m")
 FUSIONS = ("step", "end")
 OFFICIAL_NOISE_OFFSET = 50  # the literal of the official script: noise iff idx <= len(indices) - 50
 ModelFn = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
@@ -80,7 +88,7 @@ def num_reverse_steps(sampler: str, steps: int) -> int:
 class StepOptions:
     """Static options of one sampler run (hashable: a jit static argument)."""
 
-    rule: str = "official"  # "official" | "ddim" | "ddpm"
+    rule: str = "official"  # "official" | "ddim" | "ddpm" | "dpmpp2m"
     num_reverse: int = 49  # reverse steps, respaced indices num_reverse - 1 .. 0
     eta: float = 0.0  # DDIM only
     clip_x0: bool = True
@@ -112,7 +120,7 @@ class StepOptions:
             return self.num_reverse - OFFICIAL_NOISE_OFFSET >= 0
         if self.rule == "ddim":
             return self.eta > 0
-        return True
+        return self.rule == "ddpm"
 
 
 def step_proposal(sched: Schedule, x_w: jax.Array, i: jax.Array, out: jax.Array, opts: StepOptions):
@@ -198,6 +206,9 @@ def sample_fused(
     counts (T_pad,) real windows covering each frame; key for the step noise.
     Returns x_0 (T_pad, J, C); frames covered by no real window come back as 0.
     """
+    if opts.rule == "dpmpp2m":
+        return sample_fused_dpmpp2m(model_fn, sched, x_init, sparse, starts, weights, counts,
+                                    opts)
     n_pad = starts.shape[0]
     n_chunks = _check_chunks(n_pad, opts.chunk)
     frame_idx = starts[:, None] + jnp.arange(opts.window, dtype=starts.dtype)  # (n_pad, W)
@@ -241,6 +252,70 @@ def sample_fused(
         return x_next, None
 
     x, _ = jax.lax.scan(step, x_init, reverse_schedule(opts))
+    return x
+
+
+def dpmpp2m_update(sched: Schedule, x, x0, x0_prev, h_prev, i, first, last):
+    """One DPM-Solver++(2M) step from respaced index i to i - 1 on the whole state (module
+    docstring): (x_{t-1}, h). first: no history (first order); last: land on x0."""
+    abar = sched.alphas_cumprod[i]
+    abar_prev = sched.alphas_cumprod_prev[i]
+    alpha_s, sigma_s = jnp.sqrt(abar_prev), jnp.sqrt(jnp.maximum(1.0 - abar_prev, 1e-20))
+    sigma_t = jnp.sqrt(1.0 - abar)
+    lam_t = jnp.log(jnp.sqrt(abar)) - jnp.log(sigma_t)
+    h = jnp.log(alpha_s) - jnp.log(sigma_s) - lam_t
+    r = h_prev / h
+    second = (1.0 + 0.5 / r) * x0 - (0.5 / r) * x0_prev
+    d = jnp.where(first, x0, second)
+    x_next = (sigma_s / sigma_t) * x - alpha_s * jnp.expm1(-h) * d
+    return jnp.where(last, x0, x_next), h
+
+
+def sample_fused_dpmpp2m(model_fn: ModelFn, sched: Schedule, x_init, sparse, starts, weights,
+                         counts, opts: StepOptions) -> jax.Array:
+    """sample_fused for rule "dpmpp2m": the windows' x0 predictions fused per frame, then
+    `dpmpp2m_update` on the state; the scan carries (x, previous x0, previous h)."""
+    n_pad = starts.shape[0]
+    n_chunks = _check_chunks(n_pad, opts.chunk)
+    frame_idx = starts[:, None] + jnp.arange(opts.window, dtype=starts.dtype)  # (n_pad, W)
+    idx_chunks = frame_idx.reshape(n_chunks, opts.chunk, opts.window)
+    w_chunks = weights.astype(x_init.dtype).reshape(n_chunks, opts.chunk)
+    covered = (counts > 0).astype(x_init.dtype)[:, None, None]
+    inv_count = (1.0 / jnp.maximum(counts, 1.0)).astype(x_init.dtype)[:, None, None]
+    positions, indices = reverse_schedule(opts)
+    last_index = 1 if opts.final_estimate else 0
+
+    def step(carry, pos_i):
+        x, x0_prev, h_prev = carry
+        position, i = pos_i
+        t_orig = jnp.take(sched.timestep_map, i)
+
+        def run_chunk(acc, chunk):
+            idx, w = chunk
+            x_w = x[idx]
+            out = model_fn(x_w, _model_t(t_orig, opts), sparse[idx])
+            eps, v = split_model_output(out, x_w.shape[-1], opts.learn_sigma)
+            pmv = p_mean_variance(sched, x_w, i, eps, v, clip_x0=opts.clip_x0,
+                                  predict=opts.predict)
+            return acc.at[idx].add(pmv["pred_x0"] * w[:, None, None, None]), None
+
+        def run_or_skip(acc, chunk):
+            return jax.lax.cond(jnp.any(chunk[1] > 0), run_chunk, lambda a, _: (a, None),
+                                acc, chunk)
+
+        if n_chunks == 1:
+            acc, _ = run_chunk(jnp.zeros_like(x), (idx_chunks[0], w_chunks[0]))
+        else:
+            acc, _ = jax.lax.scan(run_or_skip, jnp.zeros_like(x), (idx_chunks, w_chunks))
+        x0 = acc * inv_count
+        # first order on the first step (no history) and into the final index (the long
+        # last log-SNR step of a t-uniform respacing makes the 2M extrapolation unstable)
+        first = (position == 0) | (i == last_index + 1)
+        x_next, h = dpmpp2m_update(sched, x, x0, x0_prev, h_prev, i, first, i == last_index)
+        return (x_next * covered, x0, h), None
+
+    carry = (x_init, jnp.zeros_like(x_init), jnp.ones((), x_init.dtype))
+    (x, _, _), _ = jax.lax.scan(step, carry, (positions, indices))
     return x
 
 
@@ -304,6 +379,8 @@ def run_sampler(
     if fusion == "step":
         return sample_fused(model_fn, sched, x_init, sparse, starts, weights, counts, key, opts)
     if fusion == "end":
+        if opts.rule == "dpmpp2m":
+            raise ValueError('sampler "dpmpp2m" needs fusion="step"')
         return sample_independent(
             model_fn, sched, x_init, sparse, starts, weights, counts, key, opts
         )
