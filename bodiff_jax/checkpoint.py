@@ -175,6 +175,31 @@ def write_metadata(step_dir: Path, step: int) -> None:
         "saved_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(now))})
 
 
+SAMPLING_STEPS = "sampling_steps.json"
+
+
+def write_sampling_steps(step_dir: str | os.PathLike, record: dict) -> Path:
+    """`<step>/sampling_steps.json`: a measured steps / accuracy curve and the default sampling
+    steps taken from it (written after training, so outside the manifest, which it does not
+    change). record: {"default_steps": int, "curve": ..., ...}."""
+    if int(record.get("default_steps", 0)) < 1:
+        raise ValueError(f"record needs default_steps >= 1, got {record.get('default_steps')}")
+    path = Path(step_dir) / SAMPLING_STEPS
+    fileio.write_json(path, record)
+    return path
+
+
+def read_sampling_steps(step_dir: str | os.PathLike) -> dict | None:
+    """The record of `write_sampling_steps` for a step folder, or None (none measured, or
+    unreadable: then the caller's default applies)."""
+    path = Path(step_dir) / SAMPLING_STEPS
+    try:
+        record = json.loads(path.read_text())
+        return record if int(record["default_steps"]) >= 1 else None
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
 def verify_step_dir(step_dir: Path) -> bool:
     """Raises CorruptCheckpointError if `step_dir` is incomplete or differs from its manifest.
     Returns True when a manifest vouched for every file, False when there is none."""

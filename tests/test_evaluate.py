@@ -232,21 +232,78 @@ class _CroppedSplit:
 
 
 def test_batched_evaluation_matches_the_per_sequence_path(checkpoint, data):
-    # a trained tiny model, smoothing and the tracker fit on, five lengths in 2 batches
+    # the tiny trained model with smoothing, five lengths in 2 batches. The tracker fit is
+    # compared on realistic poses in test_batch_inference: this barely trained model's
+    # rotations are far from any body (MPJRE ~70 deg) and its Gauss-Newton solves amplify
+    # float32 rounding to 0.1 deg, while on a trained model's (benchmarks/evaluate_speed.py,
+    # the synthetic test split) the overall metrics with the fit agree to 3e-7.
     params, cfg, _ = E.load_model(checkpoint)
     split = _CroppedSplit(open_split(data, "test"), [30, 89, 96, 61, 90])
-    base = E.EvalOptions(steps=2, fid=False, fit_trackers=True, smooth_sigma=1.0,
-                         batch_sequences=3)
+    base = E.EvalOptions(steps=2, fid=False, smooth_sigma=1.0, batch_sequences=3)
     results = [E.evaluate_split(E.make_predictor(params, cfg, opts), split, options=opts,
                                 progress=False)
                for opts in (dataclasses.replace(base, batched=False), base)]
     one, many = results
     assert [r["frames"] for r in many.per_sequence] == split.lengths
-    # the same noise, windows and fits: only float32 rounding of GEMMs and 24 x 24 solves of
-    # other batch sizes differs (measured: poses within 5e-7), far below 1e-6 cm / deg
+    # the same noise and windows: only float32 rounding of GEMMs of other batch sizes differs
+    # (poses within ~1e-7), far below 1e-6 cm / deg
     for a, b in zip(one.per_sequence, many.per_sequence, strict=True):
         assert a["name"] == b["name"]
         for k in METRIC_KEYS:
             assert abs(a[k] - b[k]) <= 1e-6 * max(1.0, abs(a[k])), (a["name"], k)
     for k in METRIC_KEYS:
         assert abs(one.overall[k] - many.overall[k]) <= 1e-6 * max(1.0, abs(one.overall[k])), k
+
+
+def test_fewest_steps_within_the_tolerance_of_fifty():
+    from bodiff_jax.sampling_steps import fewest_steps
+
+    curve = {5: {"mpjpe_cm": 4.48}, 10: {"mpjpe_cm": 4.53}, 20: {"mpjpe_cm": 4.59},
+             50: {"mpjpe_cm": 4.68}}
+    assert fewest_steps(curve) == 5  # fewer steps may be more accurate
+    curve = {5: {"mpjpe_cm": 4.80}, 10: {"mpjpe_cm": 4.72}, 20: {"mpjpe_cm": 4.70},
+             50: {"mpjpe_cm": 4.68}}
+    assert fewest_steps(curve) == 10  # 4.72 <= 4.68 + 0.05 < 4.80
+    with pytest.raises(ValueError, match="50-step"):
+        fewest_steps({5: {"mpjpe_cm": 1.0}})
+
+
+def test_measured_default_steps_are_recorded_and_used(checkpoint, data, tmp_path):
+    from bodiff_jax import checkpoint as ckpt_lib
+    from bodiff_jax import sampling_steps as S
+    from bodiff_jax.commands import evaluate as cmd
+
+    opts = E.EvalOptions(max_sequences=1, max_frames=60, fid=False)
+    record = S.measure_default_steps(checkpoint, data, steps=(2, 3), options=opts)
+    assert sorted(record["curve"]) == ["2", "3", "50"]
+    assert record["default_steps"] == S.fewest_steps({int(k): v for k, v in
+                                                      record["curve"].items()})
+    step_dir = ckpt_lib.find_checkpoint_dir(checkpoint)
+    assert S.default_steps_for(step_dir) == record["default_steps"]
+    assert ckpt_lib.verify_step_dir(step_dir)  # the manifest still vouches for the step
+    out = tmp_path / "eval"
+    assert cmd.main(["--checkpoint", str(checkpoint), "--data", str(data), "--out", str(out),
+                     "--max-sequences", "1", "--max-frames", "60", "--no-fid",
+                     "--quiet"]) == 0
+    meta = json.loads((out / "metrics.json").read_text())
+    assert meta["options"]["steps"] == record["default_steps"]
+    (step_dir / ckpt_lib.SAMPLING_STEPS).unlink()  # other tests keep the 50-step default
+    assert S.default_steps_for(step_dir) == 50
+    assert S.default_steps_for("weights.pt", "official") == 50
+
+
+def test_sample_command_on_a_folder(checkpoint, data, tmp_path):
+    from bodiff_jax.commands import sample as cmd
+
+    test = open_split(data, "test")
+    folder = tmp_path / "takes"
+    folder.mkdir()
+    lengths = [50, 70]
+    for i, n in enumerate(lengths):
+        np.save(folder / f"take{i}.npy", test.sequence(i % len(test))["sparse"][:n])
+    out = tmp_path / "pred"
+    assert cmd.main(["--checkpoint", str(checkpoint), "--input", str(folder), "--out",
+                     str(out), "--steps", "2", "--up", "z", "--quiet"]) == 0
+    for i, n in enumerate(lengths):
+        with np.load(out / f"take{i}_pred.npz") as z:
+            assert z["positions"].shape == (n, 22, 3) and np.isfinite(z["positions"]).all()

@@ -170,11 +170,12 @@ GROUPS: dict[str, tuple[str, ...]] = {
     "models": ("bodiff_jax.models",),
     "diffusion": ("bodiff_jax.diffusion",),
     "config": ("bodiff_jax.config", "bodiff_jax.configs"),
-    "pipeline": ("bodiff_jax.inference", "bodiff_jax.window_plan", "bodiff_jax.losses",
+    "pipeline": ("bodiff_jax.inference", "bodiff_jax.window_plan", "bodiff_jax.batch_inference",
+                 "bodiff_jax.losses",
                  "bodiff_jax.placement",
                  "bodiff_jax.eval_report", "bodiff_jax.convert", "bodiff_jax.checkpoint"),
     "apps": ("bodiff_jax.train", "bodiff_jax.train_clock", "bodiff_jax.train_log", "bodiff_jax.evaluate",
-             "bodiff_jax.runs"),
+             "bodiff_jax.sampling_steps", "bodiff_jax.runs"),
     "commands": ("bodiff_jax.cli", "bodiff_jax.__main__", "bodiff_jax.commands"),
 }
 MAY_IMPORT: dict[str, set[str]] = {

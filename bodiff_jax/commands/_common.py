@@ -152,13 +152,16 @@ def checkpoint_options(*, required: bool = True, title: str = "model"
     return p
 
 
-def sampling_options(*, steps: int = 50, stride: bool = True) -> argparse.ArgumentParser:
+def sampling_options(*, steps: int | None = 50, stride: bool = True) -> argparse.ArgumentParser:
     """--steps, --sampler, --stride (offline only), --seed (the official test script's
-    settings by default)."""
+    settings by default; steps None: the model's default, see `default_steps`)."""
     p = argparse.ArgumentParser(add_help=False)
     g = p.add_argument_group("sampling")
     g.add_argument("--steps", type=int, default=steps, metavar="N",
-                   help="respaced diffusion steps")
+                   help="respaced diffusion steps" + (
+                       "" if steps is not None else " (default: the checkpoint's measured "
+                       "default, `bodiff evaluate --measure-steps`; else 50, and 50 for "
+                       "official weights)"))
     g.add_argument("--sampler", choices=SAMPLERS, default=SAMPLERS[0],
                    help="reverse process: official (ancestral posterior mean, the official "
                         "test script's), ddim, ddpm, dpmpp2m (DPM-Solver++(2M): "
@@ -178,6 +181,16 @@ def sampling_options(*, steps: int = 50, stride: bool = True) -> argparse.Argume
                             "SIGMA frames (0 = off; bodiff_jax.smoothing); auto: 1 for "
                             "diffusion models trained here, 0 otherwise (default: %(default)s)")
     return p
+
+
+def default_steps(steps: int | None, model) -> int:
+    """--steps, or when not given the resolved model's default: the steps recorded with a
+    training checkpoint by `sampling_steps.measure_default_steps`, else the official 50."""
+    if steps is not None:
+        return steps
+    from bodiff_jax.sampling_steps import default_steps_for
+
+    return default_steps_for(model.source, model.kind)
 
 
 def fit_trackers_for(choice: str, model) -> bool:

@@ -29,7 +29,7 @@ def build_parser():
     p = C.make_parser("bodiff evaluate", first, examples, notes=notes, parents=(
         C.checkpoint_options(), C.data_options(help_default="default: the bundled synthetic "
                                                "set"),
-        C.sampling_options(), C.progress_options()))
+        C.sampling_options(steps=None), C.progress_options()))
     p.add_argument("--split", default="test", help="split to evaluate")
     p.add_argument("--out", default=None, metavar="DIR",
                    help="output directory (default <workdir>/eval_<split>)")
@@ -47,6 +47,10 @@ def build_parser():
                    help="extractor training steps when none is cached")
     p.add_argument("--fid-extractor", default=None, metavar="NPZ",
                    help="use this saved extractor (fid.save_extractor) instead")
+    p.add_argument("--measure-steps", action="store_true",
+                   help="instead: evaluate 5/10/20/50 steps (no FID) and record the fewest "
+                        "within 0.05 cm MPJPE of 50 as the checkpoint's default steps "
+                        "(sampling_steps.json in its step folder; training checkpoints only)")
     return p
 
 
@@ -76,7 +80,9 @@ def _main(argv: list[str] | None = None) -> int:
     from bodiff_jax import evaluate as E
     from bodiff_jax.metrics import TABLE1_COLUMNS, metrics_markdown
 
-    options = E.EvalOptions(steps=args.steps, stride=args.stride, sampler=args.sampler,
+    if args.measure_steps:
+        return _measure_steps(args, model, E)
+    options = E.EvalOptions(steps=C.default_steps(args.steps, model), stride=args.stride, sampler=args.sampler,
                             ik_steps=args.ik_steps, max_sequences=args.max_sequences,
                             fit_trackers=C.fit_trackers_for(args.fit_trackers, model),
                             smooth_sigma=C.smooth_sigma_for(args.smooth, model),
@@ -97,6 +103,32 @@ def _main(argv: list[str] | None = None) -> int:
     print(f"{result.overall['num_sequences']} sequences, {result.info['frames']} frames, "
           f"{result.info['total_seconds']:.1f} s")
     print(f"wrote {result.info['metrics_json']} and {result.info['metrics_md']}")
+    return 0
+
+
+def _measure_steps(args, model, E) -> int:
+    from bodiff_jax import sampling_steps as S
+    from bodiff_jax.metrics import metrics_markdown
+
+    if model.kind == "official":
+        raise UserError("--measure-steps: official weights keep the official 50 steps; the "
+                        "curve is for checkpoints trained here")
+    options = E.EvalOptions(sampler=args.sampler, stride=args.stride, ik_steps=args.ik_steps,
+                            max_sequences=args.max_sequences, max_frames=args.max_frames,
+                            fit_trackers=C.fit_trackers_for(args.fit_trackers, model),
+                            smooth_sigma=C.smooth_sigma_for(args.smooth, model), fid=False,
+                            seed=args.seed)
+    try:
+        record = S.measure_default_steps(model.source, args.data, args.split, options=options,
+                                         body_model=args.body_model, use_ema=not args.no_ema,
+                                         progress=not args.quiet)
+    except ValueError as err:
+        raise UserError(str(err)) from err
+    rows = {f"{k} steps": v for k, v in record["curve"].items()}
+    print(metrics_markdown(rows, ("mpjpe_cm", "mpjre_deg", "jitter_km_s3", "seconds")), end="")
+    print(f"default steps {record['default_steps']} (the fewest within "
+          f"{record['tolerance_cm']} cm MPJPE of {record['reference_steps']}); wrote "
+          f"{record['path']}")
     return 0
 
 

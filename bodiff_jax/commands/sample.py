@@ -4,6 +4,7 @@
     bodiff sample --checkpoint ema_0.9999_600000.pt --input sparse.npy           # official
     bodiff sample --checkpoint runs/tiny --input sparse.npy --out pred.npz --gif pred.gif
     bodiff sample --checkpoint runs/tiny --input walk_poses.npz --bvh walk.bvh --amass-npz w.npz
+    bodiff sample --checkpoint runs/tiny --input takes/ --out takes_pred/    # a folder
 
 --checkpoint: a training workdir, its checkpoints/ folder, one step folder, or the official
 BoDiffusion weights (a .pt state dict, read with the torch extra, or an .npz of it): these are
@@ -23,6 +24,13 @@ root translation, sparse (T, 54), fps. --bvh writes a BVH (Blender: File > Impor
 --amass-npz an AMASS-layout .npz, --gif an animation (with the ground truth beside it for an
 AMASS input). For an AMASS input the metrics against the file's own motion are printed.
 Every output path is checked before sampling starts.
+
+--input DIR samples every .npz / .npy in the folder together (batch_inference: windows of
+several sequences in one network call, the sequences spread over all local devices; sequence
+i of the sorted file list uses fold_in(key(seed), i)) and writes <stem>_pred.npz for each to
+--out DIR (default <folder name>_pred here); --gif / --bvh / --amass-npz need one file.
+--steps defaults to the checkpoint's measured default (`bodiff evaluate --measure-steps`),
+else 50.
 """
 
 from __future__ import annotations
@@ -40,11 +48,12 @@ from bodiff_jax.errors import UserError
 def build_parser():
     first, examples, notes = C.split_doc(__doc__)
     p = C.make_parser("bodiff sample", first, examples, notes=notes, parents=(
-        C.checkpoint_options(), C.sampling_options(), C.gif_options(frames=300),
+        C.checkpoint_options(), C.sampling_options(steps=None), C.gif_options(frames=300),
         C.progress_options()))
     io = p.add_argument_group("input and output")
-    io.add_argument("--input", required=True, metavar="FILE",
-                    help="AMASS .npz, or a (T, 54) sparse signal .npy / .npz")
+    io.add_argument("--input", required=True, metavar="FILE|DIR",
+                    help="AMASS .npz, or a (T, 54) sparse signal .npy / .npz, or a folder of "
+                         "them")
     io.add_argument("--up", choices=("auto", "z", "y"), default="auto",
                     help="up axis of a (T, 54) signal: auto (detected and said; Y-up is "
                          "turned to Z-up), z (as is), y (turned to Z-up)")
@@ -126,6 +135,8 @@ def _main(argv: list[str] | None = None) -> int:
     C.positive("--gif-frames", args.gif_frames)
     if args.ik_steps < 0:
         raise UserError(f"--ik-steps must be >= 0, got {args.ik_steps}")
+    if Path(args.input).is_dir():
+        return _sample_folder(args, say)
     if not Path(args.input).is_file():
         raise UserError(f"--input {args.input}: no such file")
     out = Path(args.out) if args.out else Path.cwd() / f"{Path(args.input).stem}_pred.npz"
@@ -149,6 +160,7 @@ def _main(argv: list[str] | None = None) -> int:
         raise UserError(f"--body-model {args.body_model}: {err}") from err
     model = C.resolve_model(args.checkpoint, use_ema=not args.no_ema, say=say)
     params, cfg = model.params, model.config
+    args.steps = C.default_steps(args.steps, model)
     inp = read_input(args.input, body_model)
     sparse = inp["sparse"]
     gt = inp.get("gt")
@@ -205,6 +217,70 @@ def _main(argv: list[str] | None = None) -> int:
                               max_frames=args.gif_frames, title=Path(args.input).name)
         print(f"wrote {args.gif}")
     return 0
+
+
+def _sample_folder(args, say) -> int:
+    """--input DIR: every .npz / .npy of the folder, predicted together."""
+    folder = Path(args.input)
+    files = sorted(p for p in folder.iterdir() if p.suffix.lower() in (".npz", ".npy"))
+    if not files:
+        raise UserError(f"--input {folder}: no .npz / .npy files in the folder")
+    for flag in ("gif", "bvh", "amass_npz"):
+        if getattr(args, flag):
+            raise UserError(f"--{flag.replace('_', '-')} needs one --input file, not a folder")
+    out_dir = Path(args.out) if args.out else Path.cwd() / f"{folder.name}_pred"
+    C.check_writable_dir(str(out_dir), "--out")
+    out_dir.mkdir(parents=True, exist_ok=True)
+
+    import jax
+
+    from bodiff_jax import fileio, models
+    from bodiff_jax.batch_inference import predict_sequences
+    from bodiff_jax.body_model import load_body_model
+    from bodiff_jax.placement import place_prediction
+
+    try:
+        body_model = load_body_model(args.body_model)
+    except (OSError, ValueError) as err:
+        raise UserError(f"--body-model {args.body_model}: {err}") from err
+    model = C.resolve_model(args.checkpoint, use_ema=not args.no_ema, say=say)
+    params, cfg = model.params, model.config
+    steps = C.default_steps(args.steps, model)
+    sparses = []
+    for path in files:
+        sparse = read_input(path, body_model)["sparse"]
+        if "poses" not in _npz_keys(path):
+            from bodiff_jax.commands.signal import to_training_frame
+
+            sparse = to_training_frame(sparse, args.up, where=str(path), say=say)
+        sparses.append(sparse if args.max_frames is None else sparse[: args.max_frames])
+    offsets = np.asarray(body_model.rest_offsets(None), np.float32)
+    method = models.display_name(cfg.model)
+    say(f"{method} ({model.describe()}) on {len(files)} files in {folder}: "
+        f"{sum(len(s) for s in sparses)} frames, {len(jax.local_devices())} device(s)"
+        + (f"; sampler {args.sampler}, {steps} steps" if models.is_denoiser(cfg.model) else ""))
+    key = jax.random.key(args.seed)
+    preds = predict_sequences(params, cfg, sparses,
+                              [jax.random.fold_in(key, i) for i in range(len(files))],
+                              steps=steps, stride=args.stride, sampler=args.sampler,
+                              ik_steps=args.ik_steps, rest_offsets=offsets,
+                              fit_trackers=C.fit_trackers_for(args.fit_trackers, model),
+                              smooth_sigma=C.smooth_sigma_for(args.smooth, model))
+    for path, sparse, pred in zip(files, sparses, preds):
+        placed = place_prediction(pred, sparse, offsets)
+        out = out_dir / f"{path.stem}_pred.npz"
+        fileio.write_npz(out, {**placed, "sparse": sparse, "fps": np.asarray(60.0),
+                               "method": np.asarray(method),
+                               "checkpoint": np.asarray(str(model.source))})
+    print(f"wrote {len(files)} predictions to {out_dir}")
+    return 0
+
+
+def _npz_keys(path: Path) -> list[str]:
+    if path.suffix.lower() != ".npz":
+        return []
+    with np.load(path, allow_pickle=False) as z:
+        return list(z.files)
 
 
 if __name__ == "__main__":
