@@ -10,9 +10,9 @@ chaotic) on a prepared split, alternately with EvalOptions(batched=False) (one
 (`batch_inference.predict_sequences`), `--rounds` times each, A/B interleaved. Every run starts
 with `jax.clear_caches()`, so each pays its compiles as a fresh `bodiff evaluate` does: the
 times are end to end (prediction, placement, metrics; FID off, the same for both). Prints both
-times, their ratio (min over rounds), the largest metric difference between the paths, and the
-batched path's stages (sampler, smoothing, tracker fit) timed separately, with the fit's share
-of the evaluation, after the machine line.
+times, their ratio (min over rounds), the largest metric difference between the paths, and
+the tracker fit's share of the batched evaluation (its time against a batched run without
+the fit, also cold), after the machine line.
 """
 
 from __future__ import annotations
@@ -24,7 +24,6 @@ import time
 import jax
 import numpy as np
 
-from bodiff_jax import batch_inference as bi
 from bodiff_jax import evaluate as E
 from bodiff_jax import models
 from bodiff_jax.configs import recipes
@@ -91,19 +90,12 @@ def main(argv=None) -> int:
     print(f"evaluate end to end: per-sequence {old:.2f} s, batched {new:.2f} s: "
           f"{old / new:.2f}x; largest overall metric difference {diff:.2e}")
 
-    # the batched path's stages, each with its compiles (fresh caches), on the same inputs
-    seqs = [split.sequence(i)["sparse"] for i in range(count)]
-    keys = [jax.random.fold_in(jax.random.key(options.seed), i) for i in range(count)]
-    t_sample, poses = _timed(lambda: bi.sample_sequences(
-        params, cfg.model, seqs, keys, steps=args.steps, sampler=args.sampler,
-        stride=20 if cfg.model.window == 41 else max(1, cfg.model.window // 2),
-        diffusion_config=cfg.diffusion))
-    t_smooth, poses = _timed(lambda: bi.smooth_many(poses, args.smooth))
-    line = f"batched stages: sampler {t_sample:.2f} s, smoothing {t_smooth:.2f} s"
-    if not args.no_fit:
-        t_fit, _ = _timed(lambda: bi.fit_to_trackers_many(poses, seqs))
-        line += f", tracker fit {t_fit:.2f} s ({100 * t_fit / new:.1f}% of the evaluation)"
-    print(line)
+    if not args.no_fit:  # the fit's share: the batched evaluation without it, also cold
+        opts = dataclasses.replace(options, batched=True, fit_trackers=False)
+        without, _ = _timed(lambda: E.evaluate_split(E.make_predictor(params, cfg, opts), split,
+                                                     options=opts, progress=False))
+        print(f"batched without the tracker fit {without:.2f} s: the fit costs "
+              f"{new - without:.2f} s, {100 * (new - without) / new:.1f}% of the evaluation")
     return 0
 
 

@@ -20,7 +20,8 @@ sequence lengths:
   fitted in chunks of `fit_chunk` frames with the per-sequence correction carried from one
   chunk to the next (the fit is a scan over frames, so this is the same computation as one
   scan over the whole sequence); a sequence's padding (its last frame repeated) comes after
-  all its real frames and cannot change them. One compile serves every length.
+  all its real frames and cannot change them. One compile serves every length; it runs in a
+  background thread while the sequences are sampled.
 
 Groups go round-robin to `devices` (default: jax.local_devices()); a group's result does not
 depend on the device or the device count. Results agree with the per-sequence path up to
@@ -30,6 +31,7 @@ float32 rounding of GEMMs of different batch sizes (the tests bound it).
 from __future__ import annotations
 
 import functools
+import threading
 from collections.abc import Sequence
 
 import jax
@@ -45,7 +47,7 @@ from bodiff_jax.smoothing import gaussian_kernel, smooth_rotations
 from bodiff_jax.window_plan import (_largest_divisor_at_most, bucket_windows,
                                     default_window_chunk, pad_sequence, plan_windows)
 
-__all__ = ["fit_to_trackers_many", "pack_windows", "predict_sequences", "sample_sequences",
+__all__ = ["fit_group", "fit_to_trackers_many", "pack_windows", "predict_sequences", "sample_sequences",
            "smooth_many"]
 
 skeleton_parents = np.asarray(skeleton.SMPL_PARENTS)
@@ -278,6 +280,32 @@ def _fit_chunk(local_6d, sparse, offsets, d0, opts: tf.TrackerFit):
     return jax.vmap(_fit_chunk_one, (0, 0, None, 0, None))(local_6d, sparse, offsets, d0, opts)
 
 
+def fit_group(count: int, most: int = FIT_GROUP) -> int:
+    """Sequences per tracker-fit group for `count` sequences: at most `most`, the groups as
+    even as possible (40 sequences: 3 groups of 14, not 16 + 16 + 8 padded to 16)."""
+    groups = -(-max(count, 1) // most)
+    return -(-max(count, 1) // groups)
+
+
+def _warm_fit(rest_offsets, devices, *, options: tf.TrackerFit = tf.TrackerFit(),
+              chunk: int = FIT_CHUNK, group: int = FIT_GROUP) -> threading.Thread:
+    """Compiles the fit's program for every device in a background thread (one call on a
+    chunk of zeros per device, through jit's cache), so that its compile overlaps the sampling
+    that comes first; join() before fitting."""
+    offsets = tf._offsets(rest_offsets)
+    shapes = ((group, chunk, 22, 6), (group, chunk, 54), (group, 3 * len(tf.FIT_JOINTS)))
+
+    def run():
+        for dev in _devices(devices):
+            z = [_put(np.zeros(shp, np.float32), dev) for shp in shapes]
+            z[0] = z[0].at[..., 0].set(1.0).at[..., 4].set(1.0)  # identity rotations
+            jax.block_until_ready(_fit_chunk(z[0], z[1], _put(offsets, dev), z[2], options))
+
+    thread = threading.Thread(target=run, name="tracker-fit-compile", daemon=True)
+    thread.start()
+    return thread
+
+
 def fit_to_trackers_many(seqs: Sequence[np.ndarray], sparses: Sequence[np.ndarray],
                          rest_offsets=None, *, options: tf.TrackerFit = tf.TrackerFit(),
                          chunk: int = FIT_CHUNK, group: int = FIT_GROUP,
@@ -346,6 +374,8 @@ def predict_sequences(
                for i, s in enumerate(sparses)]
     if not sparses:
         return []
+    group = fit_group(len(sparses))
+    warm = _warm_fit(rest_offsets, devices, group=group) if fit_trackers else None
     if models.is_denoiser(model):
         out = sample_sequences(
             params, model, sparses, keys, steps=steps,
@@ -362,7 +392,8 @@ def predict_sequences(
     if smooth_sigma:
         out = smooth_many(out, smooth_sigma, devices=devices)
     if fit_trackers:
-        out = fit_to_trackers_many(out, sparses, rest_offsets, devices=devices)
+        warm.join()
+        out = fit_to_trackers_many(out, sparses, rest_offsets, group=group, devices=devices)
     return [np.asarray(o, np.float32) for o in out]
 
 
