@@ -22,7 +22,6 @@ import dataclasses
 import time
 
 import jax
-import numpy as np
 
 from bodiff_jax import evaluate as E
 from bodiff_jax import models

@@ -38,14 +38,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bodiff_jax import kinematics, models, rotations, skeleton, tracking
 from bodiff_jax import inference as inf
+from bodiff_jax import kinematics, models, rotations, skeleton, tracking
 from bodiff_jax import tracker_fit as tf
-from bodiff_jax.diffusion import sampler as sampler_lib
 from bodiff_jax.diffusion.schedule import DiffusionConfig
-from bodiff_jax.smoothing import gaussian_kernel, smooth_rotations
-from bodiff_jax.window_plan import (_largest_divisor_at_most, bucket_windows,
-                                    default_window_chunk, pad_sequence, plan_windows)
+from bodiff_jax.smoothing import gaussian_kernel
+from bodiff_jax.window_plan import (
+    _largest_divisor_at_most,
+    bucket_windows,
+    default_window_chunk,
+    pad_sequence,
+    plan_windows,
+)
 
 __all__ = ["fit_group", "fit_to_trackers_many", "pack_windows", "predict_sequences", "sample_sequences",
            "smooth_many"]
@@ -92,10 +96,6 @@ def pack_windows(lengths: Sequence[int], window: int, stride: int, group_windows
     if cur:
         groups.append((cur, cur_plans))
     return groups
-
-
-def _frames_bucket(n: int) -> int:
-    return bucket_windows(n)  # at most 4 significant bits: <= 12.5% padding
 
 
 def sample_sequences(
@@ -148,7 +148,7 @@ def sample_sequences(
         last = g == len(groups) - 1
         # full groups: cap windows (one shape); the last one, or one long sequence, a bucket
         n_pad = bucket_windows(n) if (last or n > cap) else cap
-        f_pad = _frames_bucket(offset)
+        f_pad = bucket_windows(offset)  # frames, rounded like window counts (<= 12.5%)
         chunk = n_pad if n_pad <= cap else _largest_divisor_at_most(n_pad, cap)
         all_starts = np.zeros(n_pad, np.int32)
         all_starts[:n] = np.concatenate(starts)
@@ -396,6 +396,3 @@ def predict_sequences(
         out = fit_to_trackers_many(out, sparses, rest_offsets, group=group, devices=devices)
     return [np.asarray(o, np.float32) for o in out]
 
-
-# `smooth_rotations` is the per-sequence reference of smooth_many (kept importable here).
-_ = smooth_rotations

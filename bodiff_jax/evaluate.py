@@ -45,10 +45,10 @@ import jax
 import numpy as np
 
 from bodiff_jax import checkpoint as ckpt_lib
-from bodiff_jax.batch_inference import predict_sequences
 from bodiff_jax import config as config_lib
 from bodiff_jax import convert, fid, models, skeleton
 from bodiff_jax import metrics as metrics_lib
+from bodiff_jax.batch_inference import predict_sequences
 from bodiff_jax.body_model import load_body_model
 from bodiff_jax.data.prepare import prepare_synthetic_default
 from bodiff_jax.data.prepare_store import body_model_fingerprint

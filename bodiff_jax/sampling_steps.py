@@ -42,7 +42,7 @@ def steps_curve(params, config, split, *, steps: Sequence[int] = CURVE_STEPS,
     """{steps: overall metrics (+ "seconds")} of `evaluate_split` at every step count, the
     other options (sampler, smoothing, fit, seed, crops) as in `options`."""
     curve = {}
-    for n in sorted(set(int(s) for s in steps)):
+    for n in sorted({int(s) for s in steps}):
         opts = dataclasses.replace(options, steps=n, fid=False)
         t0 = time.monotonic()
         res = E.evaluate_split(E.make_predictor(params, config, opts,

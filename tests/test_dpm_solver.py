@@ -47,7 +47,7 @@ def test_three_steps_by_hand():
     got, x = _run(linear_x0, 3, "dpmpp2m")
     sched = sampling_schedule(DC, 3)
     abar = np.asarray(sched.alphas_cumprod, np.float64)  # respaced indices 0, 1, 2
-    lam = lambda a: np.log(np.sqrt(a) / np.sqrt(1 - a))  # noqa: E731
+    lam = lambda a: np.log(np.sqrt(a) / np.sqrt(1 - a))
     x = x.astype(np.float64)
     # DC.predict "x0" ends on the x0 estimate of index 1 (final_estimate): steps 2 -> 1, then x0
     # step i = 2 -> 1, first order: (sigma_1 / sigma_2) x - alpha_1 (e^-h - 1) x0_2
@@ -62,8 +62,8 @@ def test_three_steps_by_hand():
 def test_five_steps_by_hand_use_the_second_order_term():
     got, x = _run(linear_x0, 5, "dpmpp2m")
     abar = np.asarray(sampling_schedule(DC, 5).alphas_cumprod, np.float64)
-    lam = lambda a: np.log(np.sqrt(a) / np.sqrt(1 - a))  # noqa: E731
-    sig = lambda a: np.sqrt(1 - a)  # noqa: E731
+    lam = lambda a: np.log(np.sqrt(a) / np.sqrt(1 - a))
+    sig = lambda a: np.sqrt(1 - a)
     x = x.astype(np.float64)
 
     def step(x, i, d):  # from respaced index i to i - 1 with the data estimate d
@@ -91,7 +91,7 @@ def test_first_step_is_ddim_and_many_steps_converge_to_ddim():
     dpm_few, _ = _run(gaussian_eps, 20, "dpmpp2m", frames=21, dc=DC_EPS)
     ddim_few, _ = _run(gaussian_eps, 20, "ddim", frames=21, dc=DC_EPS)
     scale = np.abs(ref).max()
-    err = lambda x: np.abs(x - ref).max() / scale  # noqa: E731
+    err = lambda x: np.abs(x - ref).max() / scale
     # the converged sample within DDIM-1000's own first-order error (measured 3.6e-3)
     assert err(dpm_many) < 1e-2, err(dpm_many)
     # at 20 steps the second-order solver is far closer to it (measured 0.04 vs 0.14)
