@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from bodiff_jax import batch_inference
 from bodiff_jax import checkpoint as ckpt_lib
 from bodiff_jax import evaluate as E
 from bodiff_jax import machine
@@ -30,8 +31,6 @@ from bodiff_jax.data.prepare import prepare_dataset
 from bodiff_jax.data.splits import open_split
 from bodiff_jax.eval_report import EvalResult
 from bodiff_jax.metrics import metrics_markdown
-from bodiff_jax.smoothing import smooth_rotations
-from bodiff_jax.tracker_fit import fit_to_trackers
 
 __all__ = [
     "DEMO_EVAL_FRAMES",
@@ -273,36 +272,65 @@ def post_processing_label(smooth_sigma: float) -> str:
     return f"{filt}the tracker fit"
 
 
+class _RawPredictions:
+    """The model's raw predictions, each sequence run once (by name), batched like
+    make_predictor's (`predict_many`); `post` gives the same predictions post-processed."""
+
+    def __init__(self, model_predict, smooth_sigma: float):
+        self.model_predict = model_predict
+        self.smooth_sigma = smooth_sigma
+        self.cache: dict[str, np.ndarray] = {}
+
+    def _fill(self, seqs, keys) -> list[np.ndarray]:
+        todo = [(s, k) for s, k in zip(seqs, keys) if str(s.get("name")) not in self.cache]
+        if todo:
+            outs = self.model_predict.predict_many([s for s, _ in todo], [k for _, k in todo])
+            for (s, _), out in zip(todo, outs):
+                self.cache[str(s.get("name"))] = np.asarray(out, np.float32)
+        return [self.cache[str(s.get("name"))] for s in seqs]
+
+    def __call__(self, seq, key):
+        return self._fill([seq], [key])[0]
+
+    def predict_many(self, seqs, keys):
+        return self._fill(seqs, keys)
+
+    @property
+    def post(self) -> _PostProcessed:
+        return _PostProcessed(self)
+
+
+class _PostProcessed:
+    """`_RawPredictions` after the Gaussian filter and the tracker fit (batched)."""
+
+    def __init__(self, raw: _RawPredictions):
+        self.raw = raw
+
+    def predict_many(self, seqs, keys):
+        outs = self.raw.predict_many(seqs, keys)
+        if self.raw.smooth_sigma:
+            outs = batch_inference.smooth_many(outs, self.raw.smooth_sigma)
+        return batch_inference.fit_to_trackers_many(
+            outs, [np.asarray(s["sparse"], np.float32) for s in seqs])
+
+    def __call__(self, seq, key):
+        return self.predict_many([seq], [key])[0]
+
+
 def evaluate_raw_and_post(params, config, data: Path, options: E.EvalOptions, *, label: str,
                           smooth_sigma: float, extractor=None, split: str = "test",
                           keep_predictions=False, progress: bool = True) -> list[EvalResult]:
     """[raw, post-processed] results of one model on data/split: the model is run once a
-    sequence; the second row is the same predictions after the Gaussian filter of
+    sequence (batched); the second row is the same predictions after the Gaussian filter of
     `smooth_sigma` frames (0 = none) and the tracker fit, the post-processing every method
     gets alike. Rows are named "<label> (raw)" and "<label> (+ <post-processing>)"."""
-    import jax.numpy as jnp
-
     raw_options = dataclasses.replace(options, fit_trackers=False, smooth_sigma=0.0)
-    model_predict = E.make_predictor(params, config, raw_options)
-    cache: dict[str, np.ndarray] = {}
-
-    def raw(seq, key):
-        name = str(seq.get("name"))
-        if name not in cache:
-            cache[name] = np.asarray(model_predict(seq, key), np.float32)
-        return cache[name]
-
-    def post(seq, key):
-        out = jnp.asarray(raw(seq, key))
-        if smooth_sigma:
-            out = smooth_rotations(out, smooth_sigma)
-        return fit_to_trackers(out, jnp.asarray(seq["sparse"], jnp.float32))
-
+    raw = _RawPredictions(E.make_predictor(params, config, raw_options), smooth_sigma)
     test = open_split(data, split)
     post_options = dataclasses.replace(options, fit_trackers=True, smooth_sigma=smooth_sigma)
     rows = []
     for name, fn, opts in ((f"{label} (raw)", raw, raw_options),
-                           (f"{label} (+ {post_processing_label(smooth_sigma)})", post,
+                           (f"{label} (+ {post_processing_label(smooth_sigma)})", raw.post,
                             post_options)):
         result = E.evaluate_split(fn, test, method=name, options=opts,
                                   fid_extractor=extractor, keep_predictions=keep_predictions,
