@@ -2,14 +2,38 @@
 
 from __future__ import annotations
 
+import os
 import types
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, settings
+from seeding import SEED
 
 from bodiff_jax.body_model import load_body_model
 from bodiff_jax.data import synthetic
 from bodiff_jax.data.prepare import prepare_sequence
+
+
+# Hypothesis: the "ci" profile (the default) draws the same examples on every run and keeps
+# no example database, so a test fails or passes the same way twice; "dev" explores.
+settings.register_profile("ci", derandomize=True, database=None, print_blob=True,
+                          suppress_health_check=[HealthCheck.too_slow])
+settings.register_profile("dev", derandomize=False, print_blob=True)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
+
+
+def pytest_report_header(config):
+    return f"test seed {SEED} (BODIFF_TEST_SEED), hypothesis profile " \
+           f"{os.environ.get('HYPOTHESIS_PROFILE', 'ci')}"
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_makereport(item, call):
+    report = yield
+    if report.failed:
+        report.sections.append(("seed", f"BODIFF_TEST_SEED={SEED} reproduces this run"))
+    return report
 
 
 @pytest.fixture(scope="module")

@@ -3,7 +3,7 @@
 benchmarks/sampler.py times the official per-step fusion loop of
 benchmarks/torch_sampler_reference.py (written from docs/REFERENCE.md section 9) against
 `inference.sample_sequence`; a ratio means something only if both produce the same sample
-from the same weights and noise. Skipped without torch (an optional extra).
+from the same weights and noise. torch is in the test extra: without it these tests fail.
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 @pytest.mark.parametrize("fusion", ["dense", "index_add"])
 def test_torch_official_loop_equals_sample_sequence(fusion):
-    torch = pytest.importorskip("torch")
+    import torch  # the test extra installs it: a missing torch fails here, never skips
     sys.path.insert(0, str(REPO / "benchmarks"))
     import torch_sampler_reference as ts
     from torch_reference import TorchDiT

@@ -19,6 +19,7 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
+import seeding
 from test_train import SPLITS, TESTS_DIR, assert_trees_equal, tiny_config
 
 from bodiff_jax import checkpoint as ckpt
@@ -228,7 +229,7 @@ def test_sigkill_during_training_then_resume_matches_uninterrupted(tmp_path):
                 break
             time.sleep(0.05)
         assert proc.poll() is None, (tmp_path / "child.log").read_text()[-3000:]
-        time.sleep(np.random.default_rng().uniform(0.0, 0.3))  # anywhere in a step or a save
+        time.sleep(seeding.rng(2).uniform(0.0, 0.3))  # anywhere in a step or a save
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=30)
     finally:

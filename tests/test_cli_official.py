@@ -60,7 +60,7 @@ def _leaves_equal(a, b):
 
 
 def test_resolver_reads_official_npz_and_pt(weights, tmp_path):
-    torch = pytest.importorskip("torch")  # the torch extra: .pt files
+    import torch  # .pt files; in the test extra
     path, state = weights
     model = C.resolve_model(path)
     assert model.kind == "official" and model.source == path

@@ -170,7 +170,13 @@ def test_signal_resamples_a_30_fps_bvh_to_60(tmp_path):
                                 signal.Y_UP_TO_Z_UP)
     # positions on the even frames are the file's own; interpolated ones are close
     np.testing.assert_allclose(out[1::2, 36:45], full[1::2, 36:45], atol=1e-4)
-    np.testing.assert_allclose(out[:, 36:45], full[:, 36:45], atol=0.02)
+    # an in-between frame is off by what interpolating the true positions over 1/30 s
+    # misses: |(p[k-1] + p[k+1]) / 2 - p[k]| of the 60 fps motion, 1.7 mm here (measured
+    # error 1.73 mm); 10% for slerped rotations vs straight lines, 0.1 mm for the file's digits
+    pos = full[:, 36:45]
+    interp_err = np.abs(0.5 * (pos[:-2] + pos[2:]) - pos[1:-1]).max()
+    assert 1e-4 < interp_err < 5e-3  # the motion bends: the bound below means something
+    np.testing.assert_allclose(out[:, 36:45], pos, atol=1.1 * interp_err + 1e-4)
 
 
 def fk_signal(local, offsets, trans):
@@ -232,8 +238,15 @@ def test_osc_one_message_a_frame_over_loopback(tmp_path):
     from pythonosc.osc_server import ThreadingOSCUDPServer
 
     got: list[tuple] = []
+    all_six = threading.Event()
+
+    def on_pose(address, *args):
+        got.append(args)
+        if len(got) >= 6:
+            all_six.set()
+
     dispatcher = Dispatcher()
-    dispatcher.map("/bodiff/pose", lambda address, *args: got.append(args))
+    dispatcher.map("/bodiff/pose", on_pose)
     server = ThreadingOSCUDPServer(("127.0.0.1", 0), dispatcher)
     server.timeout = 0.2
     port = server.server_address[1]
@@ -245,9 +258,7 @@ def test_osc_one_message_a_frame_over_loopback(tmp_path):
         assert stream.main(["--random-tiny", "--synthetic", "0", "--synthetic-seconds", "0.3",
                             "--max-frames", "6", "--steps", "2", "--out", str(out), "--quiet",
                             "--osc", f"127.0.0.1:{port}"]) == 0
-        deadline = time.monotonic() + 10.0
-        while len(got) < 6 and time.monotonic() < deadline:
-            time.sleep(0.05)
+        all_six.wait(timeout=30)  # an upper bound on a hang, not a timing assumption
     finally:
         server.shutdown()
         server.server_close()
@@ -358,12 +369,13 @@ def test_declared_dependencies_match_the_imports():
 
 
 def test_lsl_one_sample_a_frame(tmp_path):
-    pylsl = pytest.importorskip("pylsl")  # the lsl extra
+    import pylsl  # the lsl extra, also in the test extra
     from bodiff_jax.vr.sinks import LslSender, lsl_channel_labels
 
     name = f"bodiff-test-{time.monotonic_ns()}"
     assert len(lsl_channel_labels("6d")) == 204 and len(lsl_channel_labels("aa")) == 138
     holder: dict = {}
+    opened = threading.Event()
 
     def receive():  # resolve, then read 4 samples, bounded in time
         streams = pylsl.resolve_byprop("name", name, timeout=15)
@@ -371,7 +383,7 @@ def test_lsl_one_sample_a_frame(tmp_path):
             return
         inlet = pylsl.StreamInlet(streams[0], max_buflen=10)
         inlet.open_stream(timeout=10)
-        holder["open"] = True
+        opened.set()
         got = []
         deadline = time.monotonic() + 20
         while len(got) < 4 and time.monotonic() < deadline:
@@ -386,13 +398,10 @@ def test_lsl_one_sample_a_frame(tmp_path):
     def init_then_wait(self, *a, **k):  # start the stream only once the inlet is connected
         original(self, *a, **k)
         thread.start()
-        deadline = time.monotonic() + 20
-        while "open" not in holder and time.monotonic() < deadline:
-            time.sleep(0.05)
+        opened.wait(timeout=30)  # the inlet's data connection is up (an upper bound on a hang)
         # the outlet must see the inlet too before the first push (else that sample is lost
         # under load: seen as 3 of 4 at a load average of 3-8)
-        self._outlet.wait_for_consumers(timeout=20)
-        time.sleep(0.3)
+        self._outlet.wait_for_consumers(timeout=30)
 
     thread = threading.Thread(target=receive, daemon=True)
     with pytest.MonkeyPatch.context() as mp:

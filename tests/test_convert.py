@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import re
+import sys
 from pathlib import Path
 
 import chex
@@ -189,20 +190,23 @@ def test_learned_pos_embed_refused():
 
 
 def test_pt_files(tmp_path):
+    import torch  # in the test extra: a missing torch fails here instead of testing less
+
     path = tmp_path / "model.pt"
-    try:
-        import torch
-    except ImportError:
-        path.write_bytes(b"not read")
-        with pytest.raises(ValueError, match="PyTorch"):
-            convert.load_official_weights(path)
-        return
     state = _tiny_state()
     torch.save({"state_dict": {k: torch.from_numpy(v) for k, v in state.items()}}, path)
     params, _ = convert.load_official_weights(path, config=DiTConfig.tiny())
     np.testing.assert_array_equal(
         params["input_proj"]["kernel"], state["input_process.poseEmbedding.weight"].T
     )
+
+
+def test_pt_files_without_torch_name_pytorch(tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "torch", None)  # `import torch` now raises ImportError
+    path = tmp_path / "model.pt"
+    path.write_bytes(b"not read")
+    with pytest.raises(ValueError, match="PyTorch"):
+        convert.load_official_weights(path)
 
 
 def test_unknown_file_errors(tmp_path):

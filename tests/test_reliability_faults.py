@@ -15,13 +15,14 @@ import time
 from pathlib import Path
 
 import numpy as np
+import seeding
 from test_train import TESTS_DIR, assert_trees_equal, read_jsonl, tiny_config
 
 from bodiff_jax.data import prepare, prepare_store
 from tests.test_amass import amass_file
 
 REPO = TESTS_DIR.parent
-RNG = np.random.default_rng(int.from_bytes(os.urandom(4), "little"))
+RNG = seeding.rng(1)  # the kill moments; the seed is printed on failure (conftest.py)
 
 
 def _env(tmp_path: Path) -> dict[str, str]:

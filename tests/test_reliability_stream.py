@@ -96,7 +96,8 @@ def test_udp_non_utf8_datagrams_are_counted_and_capped():
                 s.sendto(b"\xff\xfe", src.address)
             s.sendto(good, src.address)
 
-    threading.Thread(target=send).start()
+    send()  # queued in the bound socket before reading: no race with the idle timeout, which
+    # then only ends the stream once the queue is drained
     rs = vr.Resampler(fps=60.0)
     frames = list(sources.device_frames(iter(src), parser, rs, fmt="jsonl"))
     assert msgs.counts["malformed lines"] == 20

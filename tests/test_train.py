@@ -338,7 +338,7 @@ def test_two_devices_match_one_device(tmp_path):
 def test_benchmark_torch_reference_is_the_same_network_and_loss():
     # benchmarks/train_step.py compares speed against benchmarks/torch_reference.py: check
     # that it computes the same function (weights moved through the official state dict)
-    torch = pytest.importorskip("torch")
+    import torch  # in the test extra
     sys.path.insert(0, str(REPO / "benchmarks"))
     import torch_reference as ref
 

@@ -66,10 +66,24 @@ def test_animation_errors(tmp_path):
         viz.animate_skeletons([a, a], ["x"], tmp_path / "a.gif")
     with pytest.raises(ValueError, match="up_axis"):
         viz.animate_skeletons([a], ["x"], tmp_path / "a.gif", up_axis="w")
-    if viz.ffmpeg_path() is None:
+    with pytest.MonkeyPatch.context() as mp:  # no ffmpeg anywhere: a clear error, no file
+        mp.setattr(viz, "ffmpeg_path", lambda: None)
         with pytest.raises(ValueError, match="ffmpeg"):
             viz.animate_skeletons([a], ["x"], tmp_path / "a.mp4")
     assert os.listdir(tmp_path) == []
+
+
+def test_mp4_has_the_expected_frames(tmp_path):
+    import imageio_ffmpeg  # in the test extra (and viz): the ffmpeg binary
+
+    assert viz.ffmpeg_path() is not None
+    path = viz.animate_skeletons([walking(t=12)], ["GT"], tmp_path / "anim.mp4", fps=20, dpi=40)
+    assert path.endswith("anim.mp4")
+    with open(path, "rb") as f:
+        assert f.read(12)[4:8] == b"ftyp"  # an ISO-BMFF (MP4) container
+    frames, _ = imageio_ffmpeg.count_frames_and_secs(path)
+    assert frames == 4  # 12 frames at 60 fps shown at 20 fps: every third frame
+    assert os.listdir(tmp_path) == ["anim.mp4"]  # no temporary left behind
 
 
 def test_save_frame_png(tmp_path):
