@@ -144,9 +144,10 @@ def test_gaussian_kernel_is_the_sampled_normal_density(sigma):
 
 
 @pytest.mark.parametrize("sigma", [1.0, 2.0])
-def test_smooth_rotations_is_a_convolution_then_gram_schmidt(sigma):
+@pytest.mark.parametrize("frames", [17, 32, 37])  # a bucket edge, a full bucket, padding
+def test_smooth_rotations_is_a_convolution_then_gram_schmidt(sigma, frames):
     seed = 5
-    x = _noisy_6d_track(37, 3, seed)
+    x = _noisy_6d_track(frames, 3, seed)
     r = math.ceil(3 * sigma)
     taps = np.exp(-0.5 * (np.arange(-r, r + 1) / sigma) ** 2)
     taps /= taps.sum()

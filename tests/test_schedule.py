@@ -1,5 +1,7 @@
 """Noise schedules and respacing: identities of the tables and improved-diffusion's spacing."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -105,3 +107,54 @@ def test_bad_configs_raise():
         S.DiffusionConfig(schedule="quadratic")
     with pytest.raises(ValueError, match="respacing"):
         S.space_timesteps(1000, "ddimx")
+
+
+def test_defaults_are_the_official_process():
+    # the official model: T = 1000 linear betas, hybrid loss with both weights 1, learned
+    # variance, eps prediction (docs/REFERENCE.md section 7); official weights need these
+    config = S.DiffusionConfig()
+    assert (config.num_timesteps, config.schedule, config.mse_weight, config.vb_weight,
+            config.learn_sigma, config.predict) == (1000, "linear", 1.0, 1.0, True, "eps")
+    with pytest.raises(dataclasses.FrozenInstanceError):  # hashable: a static jit argument
+        config.num_timesteps = 10
+    with pytest.raises(TypeError):
+        S.DiffusionConfig(1000)  # keyword-only
+    assert S.make_schedule(config).num_steps == 1000
+
+
+def test_smallest_accepted_sizes():
+    assert S.DiffusionConfig(num_timesteps=2).num_timesteps == 2
+    with pytest.raises(ValueError, match=">= 2"):
+        S.DiffusionConfig(num_timesteps=1)
+    assert S.sampling_schedule(S.DiffusionConfig(), 2).num_steps == 2
+    with pytest.raises(ValueError, match=">= 2"):
+        S.sampling_schedule(S.DiffusionConfig(), 1)
+    tables = S.schedule_tables(np.array([0.5, 1.0]))  # betas in (0, 1]: 1 is allowed
+    assert tables["alphas_cumprod"][-1] == 0.0
+    for bad in (np.array([0.5]), np.array([0.0, 0.5]), np.array([0.5, 1.5]),
+                np.array([[0.1, 0.2]])):
+        with pytest.raises(ValueError, match="betas"):
+            S.schedule_tables(bad)
+
+
+def test_respaced_betas_bounds():
+    abar = np.cumprod(1 - S.linear_betas(10))
+    betas, kept = S.respaced_betas(abar, [0, 9])  # both ends of the table are valid
+    np.testing.assert_allclose(betas, [1 - abar[0], 1 - abar[9] / abar[0]], rtol=1e-15)
+    assert kept.tolist() == [0, 9]
+    for bad in ([3], [-1, 5], [5, 10]):
+        with pytest.raises(ValueError, match="respacing"):
+            S.respaced_betas(abar, bad)
+
+
+def test_sections_by_hand():
+    # T = 11 in sections of 6 and 5 (the first T % 2 sections one longer): 3 steps over 0..5
+    # with stride 2.5 (0, 2.5 -> 2 half to even, 5) and 2 over 6..10 (6, 10)
+    assert S.space_timesteps(11, "3,2") == [0, 2, 5, 6, 10]
+    assert S.space_timesteps(10, "1") == [0]
+    assert S.space_timesteps(10, "4") == [0, 3, 6, 9]
+    assert S.space_timesteps(10, "10") == list(range(10))  # a section may keep every step
+    assert S.space_timesteps(12, "ddim12") == list(range(12))
+    for bad in ("0", "3,0", ""):
+        with pytest.raises(ValueError):
+            S.space_timesteps(10, bad)

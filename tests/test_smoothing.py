@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from bodiff_jax import kinematics, metrics, models, rotations, skeleton, tracking
+from bodiff_jax import kinematics, metrics, models, rotations, skeleton, smoothing, tracking
 from bodiff_jax.configs import get_config
 from bodiff_jax.inference import predict_sequence
 from bodiff_jax.smoothing import gaussian_kernel, smooth_rotations
@@ -70,6 +70,21 @@ def test_filter_removes_noise_and_jitter():
 def test_bad_shapes_are_named():
     with pytest.raises(ValueError, match=r"\(T, J, 6\)"):
         smooth_rotations(np.zeros((10, 22, 9)), 1.0)
+    for shape in [(0, 22, 6), (22, 6), (1, 10, 22, 6)]:
+        with pytest.raises(ValueError, match=r"T >= 1"):
+            smooth_rotations(np.zeros(shape), 1.0)
+
+
+def test_a_single_frame_is_its_own_average():
+    # edge padding repeats the only frame: the normalised kernel returns it, re-orthonormalised
+    d6 = np.random.default_rng(6).normal(size=(1, 3, 6)).astype(np.float32)
+    want = np.asarray(rotations.matrix_to_sixd(rotations.sixd_to_matrix(d6)))
+    np.testing.assert_allclose(np.asarray(smooth_rotations(d6, 1.0)), want, atol=1e-6)  # f32
+
+
+def test_default_sigma_is_the_measured_one_frame():
+    # the module docstring's measurement chose sigma = 1 frame (jitter 0.22 -> 0.09 km/s^3)
+    assert smoothing.DEFAULT_SIGMA == 1.0
 
 
 @pytest.fixture(scope="module")

@@ -89,9 +89,17 @@ def assert_trees_equal(a, b):
 # ---------------------------------------------------------------------------------------------
 
 
-def test_one_step_writes_config_metrics_events_and_checkpoint(tmp_path):
+def test_one_step_writes_config_metrics_events_and_checkpoint(tmp_path, monkeypatch):
     cfg = tiny_config(num_steps=1, eval_every=1, ckpt_every=1, eval_sample_frames=24,
                       eval_sample_steps=2)
+    sampled = []
+    sample = train.sample_sequence
+
+    def keep_sample(*args, **kw):  # the validation clip the MPJPE is computed from
+        sampled.append(np.asarray(sample(*args, **kw)))
+        return sampled[-1]
+
+    monkeypatch.setattr(train, "sample_sequence", keep_sample)
     state = train.train_and_evaluate(cfg, tmp_path, splits=SPLITS)
     assert int(state.step) == 1
     assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(state.params))
@@ -105,10 +113,20 @@ def test_one_step_writes_config_metrics_events_and_checkpoint(tmp_path):
     val = next(r for r in records if "val/loss" in r)
     assert np.isfinite(val["val_ema/loss"])
     # The split's ground-truth positions are all 0, so the sampled clip's head-aligned MPJPE
-    # is the mean distance of its joints from the head joint: 68 cm in the default skeleton's
-    # rest pose, a few tens of cm either way for other poses (no joint is farther than the
-    # 158 cm of the feet); 0 or a value in metres / mm would be a placement or units bug.
-    assert 20.0 < val["val_ema/sample_mpjpe_cm"] < 120.0, val
+    # is the mean distance of its joints from the head joint, recomputed here in NumPy from
+    # the sampled rotations (default skeleton); float32 FK against float64: ~1e-5 cm. The 6D
+    # is decoded by the project's decoder: a 1-step model's clipped samples contain parallel
+    # 6D columns, whose completion is that decoder's own rule.
+    from bodiff_jax import geometry_np, rotations, skeleton
+
+    assert len(sampled) == 1 and sampled[0].shape == (24, 22, 6)
+    mats = np.asarray(rotations.sixd_to_matrix(jnp.asarray(sampled[0])), np.float64)
+    _, pos = geometry_np.forward_kinematics(mats)
+    want = 100 * np.linalg.norm(pos - pos[:, skeleton.HEAD:skeleton.HEAD + 1], axis=-1).mean()
+    assert val["val_ema/sample_mpjpe_cm"] == pytest.approx(want, abs=1e-3), val
+    # and any pose lies between the skeleton's bounds: the mean over joints of the bone path
+    # to the head (83.0 cm) and of the reverse triangle bound 2 max bone - path (1.2 cm)
+    assert 1.2 < want < 83.0
     assert list((tmp_path / "tb").glob("events.out.tfevents.*"))
     assert (tmp_path / "checkpoints" / "1" / "params").is_dir()
 
@@ -148,8 +166,8 @@ def test_loss_falls_over_a_few_hundred_steps_on_the_synthetic_set(tmp_path, synt
     losses = [r["loss"] for r in read_jsonl(tmp_path / "metrics.jsonl") if "loss" in r]
     first, last = losses[0], float(np.mean(losses[-3:]))
     # means over 20 steps (x3 at the end) of a batch of 8: noise about +-10 %; measured
-    # 0.95 -> 0.11, so 0.7x leaves a wide margin
-    assert last < 0.7 * first, losses
+    # 0.95 -> 0.11 (0.12x), which +-10 % at both ends makes at most 0.12 * 1.1 / 0.9 = 0.14x
+    assert last < 0.15 * first, losses
 
 
 def test_a_model_table_row_trains_with_its_own_loss_and_init(tmp_path, monkeypatch):

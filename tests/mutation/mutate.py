@@ -62,7 +62,19 @@ MODULES: dict[str, list[str]] = {
 }
 
 # Mutants shown to be equivalent (no observable change), with the reason; see the report.
-EQUIVALENT: dict[tuple[str, str, str], str] = {}
+# Key: (module, the stripped source line, the mutation, its column).
+_BUCKET = ("the length bucket only pads with the last frame, which the filter's edge padding "
+           "repeats anyway, and the result is cropped: a bigger bucket changes the compiled "
+           "shape, not a value")
+EQUIVALENT: dict[tuple[str, str, str, int], str] = {
+    ("smoothing", "size = max(16, 1 << (t - 1).bit_length())", "16 -> 17", 15): _BUCKET,
+    ("smoothing", "size = max(16, 1 << (t - 1).bit_length())", "1 -> 2", 19): _BUCKET,
+    ("smoothing", "size = max(16, 1 << (t - 1).bit_length())", "Sub -> Add", 25): _BUCKET,
+    ("smoothing", "padded = jnp.concatenate([x, jnp.repeat(x[-1:], size - t, axis=0)], axis=0)",
+     "Sub -> Add", 52): _BUCKET,
+    ("diffusion/schedule", "@functools.lru_cache(maxsize=32)", "32 -> 33", 29):
+        "a cache size: the same tables, one more cached",
+}
 
 
 # --------------------------------------------------------------------------- wrong implementations
@@ -299,6 +311,10 @@ def run_module(module: str, timeout: float, log) -> list[tuple[Mutant, str, floa
         if status != "survived":
             raise SystemExit(f"{module}: the unmutated tests fail ({status}); fix them first")
         for m in list_mutants(module):
+            if _key(module, m) in EQUIVALENT:  # justified once, not re-run
+                results.append((m, "survived", 0.0))
+                log(f"{module}:{m.lineno}:{m.col} {m.kind}: equivalent (not run)")
+                continue
             target.write_text(mutant_source(m))
             status, secs = run_tests(scratch, MODULES[module], timeout)
             results.append((m, status, secs))
@@ -332,14 +348,18 @@ def _line(module: str, lineno: int) -> str:
     return (ROOT / "bodiff_jax" / f"{module}.py").read_text().splitlines()[lineno - 1].strip()
 
 
+def _key(module: str, m: Mutant) -> tuple[str, str, str, int]:
+    return module, _line(module, m.lineno), m.kind, m.col
+
+
 def report(results: dict[str, list], path: Path, command: str) -> None:
     rows, survivors = [], []
     for module, res in results.items():
         killed = sum(s in ("killed", "timeout") for _, s, _ in res)
         equiv = [(m, s) for m, s, _ in res if s == "survived"
-                 and (module, _line(module, m.lineno), m.kind) in EQUIVALENT]
+                 and _key(module, m) in EQUIVALENT]
         alive = [(m, s) for m, s, _ in res if s == "survived"
-                 and (module, _line(module, m.lineno), m.kind) not in EQUIVALENT]
+                 and _key(module, m) not in EQUIVALENT]
         rows.append(f"| {module} | {len(res)} | {killed} | {len(equiv)} | {len(alive)} |")
         survivors += [(module, m, False) for m, _ in alive]
         survivors += [(module, m, True) for m, _ in equiv]
@@ -350,7 +370,7 @@ def report(results: dict[str, list], path: Path, command: str) -> None:
         lines += ["| module | line | mutation | source | note |", "|---|---|---|---|---|"]
         for module, m, eq in survivors:
             text = _line(module, m.lineno).replace("|", "\\|")
-            note = EQUIVALENT.get((module, _line(module, m.lineno), m.kind), "survives") if eq \
+            note = EQUIVALENT.get(_key(module, m), "survives") if eq \
                 else "survives"
             lines.append(f"| {module} | {m.lineno} | {m.kind} | `{text}` | {note} |")
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -389,8 +409,10 @@ def main(argv=None) -> int:
         return 0
     results = {mod: run_module(mod, args.timeout, log) for mod in mods}
     for mod, res in results.items():
-        alive = sum(s == "survived" for _, s, _ in res)
-        print(f"{mod}: {len(res)} mutants, {len(res) - alive} killed, {alive} survived")
+        alive = sum(s == "survived" and _key(mod, m) not in EQUIVALENT for m, s, _ in res)
+        equiv = sum(s == "survived" and _key(mod, m) in EQUIVALENT for m, s, _ in res)
+        print(f"{mod}: {len(res)} mutants, {len(res) - alive - equiv} killed, "
+              f"{equiv} equivalent, {alive} survived")
     if args.report:
         report(results, args.report, "python -m tests.mutation.mutate " + " ".join(mods))
     return 0
