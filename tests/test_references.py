@@ -89,8 +89,8 @@ def test_ddim_sampler_matches_the_ddim_paper_at_every_eta(eta):
         return np.asarray(jax.random.normal(jax.random.fold_in(key, p), (w, j, c)), np.float64)
 
     want = ddim_reference(x_init, steps, eta, noise)
-    # float32 tables and arithmetic over 20 steps: the measured gap is ~1e-6; a sigma off by
-    # a factor 2 moves samples by ~0.1 or more at eta 0.5
+    # float32 tables and arithmetic over 20 steps: measured gap 1.5e-6 .. 2.6e-6; a halved
+    # sigma moves these samples by 1.6 (eta 0.5 and 1)
     np.testing.assert_allclose(np.asarray(got), want, atol=2e-5, err_msg=f"seed {seed}")
 
 
@@ -159,7 +159,7 @@ def test_smooth_rotations_is_a_convolution_then_gram_schmidt(sigma, frames):
         atol=1e-12)
     want = _gram_schmidt_np(conv)
     got = np.asarray(smoothing.smooth_rotations(x.astype(np.float32), sigma))
-    # float32 input and sums of <= 13 taps: ~1e-7 relative; a 5-tap box moves them by ~0.04
+    # float32 input and sums of <= 13 taps: measured 1.3e-7; a 5-tap box moves them by 0.03-0.06
     np.testing.assert_allclose(got, want, atol=1e-5, err_msg=f"seed {seed}")
 
 
@@ -387,3 +387,79 @@ def test_geometry_np_sixd_is_gram_schmidt():
     mats = Rotation.random(10, random_state=seed).as_matrix()
     np.testing.assert_allclose(geometry_np.matrix_to_sixd(mats),
                                np.concatenate([mats[..., :, 0], mats[..., :, 1]], -1), atol=0)
+
+
+# --------------------------------------------------------------------------- diffusion loss
+
+
+def _approx_cdf(x):  # improved-diffusion's tanh approximation of the standard normal CDF
+    return 0.5 * (1.0 + np.tanh(math.sqrt(2.0 / math.pi) * (x + 0.044715 * x**3)))
+
+
+def diffusion_loss_reference(x0, noise, t, eps_hat, v, T):
+    """Improved DDPM's hybrid loss per example in float64 (Nichol & Dhariwal section 3.1):
+    L_simple = |eps - eps_hat|^2 (mean over dims) plus the bound term in bits per dimension,
+    KL(q(x_{t-1} | x_t, x0) || p(x_{t-1} | x_t)) at t > 0 and the discretised Gaussian NLL of
+    x0 at t = 0, scaled by T / 1000; p's variance exp(f log beta + (1 - f) log beta_tilde),
+    f = (v + 1) / 2, eq. 15."""
+    betas = np.linspace(1e-4, 0.02, T) * (1000 / T)
+    abar = np.cumprod(1 - betas)
+    prev = np.append(1.0, abar[:-1])
+    bt = betas * (1 - prev) / (1 - abar)
+    log_bt = np.log(np.append(bt[1], bt[1:]))  # beta_tilde_0 = 0: clipped to beta_tilde_1
+    out = []
+    for b in range(len(t)):
+        s = t[b]
+        x_t = math.sqrt(abar[s]) * x0[b] + math.sqrt(1 - abar[s]) * noise[b]
+        mse = np.mean((noise[b] - eps_hat[b]) ** 2)
+        c1 = betas[s] * math.sqrt(prev[s]) / (1 - abar[s])
+        c2 = (1 - prev[s]) * math.sqrt(1 - betas[s]) / (1 - abar[s])
+        x0_hat = (x_t - math.sqrt(1 - abar[s]) * eps_hat[b]) / math.sqrt(abar[s])
+        m_q, m_p = c1 * x0[b] + c2 * x_t, c1 * x0_hat + c2 * x_t
+        f = (v[b] + 1) / 2
+        lv_p = f * math.log(betas[s]) + (1 - f) * log_bt[s]
+        if s > 0:
+            lv_q = log_bt[s]
+            kl = 0.5 * (-1 + lv_p - lv_q + np.exp(lv_q - lv_p) + (m_q - m_p) ** 2 * np.exp(-lv_p))
+            vb = np.mean(kl) / math.log(2)
+        else:
+            inv = np.exp(-0.5 * lv_p)
+            plus = _approx_cdf(inv * (x0[b] - m_p + 1 / 255))
+            minus = _approx_cdf(inv * (x0[b] - m_p - 1 / 255))
+            logp = np.where(x0[b] < -0.999, np.log(np.maximum(plus, 1e-12)),
+                            np.where(x0[b] > 0.999, np.log(np.maximum(1 - minus, 1e-12)),
+                                     np.log(np.maximum(plus - minus, 1e-12))))
+            vb = -np.mean(logp) / math.log(2)
+        out.append((mse, vb * T / 1000))
+    return np.array(out)
+
+
+def test_diffusion_training_loss_is_improved_ddpm_hybrid():
+    T, seed = 100, 15
+    rng = np.random.default_rng(seed)
+    x0 = rng.uniform(-0.9, 0.9, size=(4, 5, 2, 3))
+    noise = rng.normal(size=x0.shape)
+    t = np.array([0, 5, 50, 99])
+
+    def model_fn(x_t, t_orig, sparse):  # eps_hat and v from x_t and the original timestep
+        del sparse
+        tt = t_orig.astype(x_t.dtype)[:, None, None, None] / T
+        return jnp.concatenate([0.8 * jnp.tanh(x_t) + 0.1 * tt, 0.6 * jnp.tanh(x_t - tt)], -1)
+
+    sched = S.make_schedule(S.DiffusionConfig(num_timesteps=T))
+    x_t = (np.sqrt(np.cumprod(1 - np.linspace(1e-4, 0.02, T) * 10))[t][:, None, None, None] * x0
+           + np.sqrt(1 - np.cumprod(1 - np.linspace(1e-4, 0.02, T) * 10))[t][:, None, None, None]
+           * noise)
+    out = np.asarray(model_fn(jnp.asarray(x_t), jnp.asarray(t), None), np.float64)
+    want = diffusion_loss_reference(x0, noise, t, out[..., :3], out[..., 3:], T)
+    args = (model_fn, sched, jnp.asarray(x0, jnp.float32), None, jnp.asarray(t),
+            jnp.asarray(noise, jnp.float32))
+    got = losses.training_losses(*args)  # defaults: weights 1, learned sigma, eps
+    # float32 against float64: measured 6e-7 relative; 2e-5 leaves room for other CPUs' maths
+    tol = dict(rtol=2e-5, atol=1e-8)
+    np.testing.assert_allclose(np.asarray(got["mse"]), want[:, 0], **tol, err_msg=f"seed {seed}")
+    np.testing.assert_allclose(np.asarray(got["vb"]), want[:, 1], **tol)
+    np.testing.assert_allclose(np.asarray(got["loss"]), want.sum(1), **tol)
+    weighted = losses.training_losses(*args, mse_weight=0.3, vb_weight=2.0)
+    np.testing.assert_allclose(np.asarray(weighted["loss"]), 0.3 * want[:, 0] + 2 * want[:, 1],
+                               **tol)

@@ -1,5 +1,6 @@
 """The scan samplers against naive NumPy loops, with fake denoisers (pure functions)."""
 
+import dataclasses
 import functools
 
 import jax
@@ -297,3 +298,53 @@ def test_ddpm_keeps_the_learned_variance_in_range_official_does_not():
     expected_off = np.exp(frac * np.log(beta) + (1 - frac) * np.log(beta_tilde))
     np.testing.assert_allclose(np.asarray(var_off), expected_off, rtol=1e-4)
     assert expected_off > 10 * beta  # the extrapolation the clip guards against
+
+
+def test_step_options_defaults_are_the_official_run():
+    # the official test script: 49 reverse steps of "ddim50", x0 clipped, learned variance,
+    # 41-frame windows, eps prediction; one window per network call
+    o = SM.StepOptions()
+    assert (o.rule, o.num_reverse, o.eta, o.clip_x0, o.learn_sigma, o.window, o.chunk,
+            o.shared_t, o.predict, o.final_estimate) == (
+        "official", 49, 0.0, True, True, 41, 1, False, "eps", False)
+    with pytest.raises(dataclasses.FrozenInstanceError):  # a static jit argument
+        o.eta = 1.0
+    with pytest.raises(TypeError):
+        SM.StepOptions("ddim")  # keyword-only
+    assert SM.official_num_reverse(50) == 49 and SM.official_num_reverse(1000) == 999
+    assert SM.official_num_reverse(2) == 1 and SM.official_num_reverse(1) == 0
+    assert SM.num_reverse_steps("official", 2) == 1 and SM.num_reverse_steps("ddim", 1) == 1
+    assert SM.num_reverse_steps("ddpm", 7) == 7
+    with pytest.raises(ValueError, match="no reverse step"):
+        SM.num_reverse_steps("official", 1)
+
+
+def test_step_options_smallest_valid_values():
+    assert SM.StepOptions(num_reverse=1).num_reverse == 1
+    assert SM.StepOptions(rule="ddim", eta=0.0).eta == 0.0
+    assert SM.StepOptions(num_reverse=2, final_estimate=True).final_estimate
+    for bad in ({"num_reverse": 0}, {"eta": -0.1}, {"num_reverse": 1, "final_estimate": True}):
+        with pytest.raises(ValueError):
+            SM.StepOptions(**bad)
+
+
+def test_which_steps_add_noise():
+    # official: noise iff position p <= num_reverse - 50 (the script's literal 50)
+    assert SM.StepOptions(num_reverse=50).may_add_noise
+    assert not SM.StepOptions(num_reverse=49).may_add_noise
+    gate = functools.partial(SM.noise_gate, SM.StepOptions(num_reverse=50))
+    assert float(gate(jnp.int32(0), jnp.int32(49))) == 1.0
+    assert float(gate(jnp.int32(1), jnp.int32(48))) == 0.0
+    assert not SM.StepOptions(rule="ddim", eta=0.0).may_add_noise
+    assert SM.StepOptions(rule="ddim", eta=0.1).may_add_noise
+    assert SM.StepOptions(rule="ddpm").may_add_noise
+    ddpm = SM.StepOptions(rule="ddpm", num_reverse=10)
+    assert float(SM.noise_gate(ddpm, jnp.int32(9), jnp.int32(0))) == 0.0  # the last step
+    assert float(SM.noise_gate(ddpm, jnp.int32(8), jnp.int32(1))) == 1.0
+    fe = SM.StepOptions(rule="ddpm", num_reverse=10, final_estimate=True)
+    assert float(SM.noise_gate(fe, jnp.int32(8), jnp.int32(1))) == 0.0  # lands on its x0
+    assert float(SM.noise_gate(fe, jnp.int32(7), jnp.int32(2))) == 1.0
+    pos, idx = SM.reverse_schedule(fe)
+    assert pos.tolist() == list(range(9)) and idx.tolist() == list(range(9, 0, -1))
+    pos, idx = SM.reverse_schedule(ddpm)
+    assert idx.tolist() == list(range(9, -1, -1))

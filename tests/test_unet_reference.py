@@ -29,9 +29,9 @@ def test_unet_forward_matches_numpy(scale_shift):
     assert got.shape == want.shape == (2, 7, 22, 12)
     scale = np.abs(want).max()
     assert scale > 0.1  # the output is not trivially small
-    # float32 through ~20 layers (GroupNorm, convs of <= 576 terms): ~1e-6 relative to the
+    # float32 through ~20 layers (GroupNorm, convs of <= 576 terms): measured 1.1e-6 of the
     # output's scale; a wrong block (e.g. scale instead of 1 + scale) is off by O(scale)
-    np.testing.assert_allclose(got, want, atol=1e-4 * scale, err_msg=f"seed {seed}")
+    np.testing.assert_allclose(got, want, atol=1e-5 * scale, err_msg=f"seed {seed}")
 
 
 @pytest.mark.parametrize("cfg", [unet.UNetConfig.tiny(), unet.UNetConfig.tiny(scale_shift=False,

@@ -46,12 +46,17 @@ MODULES: dict[str, list[str]] = {
                            R + "test_cosine_schedule_hand_values",
                            R + "test_ddim_sigma_at_eta_1_is_the_posterior_variance",
                            "tests/test_schedule.py", "tests/test_sampler.py"],
-    "diffusion/sampler": [R + "test_ddim_sampler_matches_the_ddim_paper_at_every_eta",
+    "diffusion/sampler": ["tests/test_sampler.py::test_step_options_defaults_are_the_official_run",
+                          "tests/test_sampler.py::test_step_options_smallest_valid_values",
+                          "tests/test_sampler.py::test_which_steps_add_noise",
+                          R + "test_ddim_sampler_matches_the_ddim_paper_at_every_eta",
                           R + "test_ddim_sigma_at_eta_1_is_the_posterior_variance",
                           "tests/test_sampler.py"],
-    "diffusion/gaussian": [R + "test_ddim_sampler_matches_the_ddim_paper_at_every_eta",
+    "diffusion/gaussian": [R + "test_diffusion_training_loss_is_improved_ddpm_hybrid",
+                           R + "test_ddim_sampler_matches_the_ddim_paper_at_every_eta",
                            "tests/test_sampler.py", "tests/test_losses.py"],
-    "losses": [R + "test_pose_loss_terms_of_a_quarter_turn_of_the_root_by_hand",
+    "losses": [R + "test_diffusion_training_loss_is_improved_ddpm_hybrid",
+               R + "test_pose_loss_terms_of_a_quarter_turn_of_the_root_by_hand",
                R + "test_avatarposer_loss_is_the_weighted_sum_of_independent_terms",
                "tests/test_losses.py", "tests/test_avatarposer.py"],
     "metrics": ["tests/test_metrics.py"],
@@ -72,6 +77,10 @@ EQUIVALENT: dict[tuple[str, str, str, int], str] = {
     ("smoothing", "size = max(16, 1 << (t - 1).bit_length())", "Sub -> Add", 25): _BUCKET,
     ("smoothing", "padded = jnp.concatenate([x, jnp.repeat(x[-1:], size - t, axis=0)], axis=0)",
      "Sub -> Add", 52): _BUCKET,
+    ("diffusion/sampler",
+     "jnp.any(chunk[1] > 0), run_chunk, lambda a, _: (a, None), acc, chunk", "Gt -> GtE", 24):
+        "weights are 0 or 1: a chunk of padding alone is then computed with weight 0 instead "
+        "of skipped, the same sum",
     ("diffusion/schedule", "@functools.lru_cache(maxsize=32)", "32 -> 33", 29):
         "a cache size: the same tables, one more cached",
 }
