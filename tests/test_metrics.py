@@ -292,3 +292,30 @@ def test_markdown_table():
     assert lines[3] == "| AvatarPoser | 1.53 | 28.23 | 4.20 | 3.08 | - |"
     md2 = M.metrics_markdown(rows, columns=("mpjpe_cm", "num_sequences"))
     assert "sequences" in md2.splitlines()[0]
+
+
+def test_markdown_formats_every_column_with_its_decimals():
+    cols = tuple(M.COLUMN_INFO) + ("custom",)
+    row = {c: 1.23456 for c in M.COLUMN_INFO} | {"num_sequences": 12, "custom": 2.5}
+    header, sep, line = M.metrics_markdown({"m": row}, columns=cols).splitlines()
+    assert header == (
+        "| Method | Jitter [km/s^3] | GT Jitter [km/s^3] | MPJVE [cm/s] | MPJPE [cm] "
+        "| MPJRE [deg] | Geodesic [deg] | H-PE [cm] | U-PE [cm] | L-PE [cm] "
+        "| L-PE no pelvis [cm] | Root-PE [cm] | FID (bodiff extractor) | sequences | custom |")
+    assert sep == "|---|" + "---:|" * len(cols)
+    # 2 decimals for the paper's metrics, 3 for FID and unknown keys, an integer count
+    assert line == "| m | " + "1.23 | " * 11 + "1.235 | 12 | 2.500 |"
+
+
+def test_metrics_need_four_frames_and_default_to_60_fps():
+    pos, aa = smooth_motion(t=4)
+    pred = pos + 0.01 * np.arange(4)[:, None, None] ** 2  # accelerating: velocity error
+    m = M.motion_metrics(pred, aa, pos, aa)  # MIN_FRAMES = 4: one jerk sample
+    assert m == M.motion_metrics(pred, aa, pos, aa, fps=60.0)
+    assert m["mpjve_cm_s"] != M.motion_metrics(pred, aa, pos, aa, fps=30.0)["mpjve_cm_s"]
+    assert M.MIN_FRAMES == 4
+    assert M.motion_metrics(pred, aa, pos, aa, fps=1e-3)["mpjpe_cm"] == m["mpjpe_cm"]
+    # the mean velocity error by hand: frame-to-frame offsets 0.01, 0.03, 0.05 m on each
+    # coordinate of every joint, |.| = sqrt(3) times that, at 60 fps, in cm/s
+    want = np.mean([0.01, 0.03, 0.05]) * math.sqrt(3) * 60 * 100
+    assert m["mpjve_cm_s"] == pytest.approx(want, rel=1e-12)
