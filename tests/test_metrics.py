@@ -296,7 +296,8 @@ def test_markdown_table():
 
 def test_markdown_formats_every_column_with_its_decimals():
     cols = tuple(M.COLUMN_INFO) + ("custom",)
-    row = {c: 1.23456 for c in M.COLUMN_INFO} | {"num_sequences": 12, "custom": 2.5}
+    row = {c: 1.23456 for c in M.COLUMN_INFO} | {"num_sequences": 12, "custom": 2.5,
+                                                 "root_pe_cm": 3}
     header, sep, line = M.metrics_markdown({"m": row}, columns=cols).splitlines()
     assert header == (
         "| Method | Jitter [km/s^3] | GT Jitter [km/s^3] | MPJVE [cm/s] | MPJPE [cm] "
@@ -304,7 +305,8 @@ def test_markdown_formats_every_column_with_its_decimals():
         "| L-PE no pelvis [cm] | Root-PE [cm] | FID (bodiff extractor) | sequences | custom |")
     assert sep == "|---|" + "---:|" * len(cols)
     # 2 decimals for the paper's metrics, 3 for FID and unknown keys, an integer count
-    assert line == "| m | " + "1.23 | " * 11 + "1.235 | 12 | 2.500 |"
+    assert line == "| m | " + "1.23 | " * 10 + "3.00 | 1.235 | 12 | 2.500 |"  # an int too
+    assert M.NON_ROOT_JOINTS == tuple(range(1, 22))
 
 
 def test_metrics_need_four_frames_and_default_to_60_fps():

@@ -463,3 +463,29 @@ def test_diffusion_training_loss_is_improved_ddpm_hybrid():
     weighted = losses.training_losses(*args, mse_weight=0.3, vb_weight=2.0)
     np.testing.assert_allclose(np.asarray(weighted["loss"]), 0.3 * want[:, 0] + 2 * want[:, 1],
                                **tol)
+
+
+def test_schedule_tables_are_ho_et_al():
+    # Ho et al. (2020) eq. 4, 6, 7 from the linear betas, in float64 NumPy
+    betas = np.linspace(1e-4, 0.02, 1000)
+    alphas = 1 - betas
+    abar = np.cumprod(alphas)
+    prev = np.append(1.0, abar[:-1])
+    var = betas * (1 - prev) / (1 - abar)
+    want = {
+        "betas": betas, "alphas_cumprod": abar, "alphas_cumprod_prev": prev,
+        "sqrt_alphas_cumprod": np.sqrt(abar), "sqrt_one_minus_alphas_cumprod": np.sqrt(1 - abar),
+        "sqrt_recip_alphas_cumprod": 1 / np.sqrt(abar),
+        "sqrt_recipm1_alphas_cumprod": np.sqrt((1 - abar) / abar),
+        "posterior_variance": var,
+        "posterior_log_variance_clipped": np.log(np.append(var[1], var[1:])),
+        "posterior_mean_coef1": np.sqrt(prev) * betas / (1 - abar),
+        "posterior_mean_coef2": np.sqrt(alphas) * (1 - prev) / (1 - abar),
+        "log_betas": np.log(betas),
+    }
+    sched = S.make_schedule(S.DiffusionConfig())
+    for name, val in want.items():
+        # float32 tables: 1 ulp relative (6e-8), a few near abar ~ 0 where 1/abar is large
+        np.testing.assert_allclose(np.asarray(getattr(sched, name)), val, rtol=3e-6,
+                                   err_msg=name)
+    assert np.asarray(sched.timestep_map).tolist() == list(range(1000))

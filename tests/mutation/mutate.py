@@ -42,7 +42,8 @@ MODULES: dict[str, list[str]] = {
     "smoothing": [R + "test_gaussian_kernel_is_the_sampled_normal_density",
                   R + "test_smooth_rotations_is_a_convolution_then_gram_schmidt",
                   "tests/test_smoothing.py"],
-    "diffusion/schedule": [R + "test_cosine_betas_follow_nichol_dhariwal",
+    "diffusion/schedule": [R + "test_schedule_tables_are_ho_et_al",
+                           R + "test_cosine_betas_follow_nichol_dhariwal",
                            R + "test_cosine_schedule_hand_values",
                            R + "test_ddim_sigma_at_eta_1_is_the_posterior_variance",
                            "tests/test_schedule.py", "tests/test_sampler.py"],
@@ -313,7 +314,7 @@ def run_tests(scratch: Path, tests: list[str], timeout: float) -> tuple[str, flo
         time.sleep(0.05)
 
 
-def run_module(module: str, timeout: float, log) -> list[tuple[Mutant, str, float]]:
+def run_module(module: str, timeout: float, log, only=None) -> list[tuple[Mutant, str, float]]:
     scratch = _scratch()
     target = scratch / "bodiff_jax" / f"{module}.py"
     original = target.read_text()
@@ -323,6 +324,8 @@ def run_module(module: str, timeout: float, log) -> list[tuple[Mutant, str, floa
         if status != "survived":
             raise SystemExit(f"{module}: the unmutated tests fail ({status}); fix them first")
         for m in list_mutants(module):
+            if only is not None and (m.lineno, m.col, m.kind) not in only:
+                continue
             if _key(module, m) in EQUIVALENT:  # justified once, not re-run
                 results.append((m, "survived", 0.0))
                 log(f"{module}:{m.lineno}:{m.col} {m.kind}: equivalent (not run)")
@@ -362,7 +365,7 @@ def _line(module: str, lineno: int) -> str:
 
 def _parse_logs(paths: list[Path]) -> dict[str, list]:
     """Results from the lines run_module logs ("module:line:col kind: status (n s)")."""
-    results: dict[str, list] = {}
+    results: dict[str, dict] = {}
     for path in paths:
         for text in path.read_text().splitlines():
             head, sep, rest = text.partition(": ")
@@ -372,9 +375,10 @@ def _parse_logs(paths: list[Path]) -> dict[str, list]:
             module, line, col = where.split(":")
             status = rest.split(" ")[0]
             status = "survived" if status == "equivalent" else status
-            results.setdefault(module, []).append(
-                (Mutant(module, -1, int(line), int(col), kind), status, 0.0))
-    return results
+            # a later log (a re-run of the survivors) overrides an earlier one
+            results.setdefault(module, {})[(int(line), int(col), kind)] = (
+                Mutant(module, -1, int(line), int(col), kind), status, 0.0)
+    return {module: list(res.values()) for module, res in results.items()}
 
 
 def _key(module: str, m: Mutant) -> tuple[str, str, str, int]:
@@ -428,6 +432,8 @@ def main(argv=None) -> int:
     ap.add_argument("--timeout", type=float, default=120.0, help="seconds per mutant")
     ap.add_argument("--report", type=Path, default=None,
                     help="markdown table of the results (default: print only)")
+    ap.add_argument("--survivors-of", nargs="+", type=Path, default=None, metavar="LOG",
+                    help="run only the mutants that survived in these logs (after adding tests)")
     ap.add_argument("--from-logs", nargs="+", type=Path, default=None, metavar="LOG",
                     help="write --report from the printed logs of earlier runs, run nothing")
     args = ap.parse_args(argv)
@@ -457,7 +463,12 @@ def main(argv=None) -> int:
             for m in list_mutants(mod):
                 print(f"{mod}:{m.lineno}:{m.col} {m.kind}   {_line(mod, m.lineno)}")
         return 0
-    results = {mod: run_module(mod, args.timeout, log) for mod in mods}
+    only = None
+    if args.survivors_of:
+        only = {mod: {(m.lineno, m.col, m.kind) for m, s, _ in res if s == "survived"}
+                for mod, res in _parse_logs(args.survivors_of).items()}
+    results = {mod: run_module(mod, args.timeout, log,
+                               None if only is None else only.get(mod, set())) for mod in mods}
     for mod, res in results.items():
         alive = sum(s == "survived" and _key(mod, m) not in EQUIVALENT for m, s, _ in res)
         equiv = sum(s == "survived" and _key(mod, m) in EQUIVALENT for m, s, _ in res)
