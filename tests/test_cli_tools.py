@@ -375,9 +375,9 @@ def test_lsl_one_sample_a_frame(tmp_path):
     name = f"bodiff-test-{time.monotonic_ns()}"
     assert len(lsl_channel_labels("6d")) == 204 and len(lsl_channel_labels("aa")) == 138
     holder: dict = {}
-    opened = threading.Event()
+    opened, finished = threading.Event(), threading.Event()
 
-    def receive():  # resolve, then read 4 samples, bounded in time
+    def receive():  # resolve, then read 4 samples, until the sender has finished
         streams = pylsl.resolve_byprop("name", name, timeout=15)
         if not streams:
             return
@@ -385,11 +385,12 @@ def test_lsl_one_sample_a_frame(tmp_path):
         inlet.open_stream(timeout=10)
         opened.set()
         got = []
-        deadline = time.monotonic() + 20
-        while len(got) < 4 and time.monotonic() < deadline:
-            sample, _ = inlet.pull_sample(timeout=0.5)
+        while len(got) < 4:  # no clock: a loaded machine only makes this slower
+            sample, _ = inlet.pull_sample(timeout=0.5 if not finished.is_set() else 10.0)
             if sample is not None:
                 got.append(sample)
+            elif finished.is_set():  # the sender is done and nothing more arrived
+                break
         holder["got"] = got
 
     out = tmp_path / "p.jsonl"
@@ -409,7 +410,8 @@ def test_lsl_one_sample_a_frame(tmp_path):
         assert stream.main(["--random-tiny", "--synthetic", "0", "--synthetic-seconds", "0.3",
                             "--max-frames", "4", "--steps", "2", "--out", str(out), "--quiet",
                             "--lsl", name, "--rotations", "aa"]) == 0
-    thread.join(timeout=30)
+    finished.set()
+    thread.join(timeout=60)
     records = [json.loads(line) for line in out.read_text().splitlines()]
     got = holder.get("got", [])
     assert len(got) == 4, holder.keys()

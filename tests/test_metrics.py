@@ -321,3 +321,14 @@ def test_metrics_need_four_frames_and_default_to_60_fps():
     # coordinate of every joint, |.| = sqrt(3) times that, at 60 fps, in cm/s
     want = np.mean([0.01, 0.03, 0.05]) * math.sqrt(3) * 60 * 100
     assert m["mpjve_cm_s"] == pytest.approx(want, rel=1e-12)
+
+
+def test_nonfinite_message_lists_the_frames_and_one_sequence_aggregates():
+    pos, aa = smooth_motion(t=6)
+    bad = pos.copy()
+    bad[2, 7, 1] = bad[4, 0, 0] = np.inf
+    with pytest.raises(ValueError, match=r"2 non-finite .*frames affected: \[2, 4\]$"):
+        M.motion_metrics(bad, aa, pos, aa)
+    m = M.motion_metrics(pos + 0.01, aa, pos, aa)
+    agg = M.aggregate_metrics([m])  # a single sequence is its own mean
+    assert agg == m | {"num_sequences": 1}

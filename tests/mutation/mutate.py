@@ -85,6 +85,11 @@ EQUIVALENT: dict[tuple[str, str, str, int], str] = {
     ("diffusion/schedule", "if steps >= config.num_timesteps:", "GtE -> Gt", 7):
         "at steps == T the respacing keeps every step, and its betas 1 - abar_t / abar_{t-1} "
         "are the base betas to float64 round-off (1e-16), below the float32 tables' resolution",
+    ("metrics", "if isinstance(value, (int, np.integer)) and decimals == 0:", "0 -> 1", 60):
+        "no column has 1 decimal, and at 0 decimals an int prints the same on both paths "
+        "(f'{12.0:.0f}' == '12')",
+    ("metrics", "headers = [method_header] + [COLUMN_INFO.get(c, (c, 3))[0] for c in columns]",
+     "3 -> 4", 56): "the default's decimals are not read here, only its header",
     ("diffusion/schedule", "@functools.lru_cache(maxsize=32)", "32 -> 33", 29):
         "a cache size: the same tables, one more cached",
 }
