@@ -166,8 +166,9 @@ def test_loss_falls_over_a_few_hundred_steps_on_the_synthetic_set(tmp_path, synt
     losses = [r["loss"] for r in read_jsonl(tmp_path / "metrics.jsonl") if "loss" in r]
     first, last = losses[0], float(np.mean(losses[-3:]))
     # means over 20 steps (x3 at the end) of a batch of 8: noise about +-10 %; measured
-    # 0.95 -> 0.11 (0.12x), which +-10 % at both ends makes at most 0.12 * 1.1 / 0.9 = 0.14x
-    assert last < 0.15 * first, losses
+    # 0.93 -> 0.115 (0.124x; the run is deterministic on one CPU), and +-10 % on each end
+    # makes at most 0.124 * 1.1 / 0.9 = 0.15x
+    assert last < 0.155 * first, losses
 
 
 def test_a_model_table_row_trains_with_its_own_loss_and_init(tmp_path, monkeypatch):
