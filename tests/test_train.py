@@ -167,7 +167,7 @@ def test_loss_falls_over_a_few_hundred_steps_on_the_synthetic_set(tmp_path, synt
     first, last = losses[0], float(np.mean(losses[-3:]))
     # means over 20 steps (x3 at the end) of a batch of 8: noise about +-10 %; measured
     # 0.93 -> 0.115 (0.124x; the run is deterministic on one CPU), and +-10 % on each end
-    # makes at most 0.124 * 1.1 / 0.9 = 0.15x
+    # makes at most 0.124 * 1.1 / 0.9 = 0.152x
     assert last < 0.155 * first, losses
 
 
