@@ -14,7 +14,6 @@ from bodiff_jax.body_model import load_body_model
 from bodiff_jax.data import synthetic
 from bodiff_jax.data.prepare import prepare_sequence
 
-
 # Hypothesis: the "ci" profile (the default) draws the same examples on every run and keeps
 # no example database, so a test fails or passes the same way twice; "dev" explores.
 settings.register_profile("ci", derandomize=True, database=None, print_blob=True,

@@ -370,6 +370,7 @@ def test_declared_dependencies_match_the_imports():
 
 def test_lsl_one_sample_a_frame(tmp_path):
     import pylsl  # the lsl extra, also in the test extra
+
     from bodiff_jax.vr.sinks import LslSender, lsl_channel_labels
 
     name = f"bodiff-test-{time.monotonic_ns()}"

@@ -13,7 +13,6 @@ under test) or from a value worked by hand, so that a plausible wrong implementa
 from __future__ import annotations
 
 import math
-import re
 
 import jax
 import jax.numpy as jnp
@@ -197,7 +196,7 @@ def test_cosine_schedule_hand_values():
     betas = S.cosine_betas(1000)
     assert betas[-1] == 0.999  # f(1) = cos^2(pi/2) = 0: beta_T = 1, clipped
     # beta_0 = 1 - f(1/T)/f(0) ~ 4.1e-5, far below the linear schedule's 1e-4
-    f = lambda u: math.cos((u + 0.008) / 1.008 * math.pi / 2) ** 2  # noqa: E731
+    f = lambda u: math.cos((u + 0.008) / 1.008 * math.pi / 2) ** 2
     assert betas[0] == pytest.approx(1 - f(1e-3) / f(0.0), rel=1e-12)
     assert betas[0] == pytest.approx(4.1e-5, rel=0.05)
 
@@ -271,7 +270,7 @@ def test_avatarposer_loss_is_the_weighted_sum_of_independent_terms():
     rot = np.abs(pred[..., 1:, :] - tgt[..., 1:, :]).mean()
     pos = np.abs(_fk_np(pred, offsets) - _fk_np(tgt, offsets)).mean()
     # float32 network and FK against a float64 reference: ~1e-6 relative
-    tol = dict(rel=1e-4, abs=1e-6)
+    tol = {"rel": 1e-4, "abs": 1e-6}
     assert float(terms["orient_l1"]) == pytest.approx(orient, **tol)
     assert float(terms["rot_l1"]) == pytest.approx(rot, **tol)
     assert float(terms["pos_l1_m"]) == pytest.approx(pos, **tol)
@@ -337,7 +336,7 @@ def test_geometry_np_matches_scipy_rotations():
     rot = Rotation.random(300, random_state=seed)
     quat_wxyz = rot.as_quat(scalar_first=True)
     mats, rotvec = rot.as_matrix(), rot.as_rotvec()
-    tol = dict(atol=1e-12)  # float64 on both sides
+    tol = {"atol": 1e-12}  # float64 on both sides
     np.testing.assert_allclose(geometry_np.quaternion_to_matrix(quat_wxyz), mats, **tol)
     # scipy's canonical quaternion has w >= 0 as geometry_np's does
     q = geometry_np.matrix_to_quaternion(mats)
@@ -456,7 +455,7 @@ def test_diffusion_training_loss_is_improved_ddpm_hybrid():
             jnp.asarray(noise, jnp.float32))
     got = losses.training_losses(*args)  # defaults: weights 1, learned sigma, eps
     # float32 against float64: measured 6e-7 relative; 2e-5 leaves room for other CPUs' maths
-    tol = dict(rtol=2e-5, atol=1e-8)
+    tol = {"rtol": 2e-5, "atol": 1e-8}
     np.testing.assert_allclose(np.asarray(got["mse"]), want[:, 0], **tol, err_msg=f"seed {seed}")
     np.testing.assert_allclose(np.asarray(got["vb"]), want[:, 1], **tol)
     np.testing.assert_allclose(np.asarray(got["loss"]), want.sum(1), **tol)

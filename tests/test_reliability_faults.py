@@ -14,7 +14,6 @@ import textwrap
 import time
 from pathlib import Path
 
-import numpy as np
 import seeding
 from test_train import TESTS_DIR, assert_trees_equal, read_jsonl, tiny_config
 

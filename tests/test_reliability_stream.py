@@ -8,7 +8,6 @@ import io
 import json
 import socket
 import sys
-import threading
 import tracemalloc
 
 import numpy as np
