@@ -370,8 +370,10 @@ def _line(module: str, lineno: int) -> str:
 
 def _parse_logs(paths: list[Path]) -> dict[str, list]:
     """Results from the lines run_module logs ("module:line:col kind: status (n s)")."""
-    results: dict[str, dict] = {}
-    for path in paths:
+    results: dict[str, list] = {}
+    first_log: dict[str, int] = {}  # module -> the log that lists all its mutants
+    for n_log, path in enumerate(paths):
+        updated: set[int] = set()
         for text in path.read_text().splitlines():
             head, sep, rest = text.partition(": ")
             if not sep or head.count(":") != 2 or " " not in head:
@@ -380,10 +382,20 @@ def _parse_logs(paths: list[Path]) -> dict[str, list]:
             module, line, col = where.split(":")
             status = rest.split(" ")[0]
             status = "survived" if status == "equivalent" else status
-            # a later log (a re-run of the survivors) overrides an earlier one
-            results.setdefault(module, {})[(int(line), int(col), kind)] = (
-                Mutant(module, -1, int(line), int(col), kind), status, 0.0)
-    return {module: list(res.values()) for module, res in results.items()}
+            m = Mutant(module, -1, int(line), int(col), kind)
+            rows = results.setdefault(module, [])
+            if first_log.setdefault(module, n_log) == n_log:
+                rows.append((m, status, 0.0))
+                continue
+            # a later log re-ran survivors: it updates the first not yet updated survivor
+            # with this line, column and mutation (nested operators can share all three)
+            for k, (old, old_status, _) in enumerate(rows):
+                if (k not in updated and old_status == "survived"
+                        and (old.lineno, old.col, old.kind) == (m.lineno, m.col, m.kind)):
+                    rows[k] = (old, status, 0.0)
+                    updated.add(k)
+                    break
+    return results
 
 
 def _key(module: str, m: Mutant) -> tuple[str, str, str, int]:
