@@ -10,8 +10,13 @@ Each mutant is one AST change in one module: + <-> -, * <-> /, ** -> *, a compar
 (0 -> 1, 1 -> 2, x -> 1.5 x, True <-> False). Code inside `raise` statements, docstrings and
 f-strings is left alone (it only builds messages). The mutated module is written into a
 scratch copy of the worktree (bodiff_jax/, tests/, pyproject.toml), and that module's test
-selection runs there with `pytest -x` under a per-mutant timeout, so every import sees the
-mutant. A mutant is killed when the tests fail (or time out), and survives when they pass.
+selection (MODULES) runs there, entry by entry with `pytest -x` in a forked child (JAX and the
+other heavy packages imported once, bodiff_jax fresh in every child), under a per-mutant
+timeout, so every import sees the mutant. A mutant is killed when the tests fail (or time
+out), and survives when they pass.
+
+    python -m tests.mutation.mutate metrics --survivors-of run1.log   # re-run the survivors
+    python -m tests.mutation.mutate --from-logs run1.log run2.log --report docs/mutation_testing.md
 
 The report (docs/mutation_testing.md by default) lists the counts per module and each
 surviving mutant with its line; equivalent mutants are justified in EQUIVALENT below, keyed
@@ -36,7 +41,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
 
-# module (under bodiff_jax/) -> the test modules that must kill its mutants (fast ones first)
+# module (under bodiff_jax/) -> the tests that must kill its mutants, run one entry at a time in
+# this order (fast targeted ones first) until one fails
 R = "tests/test_references.py::"
 MODULES: dict[str, list[str]] = {
     "smoothing": [R + "test_gaussian_kernel_is_the_sampled_normal_density",
@@ -319,13 +325,25 @@ def run_tests(scratch: Path, tests: list[str], timeout: float) -> tuple[str, flo
         time.sleep(0.05)
 
 
+def run_stages(scratch: Path, stages: list[str], timeout: float) -> tuple[str, float]:
+    """run_tests on each entry of `stages` in turn (pytest itself would reorder node ids by
+    file), stopping at the first that fails: fast targeted tests kill most mutants first."""
+    total = 0.0
+    for stage in stages:
+        status, secs = run_tests(scratch, [stage], timeout - total)
+        total += secs
+        if status != "survived":
+            return status, total
+    return "survived", total
+
+
 def run_module(module: str, timeout: float, log, only=None) -> list[tuple[Mutant, str, float]]:
     scratch = _scratch()
     target = scratch / "bodiff_jax" / f"{module}.py"
     original = target.read_text()
     results = []
     try:
-        status, secs = run_tests(scratch, MODULES[module], timeout * 3)
+        status, secs = run_stages(scratch, MODULES[module], timeout * 3)
         if status != "survived":
             raise SystemExit(f"{module}: the unmutated tests fail ({status}); fix them first")
         for m in list_mutants(module):
@@ -336,7 +354,7 @@ def run_module(module: str, timeout: float, log, only=None) -> list[tuple[Mutant
                 log(f"{module}:{m.lineno}:{m.col} {m.kind}: equivalent (not run)")
                 continue
             target.write_text(mutant_source(m))
-            status, secs = run_tests(scratch, MODULES[module], timeout)
+            status, secs = run_stages(scratch, MODULES[module], timeout)
             results.append((m, status, secs))
             log(f"{module}:{m.lineno}:{m.col} {m.kind}: {status} ({secs:.0f} s)")
         target.write_text(original)
