@@ -428,7 +428,9 @@ def report(results: dict[str, list], path: Path, command: str) -> None:
                  and _key(module, m) in EQUIVALENT]
         alive = [(m, s) for m, s, _ in res if s == "survived"
                  and _key(module, m) not in EQUIVALENT]
-        rows.append(f"| {module} | {len(res)} | {killed} | {len(equiv)} | {len(alive)} |")
+        total = len(list_mutants(module))
+        rows.append(f"| {module} | {total} | {killed} | {len(equiv)} | {len(alive)} "
+                    f"| {total - len(res)} |")
         survivors += [(module, m, False) for m, _ in alive]
         survivors += [(module, m, True) for m, _ in equiv]
     lines = ["# Mutation testing", "",
@@ -439,8 +441,10 @@ def report(results: dict[str, list], path: Path, command: str) -> None:
              "means the tests failed or timed out. Equivalent mutants are justified in "
              "`EQUIVALENT` and not re-run."), "",
              f"Command: `{command}`", "",
-             "| module | mutants | killed | equivalent | survived |", "|---|---|---|---|---|",
-             *rows, ""]
+             "| module | mutants | killed | equivalent | survived | not run yet |",
+             "|---|---|---|---|---|---|", *rows,
+             *[f"| {m} | {len(list_mutants(m))} | - | - | - | {len(list_mutants(m))} |"
+               for m in MODULES if m not in results], ""]
     if survivors:
         lines += ["## Surviving and equivalent mutants", "",
                   "| module | line:col | mutation | source | note |", "|---|---|---|---|---|"]
