@@ -348,3 +348,23 @@ def test_which_steps_add_noise():
     assert pos.tolist() == list(range(9)) and idx.tolist() == list(range(9, 0, -1))
     pos, idx = SM.reverse_schedule(ddpm)
     assert idx.tolist() == list(range(9, -1, -1))
+
+
+def test_final_estimate_lands_on_the_x0_estimate_at_index_1():
+    sched = S.sampling_schedule(CONFIG, 10)
+    rng = np.random.default_rng(7)
+    x = jnp.asarray(rng.normal(size=(1, 5, 2, 6)), jnp.float32)
+    out = jnp.asarray(0.3 * rng.normal(size=(1, 5, 2, 12)), jnp.float32)
+    fe = SM.StepOptions(rule="ddpm", num_reverse=10, final_estimate=True, window=5)
+    plain = SM.StepOptions(rule="ddpm", num_reverse=10, window=5)
+    mean, var = SM.step_proposal(sched, x, jnp.asarray([1]), out, fe)
+    x0 = SM.p_mean_variance(sched, x, jnp.asarray([1]), out[..., :6],
+                            jnp.clip(out[..., 6:], -1, 1), clip_x0=True)["pred_x0"]
+    np.testing.assert_array_equal(np.asarray(mean), np.asarray(x0))  # the same ops
+    assert float(jnp.max(var)) == 0.0
+    for i in (2, 5):  # every other step is the plain ancestral step
+        got = SM.step_proposal(sched, x, jnp.asarray([i]), out, fe)
+        want = SM.step_proposal(sched, x, jnp.asarray([i]), out, plain)
+        np.testing.assert_array_equal(np.asarray(got[0]), np.asarray(want[0]))
+        np.testing.assert_array_equal(np.asarray(jnp.broadcast_to(got[1], want[0].shape)),
+                                      np.asarray(jnp.broadcast_to(want[1], want[0].shape)))

@@ -56,6 +56,8 @@ MODULES: dict[str, list[str]] = {
     "diffusion/sampler": ["tests/test_sampler.py::test_step_options_defaults_are_the_official_run",
                           "tests/test_sampler.py::test_step_options_smallest_valid_values",
                           "tests/test_sampler.py::test_which_steps_add_noise",
+                          "tests/test_sampler.py::"
+                          "test_final_estimate_lands_on_the_x0_estimate_at_index_1",
                           R + "test_ddim_sampler_matches_the_ddim_paper_at_every_eta",
                           R + "test_ddim_sigma_at_eta_1_is_the_posterior_variance",
                           "tests/test_sampler.py"],
