@@ -179,7 +179,23 @@ def test_signal_resamples_a_30_fps_bvh_to_60(tmp_path):
     # translation: floor and start); interpolated ones are close
     shift = (out[1, 36:45] - full[1, 36:45])
     np.testing.assert_allclose(out[1::2, 36:45] - shift, full[1::2, 36:45], atol=1e-4)
-    np.testing.assert_allclose(out[:, 36:45] - shift, full[:, 36:45], atol=0.02)
+    # in-between frames: the importer resamples the file's own joint motion (slerp of every
+    # joint's local rotation, linear translation) before retargeting, so the reference is
+    # exactly that applied to the written 30 fps motion, then the Y-up -> Z-up turn
+    from bodiff_jax.data.amass import to_60fps
+    from bodiff_jax.geometry_np import axis_angle_to_matrix, matrix_to_axis_angle
+
+    aa = matrix_to_axis_angle(local[::2]).reshape(31, -1)
+    poses60, trans60 = to_60fps(aa, trans[::2], 30.0)
+    ref = signal.rotate_signal(np.asarray(fk_signal(
+        axis_angle_to_matrix(poses60.reshape(-1, 22, 3)), offsets, trans60)),
+        signal.Y_UP_TO_Z_UP)
+    # 2e-4: the file's 6 decimals through the retargeting's float64 fit (as above)
+    np.testing.assert_allclose(out[:, 36:45] - shift, ref[:, 36:45], atol=2e-4)
+    np.testing.assert_allclose(out[:, :18], ref[:, :18], atol=2e-4)
+    # and the resampled motion is not the 60 fps one (the check above means something):
+    # interpolating over 1/30 s misses millimetres on the in-between frames
+    assert np.abs(ref[::2, 36:45] - full[::2, 36:45]).max() > 1e-3
 
 
 def fk_signal(local, offsets, trans):
@@ -241,8 +257,15 @@ def test_osc_one_message_a_frame_over_loopback(tmp_path):
     from pythonosc.osc_server import ThreadingOSCUDPServer
 
     got: list[tuple] = []
+    all_six = threading.Event()
+
+    def on_pose(address, *args):
+        got.append(args)
+        if len(got) >= 6:
+            all_six.set()
+
     dispatcher = Dispatcher()
-    dispatcher.map("/bodiff/pose", lambda address, *args: got.append(args))
+    dispatcher.map("/bodiff/pose", on_pose)
     server = ThreadingOSCUDPServer(("127.0.0.1", 0), dispatcher)
     server.timeout = 0.2
     port = server.server_address[1]
@@ -254,9 +277,7 @@ def test_osc_one_message_a_frame_over_loopback(tmp_path):
         assert stream.main(["--random-tiny", "--synthetic", "0", "--synthetic-seconds", "0.3",
                             "--max-frames", "6", "--steps", "2", "--out", str(out), "--quiet",
                             "--osc", f"127.0.0.1:{port}"]) == 0
-        deadline = time.monotonic() + 10.0
-        while len(got) < 6 and time.monotonic() < deadline:
-            time.sleep(0.05)
+        all_six.wait(timeout=30)  # an upper bound on a hang, not a timing assumption
     finally:
         server.shutdown()
         server.server_close()
@@ -367,26 +388,29 @@ def test_declared_dependencies_match_the_imports():
 
 
 def test_lsl_one_sample_a_frame(tmp_path):
-    pylsl = pytest.importorskip("pylsl")  # the lsl extra
+    import pylsl  # the lsl extra, also in the test extra
+
     from bodiff_jax.vr.sinks import LslSender, lsl_channel_labels
 
     name = f"bodiff-test-{time.monotonic_ns()}"
     assert len(lsl_channel_labels("6d")) == 204 and len(lsl_channel_labels("aa")) == 138
     holder: dict = {}
+    opened, finished = threading.Event(), threading.Event()
 
-    def receive():  # resolve, then read 4 samples, bounded in time
+    def receive():  # resolve, then read 4 samples, until the sender has finished
         streams = pylsl.resolve_byprop("name", name, timeout=15)
         if not streams:
             return
         inlet = pylsl.StreamInlet(streams[0], max_buflen=10)
         inlet.open_stream(timeout=10)
-        holder["open"] = True
+        opened.set()
         got = []
-        deadline = time.monotonic() + 20
-        while len(got) < 4 and time.monotonic() < deadline:
-            sample, _ = inlet.pull_sample(timeout=0.5)
+        while len(got) < 4:  # no clock: a loaded machine only makes this slower
+            sample, _ = inlet.pull_sample(timeout=0.5 if not finished.is_set() else 10.0)
             if sample is not None:
                 got.append(sample)
+            elif finished.is_set():  # the sender is done and nothing more arrived
+                break
         holder["got"] = got
 
     out = tmp_path / "p.jsonl"
@@ -395,13 +419,10 @@ def test_lsl_one_sample_a_frame(tmp_path):
     def init_then_wait(self, *a, **k):  # start the stream only once the inlet is connected
         original(self, *a, **k)
         thread.start()
-        deadline = time.monotonic() + 20
-        while "open" not in holder and time.monotonic() < deadline:
-            time.sleep(0.05)
+        opened.wait(timeout=30)  # the inlet's data connection is up (an upper bound on a hang)
         # the outlet must see the inlet too before the first push (else that sample is lost
         # under load: seen as 3 of 4 at a load average of 3-8)
-        self._outlet.wait_for_consumers(timeout=20)
-        time.sleep(0.3)
+        self._outlet.wait_for_consumers(timeout=30)
 
     thread = threading.Thread(target=receive, daemon=True)
     with pytest.MonkeyPatch.context() as mp:
@@ -409,7 +430,8 @@ def test_lsl_one_sample_a_frame(tmp_path):
         assert stream.main(["--random-tiny", "--synthetic", "0", "--synthetic-seconds", "0.3",
                             "--max-frames", "4", "--steps", "2", "--out", str(out), "--quiet",
                             "--lsl", name, "--rotations", "aa"]) == 0
-    thread.join(timeout=30)
+    finished.set()
+    thread.join(timeout=60)
     records = [json.loads(line) for line in out.read_text().splitlines()]
     got = holder.get("got", [])
     assert len(got) == 4, holder.keys()

@@ -128,7 +128,8 @@ def signal_from_bvh(path, *, joints: str | None = None, joint_map: str | None = 
             raise UserError(f"--joints {joints!r}: give three names HEAD,LEFT,RIGHT")
         roles.update(zip(("head", "left_wrist", "right_wrist"), wanted))
     try:
-        scene = bvh.load_bvh(path, scale=scale, up=up, joint_map=roles)
+        scene = bvh.load_bvh(path, scale=scale, up=up, joint_map=roles,
+                             target_fps=TRAINING_FPS)
         motion = retarget.retarget(scene)
     except (bvh.BvhError, bvh_rigs.JointMapError) as err:
         raise UserError(str(err)) from err
@@ -138,12 +139,10 @@ def signal_from_bvh(path, *, joints: str | None = None, joint_map: str | None = 
     say(f"{path}: retargeted onto SMPL, joint error {np.nanmean(motion.error_cm):.1f} cm on "
         f"average (worst {motion.error_cm[worst]:.1f} cm at joint {worst}; includes the two "
         "skeletons' different bone lengths)")
-    from bodiff_jax.data.amass import to_60fps
-
     n = motion.pose_aa.shape[0]
-    poses, trans = to_60fps(motion.pose_aa.reshape(n, 66), motion.trans, motion.fps)
-    if abs(motion.fps - TRAINING_FPS) > 1e-3:
-        say(f"{path}: {motion.fps:g} fps resampled to {TRAINING_FPS:g}")
+    poses, trans = motion.pose_aa.reshape(n, 66), motion.trans
+    if abs(scene.source_fps - TRAINING_FPS) > 1e-3:
+        say(f"{path}: {scene.source_fps:g} fps resampled to {TRAINING_FPS:g}")
     if poses.shape[0] < 2:
         raise UserError(f"{path}: {poses.shape[0]} frame(s) at 60 fps; need at least 2")
     out = prepare_sequence({"poses": poses, "trans": trans, "path": str(path)},

@@ -34,6 +34,7 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 from bodiff_jax.data import bvh_rigs
+from bodiff_jax import geometry_np as gnp
 from bodiff_jax.geometry_np import rot_axis
 
 _AXES = {"X": 0, "Y": 1, "Z": 2}
@@ -279,6 +280,26 @@ def local_motion(bvh: BvhFile, mode: str | None = None) -> tuple[np.ndarray, np.
     return rot, trans
 
 
+def resample_local(local_rot: np.ndarray, local_trans: np.ndarray, fps: float,
+                   target_fps: float) -> tuple[np.ndarray, np.ndarray]:
+    """The file's own joint motion on a target_fps grid: every joint's local rotation by
+    slerp, its local translation linearly (the frames the source skeleton would have
+    passed through), at times i / target_fps within the take. A whole multiple of the
+    target is taken at a stride (120 -> 60 fps: every second frame)."""
+    n = local_rot.shape[0]
+    stride = round(fps / target_fps)
+    if stride >= 1 and abs(fps - stride * target_fps) < 1e-3:
+        return local_rot[::stride].copy(), local_trans[::stride].copy()
+    m = int(np.floor((n - 1) * target_fps / fps + 1e-9)) + 1
+    src = np.arange(m) * (fps / target_fps)
+    lo = np.minimum(np.floor(src).astype(np.int64), n - 2)
+    frac = (src - lo)[:, None]  # (M, 1)
+    q = gnp.matrix_to_quaternion(local_rot)  # (N, J, 4)
+    rot = gnp.quaternion_to_matrix(gnp.quaternion_slerp(q[lo], q[lo + 1], frac))
+    trans = (1.0 - frac[..., None]) * local_trans[lo] + frac[..., None] * local_trans[lo + 1]
+    return rot, trans
+
+
 def world_motion(local_rot: np.ndarray, local_trans: np.ndarray,
                  parents: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
     """Forward kinematics: (T, J, 3, 3), (T, J, 3) local -> world rotations and positions."""
@@ -352,6 +373,8 @@ class BvhScene:
       same world (feet of the rest pose on the floor); rest_turn: (3, 3) the world rotation of
       every joint frame at rest (the file's axes turned to Z up).
     path_m: the head-to-ankle path length, metres.
+    fps: the scene's frame rate (target_fps when resampled); source_fps / source_frames: the
+      file's.
     roles: SMPL-side role -> joint index (see :func:`bodiff_jax.data.bvh_rigs.find_roles`).
     notes: what was decided and why (units, up axis, position channels, joints).
     """
@@ -365,6 +388,8 @@ class BvhScene:
     rest_turn: np.ndarray
     path_m: float
     fps: float
+    source_fps: float
+    source_frames: int
     roles: Mapping[str, int]
     unit: str
     scale: float
@@ -374,12 +399,14 @@ class BvhScene:
 
 
 def load_bvh(path: str | os.PathLike, *, scale: float | None = None, up: str = "auto",
-             joint_map: Mapping[str, str] | None = None, text: str | None = None) -> BvhScene:
+             joint_map: Mapping[str, str] | None = None, text: str | None = None,
+             target_fps: float | None = None) -> BvhScene:
     """A BVH file -> :class:`BvhScene` (see the module docstring for what is decided).
 
     scale: metres a file unit (None: from the skeleton's size). up: "auto", or the file's up
     axis "+Y" / "y", "+Z" / "z", "-X", ... joint_map: role -> joint name for joints the name
-    rules do not find (roles: :data:`bodiff_jax.data.bvh_rigs.ROLES`).
+    rules do not find (roles: :data:`bodiff_jax.data.bvh_rigs.ROLES`). target_fps: resample
+    the file's joint motion to this rate first (:func:`resample_local`; None: as it is).
     """
     bvh = parse_bvh(path, text)
     where = bvh.path
@@ -391,6 +418,10 @@ def load_bvh(path: str | os.PathLike, *, scale: float | None = None, up: str = "
     roles = bvh_rigs.find_roles(bvh.names, bvh.parents, joint_map=joint_map, where=where)
     mode = position_mode(bvh)
     local_rot, local_trans = local_motion(bvh, mode)
+    fps = bvh.fps
+    if target_fps is not None and abs(target_fps - fps) > 1e-6:
+        local_rot, local_trans = resample_local(local_rot, local_trans, fps, target_fps)
+        fps = float(target_fps)
     rot, pos = world_motion(local_rot, local_trans, bvh.parents)
     # units: head -> ankle path length, measured on the first frame's bone lengths
     path_j = path_between(bvh.parents, roles["head"], roles["left_ankle"])
@@ -448,7 +479,8 @@ def load_bvh(path: str | os.PathLike, *, scale: float | None = None, up: str = "
     )
     return BvhScene(path=where, names=bvh.names, parents=bvh.parents, rotations=rot,
                     positions=pos, rest_positions=rest, rest_turn=turn,
-                    path_m=length * scale, fps=bvh.fps, roles=dict(roles), unit=unit, scale=scale,
+                    path_m=length * scale, fps=fps, source_fps=bvh.fps,
+                    source_frames=bvh.num_frames, roles=dict(roles), unit=unit, scale=scale,
                     up=up_name, mode=mode, notes=notes)
 
 

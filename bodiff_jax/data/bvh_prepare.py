@@ -24,26 +24,28 @@ from pathlib import Path
 import numpy as np
 
 from bodiff_jax.data import bvh, bvh_rigs, prepare, retarget
-from bodiff_jax.data.amass import AmassFormatError, AmassSequence, read_split_file, to_60fps
+from bodiff_jax.data.amass import TARGET_FPS, AmassFormatError, AmassSequence, read_split_file
 
 TEST_ONE_IN = 10
 
 
 def load_bvh_sequence(path: str | os.PathLike, *, scale: float | None = None, up: str = "auto",
                       joint_map: Mapping[str, str] | None = None) -> AmassSequence:
-    """One BVH take as an AMASS sequence at 60 fps (poses (N, 66), trans (N, 3)); an unreadable
-    or unplaceable file raises AmassFormatError naming it and the reason."""
+    """One BVH take as an AMASS sequence at 60 fps (poses (N, 66), trans (N, 3)): the file's
+    joint motion resampled to 60 fps, then retargeted; an unreadable or unplaceable file
+    raises AmassFormatError naming it and the reason."""
     try:
-        scene = bvh.load_bvh(path, scale=scale, up=up, joint_map=joint_map)
+        scene = bvh.load_bvh(path, scale=scale, up=up, joint_map=joint_map,
+                             target_fps=TARGET_FPS)
         motion = retarget.retarget(scene)
     except bvh.BvhError as err:
         raise AmassFormatError(path, err.reason) from None
     except bvh_rigs.JointMapError as err:
         raise AmassFormatError(path, str(err).removeprefix(f"{path}: ")) from None
     n = motion.pose_aa.shape[0]
-    poses, trans = to_60fps(motion.pose_aa.reshape(n, 66), motion.trans, motion.fps)
-    return AmassSequence(poses=poses, trans=trans, betas=np.zeros(16), gender="neutral",
-                         source_fps=float(motion.fps), source_frames=n, path=str(path))
+    return AmassSequence(poses=motion.pose_aa.reshape(n, 66), trans=motion.trans,
+                         betas=np.zeros(16), gender="neutral", source_fps=scene.source_fps,
+                         source_frames=scene.source_frames, path=str(path))
 
 
 def bvh_split_lists(root: str | os.PathLike) -> dict[str, list[str]]:
