@@ -78,8 +78,14 @@ def training_losses(
     learn_sigma: bool = True,
     num_timesteps: int | None = None,
     predict: str = "eps",
+    velocity_weight: float = 0.0,
 ) -> dict:
-    """Per-example losses dict(loss, mse, vb), each (B,).
+    """Per-example losses dict(loss, mse, vb, vel), each (B,).
+
+    velocity_weight (x0 prediction only): adds that many times the mean squared error of the
+    predicted frame-to-frame differences x0_hat[:, w + 1] - x0_hat[:, w] against the true
+    ones over the window axis (axis 1), so errors that flicker from frame to frame cost
+    twice what steady ones do (as MDM's velocity loss).
 
     model_fn(x_t (B, ...), t_orig (B,) int, sparse) -> (B, ..., 2C) sees the ORIGINAL
     timestep `sched.timestep_map[t]`. vb is scaled by num_timesteps / 1000 (num_timesteps
@@ -96,13 +102,18 @@ def training_losses(
     else:
         target = noise
     mse = mean_flat((target - eps) ** 2)
+    if velocity_weight and predict == "x0":
+        vel = mean_flat((jnp.diff(eps, axis=1) - jnp.diff(x0, axis=1)) ** 2)
+    else:
+        vel = jnp.zeros_like(mse)
     if learn_sigma:
         steps = sched.num_steps if num_timesteps is None else num_timesteps
         vb = vb_terms_bpd(sched, x0, x_t, t, jax.lax.stop_gradient(eps), v, predict)
         vb = vb * (steps / 1000.0)
     else:
         vb = jnp.zeros_like(mse)
-    return {"loss": mse_weight * mse + vb_weight * vb, "mse": mse, "vb": vb}
+    return {"loss": mse_weight * mse + vb_weight * vb + velocity_weight * vel, "mse": mse,
+            "vb": vb, "vel": vel}
 
 
 def diffusion_loss(params, model_config, diff_config: DiffusionConfig, key: jax.Array, batch: dict):
@@ -131,6 +142,7 @@ def diffusion_loss(params, model_config, diff_config: DiffusionConfig, key: jax.
         vb_weight=diff_config.vb_weight,
         learn_sigma=diff_config.learn_sigma,
         predict=diff_config.predict,
+        velocity_weight=diff_config.velocity_weight,
     )
     metrics = {name: jnp.mean(val) for name, val in terms.items()}
     return metrics["loss"], metrics

@@ -204,8 +204,39 @@ def test_diffusion_loss_with_tiny_dit():
     (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(
         params, config, S.DiffusionConfig(), jax.random.key(1), batch
     )
-    assert np.isfinite(float(loss)) and set(metrics) == {"loss", "mse", "vb"}
+    assert np.isfinite(float(loss)) and set(metrics) == {"loss", "mse", "vb", "vel"}
     assert np.isclose(
         float(loss), float(metrics["mse"] + metrics["vb"]), rtol=1e-6
     )  # weights 1, float32
     assert all(np.all(np.isfinite(g)) for g in jax.tree.leaves(grads))
+
+
+def test_velocity_term_is_the_mse_of_frame_differences():
+    """x0 prediction with velocity_weight: loss = mse + w * mean((dx0_hat - dx0)^2) over the
+    window's frame differences, by hand in NumPy; 0 for eps prediction (not defined there)."""
+    from bodiff_jax.diffusion.schedule import DiffusionConfig, make_schedule
+    from bodiff_jax.losses import training_losses
+
+    rng = np.random.default_rng(3)
+    b, w, j, c = 2, 5, 3, 6
+    x0 = rng.normal(size=(b, w, j, c)).astype(np.float32)
+    pred = rng.normal(size=(b, w, j, c)).astype(np.float32)
+    sched = make_schedule(DiffusionConfig(predict="x0", learn_sigma=False))
+    t = np.array([3, 700])
+    noise = rng.normal(size=x0.shape).astype(np.float32)
+
+    def model_fn(x_t, t_orig, s):
+        return jnp.asarray(pred)  # a "network" whose x0 estimate is fixed
+
+    terms = training_losses(model_fn, sched, jnp.asarray(x0), None, jnp.asarray(t),
+                            jnp.asarray(noise), learn_sigma=False, predict="x0",
+                            velocity_weight=2.0)
+    mse = ((pred - x0) ** 2).reshape(b, -1).mean(1)
+    vel = ((np.diff(pred, axis=1) - np.diff(x0, axis=1)) ** 2).reshape(b, -1).mean(1)
+    # float32 means of a few hundred terms: 1e-5 relative
+    np.testing.assert_allclose(np.asarray(terms["vel"]), vel, rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(terms["loss"]), mse + 2.0 * vel, rtol=1e-5)
+    eps_terms = training_losses(model_fn, sched, jnp.asarray(x0), None, jnp.asarray(t),
+                                jnp.asarray(noise), learn_sigma=False, predict="eps",
+                                velocity_weight=2.0)
+    assert np.all(np.asarray(eps_terms["vel"]) == 0)

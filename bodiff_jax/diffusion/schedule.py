@@ -42,6 +42,8 @@ class DiffusionConfig:
         (official: the plain per-step mean), "taper" (a Hann-weighted per-step mean, no seams
         where windows begin and end) or "end" (windows sampled apart, averaged at the end).
         Stored with the checkpoint; a sampling call may override it.
+    velocity_weight: x0 prediction: the weight of the loss on the predicted frame-to-frame
+        differences (losses.training_losses; 0 = off, the official loss).
     """
 
     num_timesteps: int = 1000
@@ -51,6 +53,7 @@ class DiffusionConfig:
     learn_sigma: bool = True
     predict: str = "eps"
     fusion: str = "step"
+    velocity_weight: float = 0.0
 
     def __post_init__(self):
         if self.fusion not in ("step", "taper", "end"):
