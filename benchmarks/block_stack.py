@@ -16,7 +16,7 @@ import time
 import jax
 import numpy as np
 
-from bodiff_jax import train
+from bodiff_jax.training import train
 from bodiff_jax.configs import recipes
 from bodiff_jax.machine import describe
 from bodiff_jax.models import DiTConfig, dit

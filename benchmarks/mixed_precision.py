@@ -24,7 +24,7 @@ def run(dtype: str, args, workdir: Path) -> list[dict]:
     from bodiff_jax.config import DataConfig, ExperimentConfig, TrainConfig
     from bodiff_jax.diffusion.schedule import DiffusionConfig
     from bodiff_jax.models import DiTConfig
-    from bodiff_jax.train import train_and_evaluate
+    from bodiff_jax.training.train import train_and_evaluate
 
     cfg = ExperimentConfig(
         name=f"mp-{dtype}", model=DiTConfig(width=args.width, depth=args.depth, heads=4),

@@ -121,7 +121,7 @@ def _mean_angle_deg(a, b) -> float:
     """Mean geodesic angle (degrees) between the rotations of two (T, 22, 6) samples."""
     import numpy as np
 
-    from bodiff_jax import rotations
+    from bodiff_jax.geometry import rotations
 
     ra = rotations.sixd_to_matrix(np.asarray(a))
     rb = rotations.sixd_to_matrix(np.asarray(b))
@@ -133,7 +133,8 @@ def child_jax(args) -> dict:
     import jax
     import numpy as np
 
-    from bodiff_jax import inference, models
+    from bodiff_jax.inference import sequence as inference
+    from bodiff_jax import models
     from bodiff_jax.diffusion import sampler as SM
 
     config = models.DiTConfig.official() if args.model == "official" else models.DiTConfig.tiny()
@@ -222,9 +223,9 @@ def child_jax(args) -> dict:
         res["bf16_vs_f32_mean_deg"] = _mean_angle_deg(out, f32)
     if args.child == "fast" and not args.no_post:
         # what `bodiff sample` adds for a model trained here: the 1-frame smoothing and the
-        # tracker fit (bodiff_jax.smoothing, bodiff_jax.tracker_fit), on this sample
-        from bodiff_jax.smoothing import smooth_rotations
-        from bodiff_jax.tracker_fit import fit_to_trackers
+        # tracker fit (bodiff_jax.inference.smoothing, bodiff_jax.inference.tracker_fit), on this sample
+        from bodiff_jax.inference.smoothing import smooth_rotations
+        from bodiff_jax.inference.tracker_fit import fit_to_trackers
 
         sparse_j = jax.numpy.asarray(sparse)
 
@@ -301,7 +302,8 @@ def compile_check(args) -> None:
     it independent of the count), and trace counts across lengths of one bucket."""
     import jax
 
-    from bodiff_jax import inference, models
+    from bodiff_jax.inference import sequence as inference
+    from bodiff_jax import models
 
     config = models.DiTConfig.official()
     params = jax.jit(models.init_params, static_argnums=1)(jax.random.key(0), config)

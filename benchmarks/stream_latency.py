@@ -46,7 +46,7 @@ def _stats(ms: list[float]) -> str:
 
 
 def _sparse_frames(n: int) -> np.ndarray:
-    from bodiff_jax import tracking
+    from bodiff_jax.geometry import tracking
     from bodiff_jax.vr import synthetic as vsyn
 
     motion = vsyn.synthetic_motion(seed=0, seconds=max(1.0, (n + 2) / 60))
@@ -58,7 +58,7 @@ def bench_compute(name: str, cfg, frames: int, settings) -> None:
     import jax
 
     from bodiff_jax import models
-    from bodiff_jax.inference import Streamer
+    from bodiff_jax.inference.sequence import Streamer
 
     params = models.init_params(jax.random.key(0), cfg)
     sparse = _sparse_frames(frames + 2)

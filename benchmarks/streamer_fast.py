@@ -4,7 +4,7 @@
     python benchmarks/streamer_fast.py --no-accuracy      # latency of the official-size DiT only
     python benchmarks/streamer_fast.py --sequences 4 --frames 240 --budget-s 120
 
-The budget is 16.7 ms a frame (60 fps). The Streamer (bodiff_jax.inference) keeps the last 41
+The budget is 16.7 ms a frame (60 fps). The Streamer (bodiff_jax.inference.sequence) keeps the last 41
 sparse frames and samples that window per push (stride 1, causal). Modes (`MODES`):
   paper 50      50 respaced steps (49 network calls a push), cold start: the paper's setting
   10 cold       10 steps from noise each push (9 calls for "official")
@@ -37,7 +37,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from bodiff_jax.inference import STREAMER_MODES
+from bodiff_jax.inference.sequence import STREAMER_MODES
 from bodiff_jax.machine import describe, load_average
 
 # name -> (steps, warm_start, warm_start_frac, compute_dtype)
@@ -56,7 +56,7 @@ BUDGET_MS = 1000.0 / 60.0
 def make_streamer(params, config, mode: str, diffusion_config=None):
     import jax
 
-    from bodiff_jax.inference import Streamer
+    from bodiff_jax.inference.sequence import Streamer
 
     if mode in STREAMER_MODES:  # the documented presets, exactly as users get them
         return Streamer.for_mode(params, config, mode, key=jax.random.key(1),
@@ -115,21 +115,21 @@ def bench_latency(frames: int, modes) -> None:
             flush=True,
         )
     if "fast" in modes:  # what `bodiff stream` runs for a model trained here
-        from bodiff_jax.tracker_fit import FittedStreamer
+        from bodiff_jax.inference.tracker_fit import FittedStreamer
 
         t0 = time.perf_counter()
         st = FittedStreamer(make_streamer(params, config, "fast"))
         _, ms = stream(st, sparse[: frames + 1])
         print(
             f"  {'fast + fit':10s} {fmt_ms(ms)}  [setup+compile+run {time.perf_counter() - t0:.0f} s]"
-            "  (tracker fit per frame: bodiff_jax.tracker_fit.FittedStreamer)",
+            "  (tracker fit per frame: bodiff_jax.inference.tracker_fit.FittedStreamer)",
             flush=True,
         )
     print(f"  load average now {load_average():.1f}")
 
 
 def _placed(rot6d, sparse, offsets):
-    from bodiff_jax.placement import place_prediction
+    from bodiff_jax.inference.placement import place_prediction
 
     return place_prediction(rot6d, sparse, offsets)
 
@@ -137,8 +137,11 @@ def _placed(rot6d, sparse, offsets):
 def bench_accuracy(args) -> None:
     import jax
 
-    from bodiff_jax import evaluate as E
-    from bodiff_jax import inference, metrics, rotations, runs
+    from bodiff_jax.evaluation import evaluate as E
+    from bodiff_jax.inference import sequence as inference
+    from bodiff_jax.evaluation import metrics
+    from bodiff_jax.geometry import rotations
+    from bodiff_jax import runs
     from bodiff_jax.configs import recipes
     from bodiff_jax.data.splits import open_split
 

@@ -27,7 +27,7 @@ def main(argv: list[str] | None = None) -> int:
 
     import dataclasses
 
-    from bodiff_jax import train
+    from bodiff_jax.training import train
     from bodiff_jax.configs import recipes
     from bodiff_jax.data.augment import AugmentConfig
     from bodiff_jax.data.prepare import prepare_synthetic_default

@@ -5,7 +5,7 @@
     python benchmarks/train_step.py --no-torch
     python benchmarks/train_step.py --model demo --no-torch   # the demo's BoDiffusion (x0)
 
-Times the JAX step that `train_and_evaluate` runs (bodiff_jax.train, donated state, EMA) on
+Times the JAX step that `train_and_evaluate` runs (bodiff_jax.training.train, donated state, EMA) on
 every JAX device kind present (CPU always; GPU when there is one) and, when torch is
 installed, the PyTorch implementation of the same network and loss in
 benchmarks/torch_reference.py (CPU; and CUDA when available), in the same process. Rounds
@@ -49,7 +49,7 @@ def make_batch(batch: int, window: int, seed: int = 0):
 class JaxRunner:
     def __init__(self, model_config, batch: int, device, predict: str = "eps",
                  compute_dtype: str = "float32"):
-        from bodiff_jax import train
+        from bodiff_jax.training import train
         from bodiff_jax.config import DataConfig, ExperimentConfig, TrainConfig
         from bodiff_jax.diffusion.schedule import DiffusionConfig
 

@@ -32,7 +32,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from bodiff_jax import train
+from bodiff_jax.training import train
 from bodiff_jax.configs import recipes
 from bodiff_jax.machine import describe, load_average
 from bodiff_jax.models import DiTConfig, dit

@@ -93,7 +93,7 @@ class TrainConfig:
     (GPUs; CPUs with the avx512_bf16 or amx_bf16 flag), float32 elsewhere and for the other
     backbones (`train.resolve_compute_dtype`; the run's first line says which).
     eval_sample_frames > 0 also samples that many frames of one validation sequence with
-    `eval_sample_steps` DDIM steps and logs its MPJPE (needs bodiff_jax.inference).
+    `eval_sample_steps` DDIM steps and logs its MPJPE (needs bodiff_jax.inference.sequence).
     snapshot_at_s: training seconds (the clock above, also without a budget) at which the
     state is saved to `workdir/snapshots/<mark>s/` (a checkpoint that
     `checkpoint.load_inference_checkpoint` reads, with `snapshot.json`: mark, seconds, step,

@@ -20,18 +20,18 @@ from typing import Any
 
 import numpy as np
 
-from bodiff_jax import checkpoint as ckpt_lib
-from bodiff_jax import evaluate as E
+from bodiff_jax.training import checkpoint as ckpt_lib
+from bodiff_jax.evaluation import evaluate as E
 from bodiff_jax import machine
-from bodiff_jax import train as train_lib
+from bodiff_jax.training import train as train_lib
 from bodiff_jax.configs import recipes
-from bodiff_jax.data import synthetic
+from bodiff_jax.data.synthetic import motion_set as synthetic
 from bodiff_jax.data.prepare import prepare_dataset
 from bodiff_jax.data.splits import open_split
-from bodiff_jax.eval_report import EvalResult
-from bodiff_jax.metrics import metrics_markdown
-from bodiff_jax.smoothing import smooth_rotations
-from bodiff_jax.tracker_fit import fit_to_trackers
+from bodiff_jax.evaluation.eval_report import EvalResult
+from bodiff_jax.evaluation.metrics import metrics_markdown
+from bodiff_jax.inference.smoothing import smooth_rotations
+from bodiff_jax.inference.tracker_fit import fit_to_trackers
 
 __all__ = [
     "DEMO_EVAL_FRAMES",

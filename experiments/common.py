@@ -29,8 +29,8 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from bodiff_jax import evaluate as E
-from bodiff_jax import fileio
+from bodiff_jax.evaluation import evaluate as E
+from bodiff_jax.io import fileio
 from bodiff_jax.runs import machine_info
 
 DEFAULT_RUNS = Path("runs") / "experiments"

@@ -26,10 +26,10 @@ from __future__ import annotations
 import sys
 import time
 
-from bodiff_jax import evaluate as E
+from bodiff_jax.evaluation import evaluate as E
 from bodiff_jax import machine, models, runs
 from bodiff_jax.configs import recipes
-from bodiff_jax.metrics import TABLE1_COLUMNS, metrics_markdown
+from bodiff_jax.evaluation.metrics import TABLE1_COLUMNS, metrics_markdown
 from experiments import common
 
 NAME = "ddim_steps"

@@ -41,8 +41,8 @@ from pathlib import Path
 
 from bodiff_jax import machine, runs
 from bodiff_jax.configs import recipes
-from bodiff_jax.data import synthetic
-from bodiff_jax.smoothing import DEFAULT_SIGMA as DEFAULT_SMOOTH_SIGMA
+from bodiff_jax.data.synthetic import motion_set as synthetic
+from bodiff_jax.inference.smoothing import DEFAULT_SIGMA as DEFAULT_SMOOTH_SIGMA
 from experiments import common
 
 NAME = "heldout_family"

@@ -42,12 +42,14 @@ import time
 from pathlib import Path
 from typing import Any
 
-from bodiff_jax import evaluate as E
-from bodiff_jax import fileio, machine, runs, train_clock
-from bodiff_jax import train as train_lib
+from bodiff_jax.evaluation import evaluate as E
+from bodiff_jax.io import fileio
+from bodiff_jax import machine, runs
+from bodiff_jax.training import train_clock
+from bodiff_jax.training import train as train_lib
 from bodiff_jax.configs import recipes
 from bodiff_jax.errors import UserError
-from bodiff_jax.smoothing import DEFAULT_SIGMA as DEFAULT_SMOOTH_SIGMA
+from bodiff_jax.inference.smoothing import DEFAULT_SIGMA as DEFAULT_SMOOTH_SIGMA
 
 NAME = "learning_curves"
 DEFAULT_MARKS = (60.0, 150.0, 300.0, 600.0, 1200.0)
@@ -186,7 +188,7 @@ def _table(models: dict[str, dict]) -> str:
 def plot_curves(models: dict[str, dict], path: Path, *, marks, title: str) -> Path:
     """learning_curves.png: one panel a metric of CURVES against training minutes (log x,
     ticked at the marks)."""
-    from bodiff_jax.viz import require_matplotlib
+    from bodiff_jax.io.viz import require_matplotlib
 
     require_matplotlib()
     from matplotlib.backends.backend_agg import FigureCanvasAgg

@@ -28,7 +28,7 @@ import jax.numpy as jnp
 
 from bodiff_jax import machine, models, runs
 from bodiff_jax.configs import recipes
-from bodiff_jax.published import PUBLISHED_SIZE
+from bodiff_jax.evaluation.published import PUBLISHED_SIZE
 from experiments import common
 
 NAME = "model_size"

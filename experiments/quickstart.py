@@ -20,15 +20,17 @@ import sys
 import jax
 import numpy as np
 
-from bodiff_jax import evaluate as E
-from bodiff_jax import export, fileio, machine, runs, skeleton, viz
+from bodiff_jax.evaluation import evaluate as E
+from bodiff_jax.io import export, fileio, viz
+from bodiff_jax import machine, runs
+from bodiff_jax.geometry import skeleton
 from bodiff_jax.configs import recipes
 from bodiff_jax.data.splits import open_split
-from bodiff_jax.eval_report import write_results
-from bodiff_jax.inference import predict_sequence
-from bodiff_jax.metrics import TABLE1_COLUMNS, metrics_markdown
-from bodiff_jax.placement import place_prediction
-from bodiff_jax.published import PUBLISHED_TABLE1
+from bodiff_jax.evaluation.eval_report import write_results
+from bodiff_jax.inference.sequence import predict_sequence
+from bodiff_jax.evaluation.metrics import TABLE1_COLUMNS, metrics_markdown
+from bodiff_jax.inference.placement import place_prediction
+from bodiff_jax.evaluation.published import PUBLISHED_TABLE1
 from experiments import common
 
 NAME = "quickstart"

@@ -31,7 +31,7 @@ import numpy as np
 
 from bodiff_jax import machine, models, runs
 from bodiff_jax.configs import recipes
-from bodiff_jax.published import PUBLISHED_SPEED
+from bodiff_jax.evaluation.published import PUBLISHED_SPEED
 from experiments import common
 
 NAME = "speed"
@@ -70,7 +70,7 @@ def _forward_fn(config, params, window: int, batch: int):
 
 
 def _sample_fn(config, params, window: int, steps: int, sampler: str):
-    from bodiff_jax.inference import sample_sequence
+    from bodiff_jax.inference.sequence import sample_sequence
 
     sparse = np.asarray(jax.random.normal(jax.random.key(2), (window, 54)), np.float32)
     return lambda: sample_sequence(params, config, sparse, jax.random.key(3), steps=steps,

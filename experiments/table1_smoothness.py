@@ -27,12 +27,12 @@ from __future__ import annotations
 
 import sys
 
-from bodiff_jax import evaluate as E
+from bodiff_jax.evaluation import evaluate as E
 from bodiff_jax import machine, runs
 from bodiff_jax.configs import recipes
-from bodiff_jax.eval_report import ALL_COLUMNS, write_results
-from bodiff_jax.metrics import TABLE1_COLUMNS, metrics_markdown
-from bodiff_jax.published import PUBLISHED_NOTE, PUBLISHED_TABLE1
+from bodiff_jax.evaluation.eval_report import ALL_COLUMNS, write_results
+from bodiff_jax.evaluation.metrics import TABLE1_COLUMNS, metrics_markdown
+from bodiff_jax.evaluation.published import PUBLISHED_NOTE, PUBLISHED_TABLE1
 from experiments import common
 
 NAME = "table1_smoothness"

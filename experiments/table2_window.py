@@ -24,10 +24,10 @@ import sys
 
 from bodiff_jax import machine, models, runs
 from bodiff_jax.configs import recipes
-from bodiff_jax.eval_report import write_results
-from bodiff_jax.inference import default_stride
-from bodiff_jax.metrics import TABLE1_COLUMNS, metrics_markdown
-from bodiff_jax.published import PUBLISHED_NOTE, PUBLISHED_TABLE2
+from bodiff_jax.evaluation.eval_report import write_results
+from bodiff_jax.inference.sequence import default_stride
+from bodiff_jax.evaluation.metrics import TABLE1_COLUMNS, metrics_markdown
+from bodiff_jax.evaluation.published import PUBLISHED_NOTE, PUBLISHED_TABLE2
 from experiments import common
 
 NAME = "table2_window"

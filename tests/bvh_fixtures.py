@@ -17,9 +17,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from bodiff_jax import geometry_np as gnp
+from bodiff_jax.geometry import geometry_np as gnp
 from bodiff_jax.commands.fk import procedural_motion
-from bodiff_jax.skeleton import JOINT_NAMES, SMPL_PARENTS, default_rest_offsets
+from bodiff_jax.geometry.skeleton import JOINT_NAMES, SMPL_PARENTS, default_rest_offsets
 
 RIGS = {
     "smpl": JOINT_NAMES,

@@ -7,8 +7,8 @@ import types
 import numpy as np
 import pytest
 
-from bodiff_jax.body_model import load_body_model
-from bodiff_jax.data import synthetic
+from bodiff_jax.geometry.body_model import load_body_model
+from bodiff_jax.data.synthetic import motion_set as synthetic
 from bodiff_jax.data.prepare import prepare_sequence
 
 

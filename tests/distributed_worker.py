@@ -51,7 +51,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--heartbeat-timeout-s", type=int, default=100)
     args = p.parse_args(argv)
 
-    from bodiff_jax import distributed as D
+    from bodiff_jax.training import distributed as D
 
     settings = D.resolve(D.DistributedOptions(
         coordinator=args.coordinator, num_processes=args.num_processes,
@@ -63,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
     import numpy as np
     from test_train import MemorySplit, tiny_config
 
-    from bodiff_jax import train
+    from bodiff_jax.training import train
 
     init_fn, loss_fn = linear_model()
     for workdir, steps, out in args.run:

@@ -23,7 +23,7 @@ import types
 
 import numpy as np
 
-from bodiff_jax.skeleton import SMPL_PARENTS, default_rest_offsets, rest_joints_from_offsets
+from bodiff_jax.geometry.skeleton import SMPL_PARENTS, default_rest_offsets, rest_joints_from_offsets
 
 PELVIS_REST = (0.001, -0.22, 0.028)  # rest position of the fake models' pelvis, metres
 _ROOT = 4294967295  # how SMPL files store the root's parent in a uint32 kintree_table

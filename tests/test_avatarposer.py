@@ -17,7 +17,10 @@ import numpy as np
 import pytest
 
 from bodiff_jax import config as config_lib
-from bodiff_jax import inference, kinematics, losses, models, rotations, skeleton, tracking, train
+from bodiff_jax.inference import sequence as inference
+from bodiff_jax.geometry import kinematics, rotations, skeleton, tracking
+from bodiff_jax.training import losses, train
+from bodiff_jax import models
 from bodiff_jax.config import DataConfig, ExperimentConfig, TrainConfig
 from bodiff_jax.models import avatarposer as ap
 from bodiff_jax.models.avatarposer import AvatarPoserConfig
@@ -237,7 +240,7 @@ def test_config_round_trip():
 
 
 def test_the_trainer_trains_it(split, tmp_path):
-    """30 AdamW steps of bodiff_jax.train on random windows: AvatarPoser's loss
+    """30 AdamW steps of bodiff_jax.training.train on random windows: AvatarPoser's loss
     (not the diffusion loss) is used, is finite, and falls; config.json round-trips."""
     cfg = ExperimentConfig(
         name="ap-tiny", model=TINY, data=DataConfig(window=W),

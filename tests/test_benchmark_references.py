@@ -15,7 +15,7 @@ import jax
 import numpy as np
 import pytest
 
-from bodiff_jax import inference
+from bodiff_jax.inference import sequence as inference
 from bodiff_jax.models import DiTConfig, init_params
 
 REPO = Path(__file__).resolve().parents[1]

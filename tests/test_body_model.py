@@ -17,16 +17,16 @@ from fixtures_body_model import (
     write_pkl,
 )
 
-from bodiff_jax import skeleton as sk
-from bodiff_jax.body_model import (
+from bodiff_jax.geometry import skeleton as sk
+from bodiff_jax.geometry.body_model import (
     BodyModelError,
     _sparse_stub,
     as_joint_pose,
     body_model_from_arrays,
     load_body_model,
 )
-from bodiff_jax.kinematics import forward_kinematics
-from bodiff_jax.rotations import axis_angle_to_matrix
+from bodiff_jax.geometry.kinematics import forward_kinematics
+from bodiff_jax.geometry.rotations import axis_angle_to_matrix
 
 
 def _rodrigues(aa):

@@ -7,10 +7,10 @@ import json
 import numpy as np
 import pytest
 
-from bodiff_jax import export
-from bodiff_jax import geometry_np as gnp
+from bodiff_jax.io import export
+from bodiff_jax.geometry import geometry_np as gnp
 from bodiff_jax.data import bvh, bvh_prepare, bvh_rigs, retarget
-from bodiff_jax.skeleton import default_rest_offsets
+from bodiff_jax.geometry.skeleton import default_rest_offsets
 from tests.bvh_fixtures import fabricate, smpl_motion
 
 # The files hold 6 decimals of centimetres (or of the unit) and of degrees: 1e-6 deg on a

@@ -21,8 +21,8 @@ import numpy as np
 import pytest
 from test_train import SPLITS, TESTS_DIR, assert_trees_equal, tiny_config
 
-from bodiff_jax import checkpoint as ckpt
-from bodiff_jax import train
+from bodiff_jax.training import checkpoint as ckpt
+from bodiff_jax.training import train
 from bodiff_jax.models import DiTConfig
 
 REPO = TESTS_DIR.parent
@@ -207,7 +207,7 @@ def test_train_and_evaluate_refuses_a_workdir_of_another_model(tmp_path):
 KILL_SCRIPT = textwrap.dedent("""
     import sys
     sys.path.insert(0, {tests!r})
-    from bodiff_jax import train
+    from bodiff_jax.training import train
     from test_train import SPLITS, tiny_config
     train.train_and_evaluate(tiny_config(num_steps=100_000, ckpt_every=1, log_every=1),
                              sys.argv[1], splits=SPLITS)

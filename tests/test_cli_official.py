@@ -10,7 +10,8 @@ import jax
 import numpy as np
 import pytest
 
-from bodiff_jax import cli, convert
+from bodiff_jax import cli
+from bodiff_jax.io import convert
 from bodiff_jax.commands import _common as C
 from bodiff_jax.commands import fk as fk_cmd
 from bodiff_jax.commands import sample as sample_cmd
@@ -109,7 +110,7 @@ def test_resolver_errors_are_user_errors(weights, tmp_path, case, message):
 
 def test_sample_with_official_weights_is_the_official_sampler(weights, signal, tmp_path,
                                                               capsys):
-    from bodiff_jax import evaluate as E
+    from bodiff_jax.evaluation import evaluate as E
 
     path, state = weights
     out = tmp_path / "pred.npz"
@@ -163,7 +164,7 @@ def test_sample_user_errors_exit_2_with_one_line(weights, signal, tmp_path, caps
 
 def test_mp4_without_ffmpeg_is_refused_before_sampling(weights, signal, tmp_path, capsys,
                                                        monkeypatch):
-    from bodiff_jax import viz
+    from bodiff_jax.io import viz
 
     monkeypatch.setattr(viz, "ffmpeg_path", lambda: None)
     rc, err = _run(["sample", "--checkpoint", str(weights[0]), "--input", str(signal),
@@ -217,7 +218,7 @@ def test_evaluate_and_stream_use_the_same_resolver(weights, tmp_path, capsys, mo
 
 def test_evaluate_with_official_weights_end_to_end(weights, tmp_path, monkeypatch, capsys):
     from bodiff_jax.commands import evaluate as ecmd
-    from bodiff_jax.data import synthetic
+    from bodiff_jax.data.synthetic import motion_set as synthetic
     from bodiff_jax.data.prepare import prepare_dataset
 
     monkeypatch.setenv("BODIFF_CACHE", str(tmp_path / "cache"))

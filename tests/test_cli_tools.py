@@ -20,7 +20,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from bodiff_jax import export, skeleton, viz
+from bodiff_jax.io import export, viz
+from bodiff_jax.geometry import skeleton
 from bodiff_jax.commands import bench, demo, fk, prepare, sample, signal, stream, train
 from bodiff_jax.commands import evaluate as evaluate_cmd
 from bodiff_jax.diffusion.sampler import SAMPLERS
@@ -111,8 +112,8 @@ def test_bench_outside_a_checkout_says_where_the_scripts_are(tmp_path, monkeypat
 
 
 def _motion(frames=50, seed=3):
-    from bodiff_jax.kinematics import forward_kinematics
-    from bodiff_jax.rotations import axis_angle_to_matrix
+    from bodiff_jax.geometry.kinematics import forward_kinematics
+    from bodiff_jax.geometry.rotations import axis_angle_to_matrix
 
     pose_aa, trans = fk.procedural_motion(frames, seed)
     local = np.asarray(axis_angle_to_matrix(jnp.asarray(pose_aa, jnp.float32)), np.float64)
@@ -123,7 +124,7 @@ def _motion(frames=50, seed=3):
 
 
 def test_rotate_signal_is_the_signal_of_the_rotated_motion():
-    from bodiff_jax.tracking import sparse_signal
+    from bodiff_jax.geometry.tracking import sparse_signal
 
     _, _, _, rot, pos = _motion()
     r = signal.Y_UP_TO_Z_UP
@@ -183,8 +184,8 @@ def test_signal_resamples_a_30_fps_bvh_to_60(tmp_path):
 
 
 def fk_signal(local, offsets, trans):
-    from bodiff_jax.kinematics import forward_kinematics
-    from bodiff_jax.tracking import sparse_signal
+    from bodiff_jax.geometry.kinematics import forward_kinematics
+    from bodiff_jax.geometry.tracking import sparse_signal
 
     rot, pos = forward_kinematics(jnp.asarray(local), jnp.asarray(offsets),
                                   root_translation=jnp.asarray(trans))
@@ -224,8 +225,8 @@ def test_gif_frame_times_are_exact(tmp_path):
 
 
 def test_matplotlib_is_optional(monkeypatch):
-    code = ("import sys; import bodiff_jax.viz, bodiff_jax.commands.stream, "
-            "bodiff_jax.inference; assert 'matplotlib' not in sys.modules, 'imported'")
+    code = ("import sys; import bodiff_jax.io.viz, bodiff_jax.commands.stream, "
+            "bodiff_jax.inference.sequence; assert 'matplotlib' not in sys.modules, 'imported'")
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120, cwd=ROOT)
     monkeypatch.setitem(sys.modules, "matplotlib", None)
     with pytest.raises(UserError, match=r"bodiff-jax\[viz\]"):
@@ -295,7 +296,7 @@ class _State(NamedTuple):
 
 
 def _save_step(workdir: Path, cfg, step=3) -> Path:
-    from bodiff_jax.checkpoint import CheckpointStore
+    from bodiff_jax.training.checkpoint import CheckpointStore
 
     state = _State({"w": jnp.ones(3)}, {"m": jnp.zeros(3)}, {"w": jnp.ones(3)},
                    jnp.asarray(step))
@@ -308,7 +309,7 @@ def _save_step(workdir: Path, cfg, step=3) -> Path:
 
 def test_checkpoint_metadata_and_resume_preflight(tmp_path, capsys):
     from bodiff_jax import __version__
-    from bodiff_jax.checkpoint import verify_step_dir
+    from bodiff_jax.training.checkpoint import verify_step_dir
     from bodiff_jax.configs import get_config
     from bodiff_jax.provenance import git_commit
 

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from reference_numpy_dit import official_forward
 
-from bodiff_jax import convert
+from bodiff_jax.io import convert
 from bodiff_jax.models import DiTConfig, count_params, denoise, init_params
 from bodiff_jax.models.layers import sincos_pos_embed
 

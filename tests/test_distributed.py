@@ -24,8 +24,8 @@ import pytest
 from distributed_worker import linear_model
 from test_train import MemorySplit, tiny_config
 
-from bodiff_jax import distributed as D
-from bodiff_jax import train
+from bodiff_jax.training import distributed as D
+from bodiff_jax.training import train
 from bodiff_jax.commands import train as train_cmd
 from bodiff_jax.errors import UserError
 

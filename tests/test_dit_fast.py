@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from bodiff_jax import inference
+from bodiff_jax.inference import sequence as inference
 from bodiff_jax.models import DiTConfig, denoise, dit_fast, init_params
 
 SMALL = dataclasses.replace(DiTConfig.tiny(), width=32, depth=2, heads=2)

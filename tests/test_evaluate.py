@@ -12,14 +12,16 @@ import jax
 import numpy as np
 import pytest
 
-from bodiff_jax import evaluate as E
-from bodiff_jax import fid, kinematics, skeleton, smoothing
-from bodiff_jax.data import synthetic
+from bodiff_jax.evaluation import evaluate as E
+from bodiff_jax.evaluation import fid
+from bodiff_jax.geometry import kinematics, skeleton
+from bodiff_jax.inference import smoothing
+from bodiff_jax.data.synthetic import motion_set as synthetic
 from bodiff_jax.data.prepare import prepare_dataset
 from bodiff_jax.data.splits import open_split
-from bodiff_jax.eval_report import EvalResult, write_results
-from bodiff_jax.inference import default_stride, predict_sequence
-from bodiff_jax.placement import place_prediction
+from bodiff_jax.evaluation.eval_report import EvalResult, write_results
+from bodiff_jax.inference.sequence import default_stride, predict_sequence
+from bodiff_jax.inference.placement import place_prediction
 
 TINY = E.EvalOptions(steps=2, max_sequences=1, max_frames=60, fid=False)
 

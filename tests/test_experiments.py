@@ -12,7 +12,7 @@ import json
 
 import pytest
 
-from bodiff_jax.data import synthetic
+from bodiff_jax.data.synthetic import motion_set as synthetic
 from bodiff_jax.data.prepare import prepare_dataset
 
 

@@ -7,10 +7,10 @@ import jax
 import numpy as np
 import pytest
 
-from bodiff_jax import export
-from bodiff_jax.geometry_np import axis_angle_to_matrix
-from bodiff_jax.kinematics import forward_kinematics
-from bodiff_jax.skeleton import JOINT_NAMES, SMPL_PARENTS, default_rest_offsets
+from bodiff_jax.io import export
+from bodiff_jax.geometry.geometry_np import axis_angle_to_matrix
+from bodiff_jax.geometry.kinematics import forward_kinematics
+from bodiff_jax.geometry.skeleton import JOINT_NAMES, SMPL_PARENTS, default_rest_offsets
 
 ORDERS = ("XYZ", "XZY", "YXZ", "YZX", "ZXY", "ZYX")
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from bodiff_jax import fid as F
+from bodiff_jax.evaluation import fid as F
 
 
 def random_spd(d, rng, rank=None):

@@ -1,4 +1,4 @@
-"""bodiff_jax.fileio: atomic writers (mode, no leftovers, old content kept on failure)."""
+"""bodiff_jax.io.fileio: atomic writers (mode, no leftovers, old content kept on failure)."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bodiff_jax import fileio
+from bodiff_jax.io import fileio
 
 
 @pytest.fixture

@@ -9,8 +9,8 @@ import pytest
 
 from bodiff_jax.diffusion import sampler as sampler_lib
 from bodiff_jax.diffusion.schedule import DiffusionConfig
-from bodiff_jax.inference import sample_with_apply
-from bodiff_jax.window_plan import window_starts
+from bodiff_jax.inference.sequence import sample_with_apply
+from bodiff_jax.inference.window_plan import window_starts
 
 W, J, C = 9, 2, 6
 

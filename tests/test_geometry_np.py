@@ -8,9 +8,9 @@ import jax
 import numpy as np
 import pytest
 
-from bodiff_jax import geometry_np as gnp
-from bodiff_jax import kinematics, rotations
-from bodiff_jax import skeleton as sk
+from bodiff_jax.geometry import geometry_np as gnp
+from bodiff_jax.geometry import kinematics, rotations
+from bodiff_jax.geometry import skeleton as sk
 
 # float64 chains of a few 3x3 products and conversions: ~1e-15 each; 1e-10 leaves room for
 # positions of a few metres. The brief's bar for agreement with the JAX functions is 1e-5.

@@ -156,26 +156,22 @@ def test_the_checker_sees_a_circle_and_a_local_import(tmp_path):
 
 
 # The layers of docs/ARCHITECTURE.md: each module's group, and the groups each may import
-# (within a group anything, the circle test keeping it acyclic).
+# (within a group anything, the circle test keeping it acyclic). A folder names the group of
+# its modules; a module named on its own (the longest prefix wins) overrides its folder's.
 GROUPS: dict[str, tuple[str, ...]] = {
     "core": (
-        "bodiff_jax", "bodiff_jax.errors", "bodiff_jax.fileio", "bodiff_jax.machine",
-        "bodiff_jax.distributed",
-        "bodiff_jax.provenance",
-        "bodiff_jax.rotations", "bodiff_jax.geometry_np", "bodiff_jax.skeleton",
-        "bodiff_jax.kinematics", "bodiff_jax.tracking", "bodiff_jax.tracker_fit", "bodiff_jax.smoothing",
-        "bodiff_jax.body_model",
-        "bodiff_jax.metrics", "bodiff_jax.published"),
-    "io": ("bodiff_jax.data", "bodiff_jax.vr", "bodiff_jax.viz", "bodiff_jax.export",
-           "bodiff_jax.fid"),
+        "bodiff_jax", "bodiff_jax.errors", "bodiff_jax.machine", "bodiff_jax.provenance",
+        "bodiff_jax.geometry", "bodiff_jax.io.fileio", "bodiff_jax.training.distributed",
+        "bodiff_jax.inference.tracker_fit", "bodiff_jax.inference.smoothing",
+        "bodiff_jax.evaluation.metrics", "bodiff_jax.evaluation.published"),
+    "io": ("bodiff_jax.data", "bodiff_jax.vr", "bodiff_jax.io", "bodiff_jax.evaluation.fid"),
     "models": ("bodiff_jax.models",),
     "diffusion": ("bodiff_jax.diffusion",),
     "config": ("bodiff_jax.config", "bodiff_jax.configs"),
-    "pipeline": ("bodiff_jax.inference", "bodiff_jax.window_plan", "bodiff_jax.losses",
-                 "bodiff_jax.placement",
-                 "bodiff_jax.eval_report", "bodiff_jax.convert", "bodiff_jax.checkpoint"),
-    "apps": ("bodiff_jax.train", "bodiff_jax.train_clock", "bodiff_jax.train_log", "bodiff_jax.evaluate",
-             "bodiff_jax.runs"),
+    "pipeline": ("bodiff_jax.inference", "bodiff_jax.training.losses",
+                 "bodiff_jax.training.checkpoint", "bodiff_jax.evaluation.eval_report",
+                 "bodiff_jax.io.convert"),
+    "apps": ("bodiff_jax.training", "bodiff_jax.evaluation", "bodiff_jax.runs"),
     "commands": ("bodiff_jax.cli", "bodiff_jax.__main__", "bodiff_jax.commands"),
 }
 MAY_IMPORT: dict[str, set[str]] = {

@@ -9,7 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from bodiff_jax import inference, models
+from bodiff_jax.inference import sequence as inference
+from bodiff_jax import models
 from bodiff_jax.diffusion import schedule as S
 
 J, C = 22, 6

@@ -5,8 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from bodiff_jax import skeleton as sk
-from bodiff_jax.kinematics import forward_kinematics, global_to_local
+from bodiff_jax.geometry import skeleton as sk
+from bodiff_jax.geometry.kinematics import forward_kinematics, global_to_local
 
 
 def _rodrigues(aa):

@@ -8,7 +8,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from bodiff_jax import losses as L
+from bodiff_jax.training import losses as L
 from bodiff_jax.diffusion import gaussian as G
 from bodiff_jax.diffusion import schedule as S
 

@@ -7,8 +7,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from bodiff_jax import metrics as M
-from bodiff_jax import skeleton
+from bodiff_jax.evaluation import metrics as M
+from bodiff_jax.geometry import skeleton
 
 FPS = 60.0
 # Float64 throughout; hand values are exact up to round-off amplified at most by fps^3 ~ 2e5

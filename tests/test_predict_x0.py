@@ -6,10 +6,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from bodiff_jax import losses as L
+from bodiff_jax.training import losses as L
 from bodiff_jax.diffusion import gaussian as G
 from bodiff_jax.diffusion import schedule as S
-from bodiff_jax.inference import sample_with_apply
+from bodiff_jax.inference.sequence import sample_with_apply
 
 
 def _oracle_x0(params, x, t, s):

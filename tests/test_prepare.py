@@ -13,12 +13,12 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from bodiff_jax.body_model import load_body_model
+from bodiff_jax.geometry.body_model import load_body_model
 from bodiff_jax.commands import prepare as prepare_cmd
 from bodiff_jax.data import prepare, prepare_store
 from bodiff_jax.data import splits as splits_lib
 from bodiff_jax.data.amass import load_amass_sequence
-from bodiff_jax.skeleton import SMPL_PARENTS
+from bodiff_jax.geometry.skeleton import SMPL_PARENTS
 from tests.fixtures_body_model import make_fake_smplh
 from tests.test_amass import GOOD_TEST, GOOD_TRAIN, make_amass_tree, smooth_motion
 
@@ -229,7 +229,7 @@ def test_another_body_model_redoes_the_cache(tmp_path, model_path):
 
 
 def test_synthetic_set_end_to_end(tmp_path):
-    from bodiff_jax.data import synthetic
+    from bodiff_jax.data.synthetic import motion_set as synthetic
 
     root = synthetic.write_synthetic_set(tmp_path / "synth", num_train=3, num_test=2, seed=0)
     summary = prepare.prepare_dataset(root, "default", tmp_path / "out", progress=False)
@@ -242,7 +242,7 @@ def test_synthetic_set_end_to_end(tmp_path):
 
 
 def test_prepare_synthetic_default_is_cached(tmp_path, monkeypatch):
-    from bodiff_jax.data import synthetic
+    from bodiff_jax.data.synthetic import motion_set as synthetic
 
     root = synthetic.write_synthetic_set(
         tmp_path / "cache" / "synth", num_train=3, num_test=2, seed=1
@@ -277,7 +277,7 @@ def test_cli_prepares_the_tree(prepared, model_path, tmp_path, capsys):
 
 
 def test_cli_synthetic(tmp_path, monkeypatch, capsys):
-    from bodiff_jax.data import synthetic
+    from bodiff_jax.data.synthetic import motion_set as synthetic
 
     root = synthetic.write_synthetic_set(tmp_path / "synth", num_train=3, num_test=2, seed=2)
     monkeypatch.setattr(synthetic, "ensure_default_set", lambda **kwargs: root)

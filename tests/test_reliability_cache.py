@@ -6,9 +6,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bodiff_jax import cli, fid, fileio
-from bodiff_jax import evaluate as E
-from bodiff_jax.data import prepare, synthetic
+from bodiff_jax import cli
+from bodiff_jax.evaluation import fid
+from bodiff_jax.io import fileio
+from bodiff_jax.evaluation import evaluate as E
+from bodiff_jax.data import prepare
+from bodiff_jax.data.synthetic import motion_set as synthetic
 from bodiff_jax.errors import UserError
 from tests.test_amass import amass_file
 

@@ -106,7 +106,7 @@ def test_prepare_killed_at_random_points_gives_the_uninterrupted_output(tmp_path
 
 TRAIN = textwrap.dedent("""
     import sys
-    from bodiff_jax import train
+    from bodiff_jax.training import train
     from test_train import SPLITS, tiny_config
     train.train_and_evaluate(tiny_config(num_steps=int(sys.argv[2]), ckpt_every=1, log_every=1),
                              sys.argv[1], splits=SPLITS)
@@ -122,7 +122,7 @@ def _last_step(work: Path) -> int:
 def _final_state(work: Path, cfg):
     from test_checkpoint import make_state
 
-    from bodiff_jax import checkpoint as ckpt
+    from bodiff_jax.training import checkpoint as ckpt
 
     _, abstract = make_state(cfg)
     store = ckpt.CheckpointStore(work / "checkpoints")

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bodiff_jax import fileio
+from bodiff_jax.io import fileio
 from bodiff_jax.commands import prepare as prepare_cmd
 from bodiff_jax.data import prepare, prepare_store
 from bodiff_jax.data import splits as splits_lib

@@ -18,8 +18,10 @@ import pytest
 from test_checkpoint import _truncate_largest, make_state, save_steps
 from test_train import SPLITS, assert_trees_equal, read_jsonl, tiny_config
 
-from bodiff_jax import checkpoint as ckpt
-from bodiff_jax import cli, fileio, train
+from bodiff_jax.training import checkpoint as ckpt
+from bodiff_jax import cli
+from bodiff_jax.io import fileio
+from bodiff_jax.training import train
 from bodiff_jax.errors import UserError
 
 
@@ -184,7 +186,7 @@ def test_a_second_run_on_one_workdir_is_refused_naming_the_holder(tmp_path):
 
 
 def test_inference_names_the_step_it_loaded(tmp_path):
-    from bodiff_jax import evaluate
+    from bodiff_jax.evaluation import evaluate
 
     cfg = tiny_config()
     states, _ = save_steps(tmp_path / "checkpoints", cfg)

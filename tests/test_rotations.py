@@ -1,4 +1,4 @@
-"""Tests for bodiff_jax.rotations: round trips, special angles, scipy agreement, Jacobians.
+"""Tests for bodiff_jax.geometry.rotations: round trips, special angles, scipy agreement, Jacobians.
 
 Everything numeric runs under ``jax.jit``, in float32 and float64 (``with
 jax.enable_x64(True):``, never the global flag). XLA compile time dominates this file, so the
@@ -18,7 +18,7 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 from scipy.spatial.transform import Rotation, Slerp
 
-from bodiff_jax import rotations as rot
+from bodiff_jax.geometry import rotations as rot
 
 SETTINGS = settings(max_examples=20, deadline=None)
 DTYPES = ("float32", "float64")

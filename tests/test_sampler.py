@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from bodiff_jax import inference, window_plan
+from bodiff_jax.inference import sequence as inference, window_plan
 from bodiff_jax.diffusion import sampler as SM
 from bodiff_jax.diffusion import schedule as S
 

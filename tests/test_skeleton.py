@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from bodiff_jax import skeleton as sk
+from bodiff_jax.geometry import skeleton as sk
 
 
 def test_names_and_tree():

@@ -1,14 +1,16 @@
-"""The temporal filter of rotations (bodiff_jax.smoothing) and where it is applied."""
+"""The temporal filter of rotations (bodiff_jax.inference.smoothing) and where it is applied."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from bodiff_jax import kinematics, metrics, models, rotations, skeleton, tracking
+from bodiff_jax.geometry import kinematics, rotations, skeleton, tracking
+from bodiff_jax.evaluation import metrics
+from bodiff_jax import models
 from bodiff_jax.configs import get_config
-from bodiff_jax.inference import predict_sequence
-from bodiff_jax.smoothing import gaussian_kernel, smooth_rotations
+from bodiff_jax.inference.sequence import predict_sequence
+from bodiff_jax.inference.smoothing import gaussian_kernel, smooth_rotations
 
 
 def _random_motion(key, t=90, j=22):

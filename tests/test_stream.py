@@ -18,8 +18,9 @@ import jax
 import numpy as np
 import pytest
 
-from bodiff_jax import skeleton as sk
-from bodiff_jax import tracking, vr
+from bodiff_jax.geometry import skeleton as sk
+from bodiff_jax.geometry import tracking
+from bodiff_jax import vr
 from bodiff_jax.commands import stream
 from bodiff_jax.vr import records, session
 from bodiff_jax.vr import synthetic as vsyn
@@ -103,7 +104,7 @@ def test_streamed_poses_equal_a_direct_streamer_run(tiny, motion):
     """Streamer is causal (each pose = the last frame of its own window), so it is not
     sample_sequence at stride 1 (which averages all overlapping windows); the stream's poses
     are compared with a Streamer fed tracking.sparse_signal of the ground truth directly."""
-    from bodiff_jax.inference import Streamer
+    from bodiff_jax.inference.sequence import Streamer
 
     params, cfg = tiny
     make = lambda: Streamer(params, cfg, steps=STEPS, key=jax.random.key(7))
@@ -165,7 +166,7 @@ def test_command_subprocess_matches_the_in_process_core(tiny, motion, tmp_path):
     assert [g["frame"] for g in got] == list(range(1, 10))
     assert got[0]["status"] == {"head": "ok", "left": "ok", "right": "ok"}
     params, cfg = tiny
-    from bodiff_jax.inference import Streamer
+    from bodiff_jax.inference.sequence import Streamer
 
     pipe = stream.StreamPipeline(Streamer(params, cfg, steps=STEPS, key=jax.random.key(0)), ad)
     recs = _stream_lines(lines, pipe, lookahead=0.5)

@@ -2,7 +2,7 @@
 (foot skating, joint limits, speeds, bone lengths, ground contact, head height) measured on a
 few short sequences, plus a check that the legs are not a function of the current trackers.
 
-Positions come from the project's own forward kinematics (bodiff_jax.kinematics, float64) on
+Positions come from the project's own forward kinematics (bodiff_jax.geometry.kinematics, float64) on
 the written axis-angle poses, so the checks see exactly what a loader would.
 """
 
@@ -16,11 +16,11 @@ import jax
 import numpy as np
 import pytest
 
-from bodiff_jax import rotations
-from bodiff_jax.data import synth_plan, synthetic
+from bodiff_jax.geometry import rotations
+from bodiff_jax.data.synthetic import plan as synth_plan, motion_set as synthetic
 from bodiff_jax.data.amass import load_amass_sequence, read_split_file
-from bodiff_jax.kinematics import forward_kinematics
-from bodiff_jax.skeleton import SMPL_PARENTS, default_rest_offsets
+from bodiff_jax.geometry.kinematics import forward_kinematics
+from bodiff_jax.geometry.skeleton import SMPL_PARENTS, default_rest_offsets
 
 FPS = 60.0
 ACT = {name: i for i, name in enumerate(synthetic.ACTIVITIES)}

@@ -6,7 +6,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from bodiff_jax import kinematics, rotations, skeleton, tracker_fit, tracking
+from bodiff_jax.geometry import kinematics, rotations, skeleton, tracking
+from bodiff_jax.inference import tracker_fit
 
 OFFSETS = skeleton.default_rest_offsets()
 

@@ -4,9 +4,9 @@ import jax
 import numpy as np
 import pytest
 
-from bodiff_jax import skeleton as sk
-from bodiff_jax.kinematics import forward_kinematics
-from bodiff_jax.tracking import (
+from bodiff_jax.geometry import skeleton as sk
+from bodiff_jax.geometry.kinematics import forward_kinematics
+from bodiff_jax.geometry.tracking import (
     head_align,
     sparse_from_tracked,
     sparse_head_positions,
@@ -136,7 +136,7 @@ def test_errors():
 
 def test_check_sparse_names_where_the_shape_and_the_first_bad_value():
     from bodiff_jax.errors import UserError
-    from bodiff_jax.tracking import check_sparse
+    from bodiff_jax.geometry.tracking import check_sparse
 
     ok = np.zeros((4, 54), np.float64)
     out = check_sparse(ok, where="a.npy")
@@ -162,7 +162,7 @@ def test_check_sparse_names_where_the_shape_and_the_first_bad_value():
 
 @pytest.mark.parametrize("caller", ["tracker_fit", "placement", "ik_refine"])
 def test_library_callers_name_their_argument_and_shapes(caller):
-    from bodiff_jax import inference, placement, tracker_fit
+    from bodiff_jax.inference import sequence as inference, placement, tracker_fit
     from bodiff_jax.errors import UserError
 
     local = np.tile(np.array([1.0, 0, 0, 0, 1, 0], np.float32), (5, 22, 1))

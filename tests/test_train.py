@@ -22,7 +22,8 @@ import numpy as np
 import pytest
 
 from bodiff_jax import config as config_lib
-from bodiff_jax import models, train, train_clock
+from bodiff_jax import models
+from bodiff_jax.training import train, train_clock
 from bodiff_jax.config import DataConfig, ExperimentConfig, TrainConfig
 from bodiff_jax.models import DiTConfig
 
@@ -131,8 +132,8 @@ def test_few_steps_resume_is_bitwise_identical(tmp_path):
 @pytest.fixture(scope="module")
 def synthetic_splits(tmp_path_factory):
     """A small real synthetic set (6 train / 2 test sequences), generated and prepared."""
-    from bodiff_jax.body_model import load_body_model
-    from bodiff_jax.data import synthetic
+    from bodiff_jax.geometry.body_model import load_body_model
+    from bodiff_jax.data.synthetic import motion_set as synthetic
     from bodiff_jax.data.prepare import prepare_dataset
     from bodiff_jax.data.splits import open_split
 
@@ -279,7 +280,7 @@ MULTI_DEVICE_SCRIPT = textwrap.dedent("""
     import json, sys
     sys.path.insert(0, {tests!r})
     import jax, numpy as np
-    from bodiff_jax import train
+    from bodiff_jax.training import train
     from test_train import MemorySplit, tiny_config
     from bodiff_jax.data.windows import WindowSampler
     assert jax.device_count() == 2, jax.devices()
@@ -342,9 +343,9 @@ def test_benchmark_torch_reference_is_the_same_network_and_loss():
     sys.path.insert(0, str(REPO / "benchmarks"))
     import torch_reference as ref
 
-    from bodiff_jax.convert import export_official_state_dict
+    from bodiff_jax.io.convert import export_official_state_dict
     from bodiff_jax.diffusion.schedule import DiffusionConfig, make_schedule
-    from bodiff_jax.losses import training_losses
+    from bodiff_jax.training.losses import training_losses
     from bodiff_jax.models import denoise, init_params
 
     cfg = DiTConfig(width=48, depth=2, heads=4)

@@ -14,14 +14,15 @@ import numpy as np
 import pytest
 
 from bodiff_jax import config as config_lib
-from bodiff_jax import kinematics, rotations, tracking, train
+from bodiff_jax.geometry import kinematics, rotations, tracking
+from bodiff_jax.training import train
 from bodiff_jax.commands import train as train_cmd
 from bodiff_jax.config import DataConfig, ExperimentConfig, TrainConfig
 from bodiff_jax.configs import recipes
 from bodiff_jax.data.augment import AugmentConfig
 from bodiff_jax.data.windows import WindowSampler
 from bodiff_jax.models import DiTConfig
-from bodiff_jax.skeleton import default_rest_offsets
+from bodiff_jax.geometry.skeleton import default_rest_offsets
 
 W = 41
 F32 = 2e-5  # float32 storage of the prepared arrays

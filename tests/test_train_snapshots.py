@@ -11,9 +11,9 @@ import math
 import pytest
 from test_train import SPLITS, assert_trees_equal, tiny_config
 
-from bodiff_jax import checkpoint as ckpt_lib
+from bodiff_jax.training import checkpoint as ckpt_lib
 from bodiff_jax import config as config_lib
-from bodiff_jax import train, train_clock
+from bodiff_jax.training import train, train_clock
 from bodiff_jax.config import TrainConfig
 
 

@@ -15,7 +15,7 @@ from bodiff_jax import config as config_lib
 from bodiff_jax import models
 from bodiff_jax.config import DataConfig, ExperimentConfig
 from bodiff_jax.diffusion.schedule import DiffusionConfig
-from bodiff_jax.losses import diffusion_loss
+from bodiff_jax.training.losses import diffusion_loss
 from bodiff_jax.models import unet
 from bodiff_jax.models.unet import UNetConfig
 

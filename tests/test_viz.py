@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from bodiff_jax import viz
-from bodiff_jax.geometry_np import detect_up_axis
-from bodiff_jax.skeleton import SMPL_PARENTS, default_rest_offsets, rest_joints_from_offsets
+from bodiff_jax.io import viz
+from bodiff_jax.geometry.geometry_np import detect_up_axis
+from bodiff_jax.geometry.skeleton import SMPL_PARENTS, default_rest_offsets, rest_joints_from_offsets
 
 
 def walking(t=12, z_up=True):

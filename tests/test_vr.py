@@ -11,9 +11,10 @@ import jax
 import numpy as np
 import pytest
 
-from bodiff_jax import geometry_np as gnp
-from bodiff_jax import skeleton as sk
-from bodiff_jax import tracking, vr
+from bodiff_jax.geometry import geometry_np as gnp
+from bodiff_jax.geometry import skeleton as sk
+from bodiff_jax.geometry import tracking
+from bodiff_jax import vr
 from bodiff_jax.vr import records, session
 from bodiff_jax.vr import synthetic as vsyn
 

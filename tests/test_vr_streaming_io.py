@@ -10,7 +10,7 @@ import os
 import numpy as np
 import pytest
 
-from bodiff_jax import skeleton as sk
+from bodiff_jax.geometry import skeleton as sk
 from bodiff_jax import vr
 from bodiff_jax.vr import pipeline, records, session, sinks, sources, synthetic
 

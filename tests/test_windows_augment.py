@@ -9,11 +9,11 @@ import jax
 import numpy as np
 import pytest
 
-from bodiff_jax import geometry_np as gnp
-from bodiff_jax import kinematics, rotations, tracking
+from bodiff_jax.geometry import geometry_np as gnp
+from bodiff_jax.geometry import kinematics, rotations, tracking
 from bodiff_jax.data import augment as A
 from bodiff_jax.data.windows import WindowSampler
-from bodiff_jax.skeleton import SMPL_PARENTS, default_rest_offsets
+from bodiff_jax.geometry.skeleton import SMPL_PARENTS, default_rest_offsets
 
 W = 41
 # float32 storage of the prepared arrays: ~1e-7 relative, positions up to a few metres

@@ -19,12 +19,13 @@ import numpy as np
 import optax
 import pytest
 
-from bodiff_jax import kinematics, models, rotations, skeleton, tracking
-from bodiff_jax import losses as L
+from bodiff_jax.geometry import kinematics, rotations, skeleton, tracking
+from bodiff_jax import models
+from bodiff_jax.training import losses as L
 from bodiff_jax.configs import recipes
 from bodiff_jax.diffusion import gaussian as G
 from bodiff_jax.diffusion import schedule as S
-from bodiff_jax.inference import sample_sequence
+from bodiff_jax.inference.sequence import sample_sequence
 
 W = 21
 
@@ -118,7 +119,7 @@ def _oracle_but_garbage_at_t0(params, x, t, s):
 
 @pytest.mark.parametrize("rule", ["official", "ddim", "ddpm"])
 def test_x0_samplers_never_call_the_network_at_t0(rule):
-    from bodiff_jax.inference import sample_with_apply
+    from bodiff_jax.inference.sequence import sample_with_apply
 
     frames = 45
     x0 = jax.random.uniform(jax.random.key(7), (frames, 22, 6), minval=-0.9, maxval=0.9)

@@ -22,7 +22,7 @@ import textwrap
 from pathlib import Path
 from typing import Any, NamedTuple
 
-from bodiff_jax import smoothing
+from bodiff_jax.inference import smoothing
 
 # The sampler names, from the one place that defines them.
 from bodiff_jax.diffusion.sampler import SAMPLERS
@@ -168,13 +168,13 @@ def sampling_options(*, steps: int = 50, stride: bool = True) -> argparse.Argume
     g.add_argument("--seed", type=int, default=0, help="sampling seed")
     g.add_argument("--fit-trackers", choices=("auto", "on", "off"), default="auto",
                    help="after sampling, put the wrists on the tracked controllers and the head "
-                        "and wrists at the tracked orientations (bodiff_jax.tracker_fit); auto: "
+                        "and wrists at the tracked orientations (bodiff_jax.inference.tracker_fit); auto: "
                         "on for diffusion models trained here, off for official weights (the "
                         "official test script's output) and regressors")
     if stride:  # offline only: the filter is centred (non-causal)
         g.add_argument("--smooth", default="auto", metavar="SIGMA",
                        help="before the tracker fit, a Gaussian filter over frames of width "
-                            "SIGMA frames (0 = off; bodiff_jax.smoothing); auto: 1 for "
+                            "SIGMA frames (0 = off; bodiff_jax.inference.smoothing); auto: 1 for "
                             "diffusion models trained here, 0 otherwise (default: %(default)s)")
     return p
 
@@ -188,7 +188,7 @@ def fit_trackers_for(choice: str, model) -> bool:
     return model.kind != "official" and models.is_denoiser(model.config.model)
 
 
-DEFAULT_SMOOTH_SIGMA = smoothing.DEFAULT_SIGMA  # frames (measured in bodiff_jax.smoothing)
+DEFAULT_SMOOTH_SIGMA = smoothing.DEFAULT_SIGMA  # frames (measured in bodiff_jax.inference.smoothing)
 
 
 def smooth_sigma_for(choice: str, model) -> float:
@@ -275,7 +275,7 @@ def resolve_model(path: str | os.PathLike, *, use_ema: bool = True,
     """Loads `--checkpoint PATH` whatever it is: official weights (a `.pt` / `.pth` state dict,
     needs torch; or an `.npz` of it), a training workdir, its checkpoints/ folder or one step
     folder. Every failure the user can fix raises UserError naming the path."""
-    from bodiff_jax import checkpoint as ckpt_lib
+    from bodiff_jax.training import checkpoint as ckpt_lib
 
     path = Path(path).expanduser()
     if not path.exists():
@@ -284,7 +284,7 @@ def resolve_model(path: str | os.PathLike, *, use_ema: bool = True,
         if path.suffix.lower() not in WEIGHT_SUFFIXES:
             raise UserError(f"--checkpoint {path}: a file, but not weights (.pt, .pth or .npz); "
                             "a training checkpoint is a folder")
-        from bodiff_jax import convert
+        from bodiff_jax.io import convert
 
         try:
             params, experiment = convert.load_official_experiment(path)
@@ -293,7 +293,7 @@ def resolve_model(path: str | os.PathLike, *, use_ema: bool = True,
         if not use_ema:
             say("--no-ema ignored: an official weights file holds one set of parameters")
         return Model(params, experiment, path, "official")
-    from bodiff_jax import evaluate as E
+    from bodiff_jax.evaluation import evaluate as E
 
     try:
         step_dir = ckpt_lib.find_checkpoint_dir(path)
@@ -318,7 +318,7 @@ def check_animation_path(path: str | os.PathLike | None, flag: str = "--gif") ->
     ext = os.path.splitext(os.fspath(path))[1].lower()
     if ext not in (".gif", ".mp4"):
         raise UserError(f"{flag} {path}: must end with .gif or .mp4")
-    from bodiff_jax.viz import ffmpeg_path, require_matplotlib
+    from bodiff_jax.io.viz import ffmpeg_path, require_matplotlib
 
     require_matplotlib()
     if ext == ".mp4" and ffmpeg_path() is None:

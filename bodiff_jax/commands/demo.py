@@ -131,7 +131,7 @@ def _main(argv: list[str] | None = None) -> int:
         raise UserError(f"--eval-sequences must be >= 0, got {args.eval_sequences}")
     C.check_writable_dir(args.out, "--out")
     if not args.no_gif:
-        from bodiff_jax.viz import require_matplotlib
+        from bodiff_jax.io.viz import require_matplotlib
 
         try:
             require_matplotlib()
@@ -141,13 +141,14 @@ def _main(argv: list[str] | None = None) -> int:
     clock.log("starting: JAX and the project load (a few seconds)")
     import jax
 
-    from bodiff_jax import evaluate as E
-    from bodiff_jax import fileio, models, runs
-    from bodiff_jax import metrics as metrics_lib
+    from bodiff_jax.evaluation import evaluate as E
+    from bodiff_jax.io import fileio
+    from bodiff_jax import models, runs
+    from bodiff_jax.evaluation import metrics as metrics_lib
     from bodiff_jax.configs import recipes
     from bodiff_jax.data.splits import open_split
-    from bodiff_jax.eval_report import write_results
-    from bodiff_jax.published import PUBLISHED_NOTE, PUBLISHED_TABLE1
+    from bodiff_jax.evaluation.eval_report import write_results
+    from bodiff_jax.evaluation.published import PUBLISHED_NOTE, PUBLISHED_TABLE1
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -306,8 +307,8 @@ def _key_of(method: str) -> str:
 def _pictures(out: Path, test, results, name: str, options, args, tiny: bool) -> dict:
     import numpy as np
 
-    from bodiff_jax import metrics as metrics_lib
-    from bodiff_jax import viz
+    from bodiff_jax.evaluation import metrics as metrics_lib
+    from bodiff_jax.io import viz
 
     seq = test.sequence(0)
     stop = options.max_frames or len(seq["positions"])

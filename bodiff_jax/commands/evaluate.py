@@ -73,8 +73,8 @@ def _main(argv: list[str] | None = None) -> int:
         out = str(Path.cwd() / f"eval_{model.source.stem}_{args.split}")
     C.check_writable_dir(out, "--out")
 
-    from bodiff_jax import evaluate as E
-    from bodiff_jax.metrics import TABLE1_COLUMNS, metrics_markdown
+    from bodiff_jax.evaluation import evaluate as E
+    from bodiff_jax.evaluation.metrics import TABLE1_COLUMNS, metrics_markdown
 
     options = E.EvalOptions(steps=args.steps, stride=args.stride, sampler=args.sampler,
                             ik_steps=args.ik_steps, max_sequences=args.max_sequences,

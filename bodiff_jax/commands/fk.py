@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bodiff_jax import skeleton as sk
+from bodiff_jax.geometry import skeleton as sk
 from bodiff_jax.commands import _common as C
 from bodiff_jax.errors import UserError
 
@@ -87,9 +87,9 @@ def _main(argv: list[str] | None = None) -> int:
 
     import jax.numpy as jnp
 
-    from bodiff_jax.kinematics import forward_kinematics
-    from bodiff_jax.rotations import axis_angle_to_matrix
-    from bodiff_jax.tracking import sparse_signal
+    from bodiff_jax.geometry.kinematics import forward_kinematics
+    from bodiff_jax.geometry.rotations import axis_angle_to_matrix
+    from bodiff_jax.geometry.tracking import sparse_signal
 
     offsets = sk.default_rest_offsets()
     rest = sk.rest_joints_from_offsets(offsets)

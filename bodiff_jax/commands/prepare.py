@@ -111,7 +111,7 @@ def _run(args) -> int:
                                       up=args.up, joint_map=joint_map, progress=kwargs["progress"],
                                       min_frames=kwargs.get("min_frames"))
     elif args.synthetic:
-        from bodiff_jax.data import synthetic
+        from bodiff_jax.data.synthetic import motion_set as synthetic
 
         root = synthetic.ensure_default_set(progress=kwargs["progress"])
         out = args.out or str(prepare.default_prepared_dir(root))

@@ -67,7 +67,7 @@ def build_parser():
 
 def read_input(path: str | Path, body_model) -> dict:
     """{"sparse": (T, 54) float32, optionally "gt" (prepared sequence dict)} from a file."""
-    from bodiff_jax import fileio
+    from bodiff_jax.io import fileio
     from bodiff_jax.data.amass import load_amass_sequence
     from bodiff_jax.data.prepare import prepare_sequence
 
@@ -106,7 +106,7 @@ def read_input(path: str | Path, body_model) -> dict:
 
 
 def _check_sparse(arr, path, key: str | None = None) -> np.ndarray:
-    from bodiff_jax.tracking import check_sparse
+    from bodiff_jax.geometry.tracking import check_sparse
 
     return check_sparse(arr, where=f"{path}" + (f"[{key!r}]" if key else ""))
 
@@ -138,10 +138,11 @@ def _main(argv: list[str] | None = None) -> int:
 
     import jax
 
-    from bodiff_jax import fileio, models
-    from bodiff_jax.body_model import load_body_model
-    from bodiff_jax.inference import predict_sequence
-    from bodiff_jax.placement import place_prediction
+    from bodiff_jax.io import fileio
+    from bodiff_jax import models
+    from bodiff_jax.geometry.body_model import load_body_model
+    from bodiff_jax.inference.sequence import predict_sequence
+    from bodiff_jax.inference.placement import place_prediction
 
     try:
         body_model = load_body_model(args.body_model)
@@ -176,15 +177,15 @@ def _main(argv: list[str] | None = None) -> int:
                     "method": np.asarray(method), "checkpoint": np.asarray(str(model.source))})
     print(f"wrote {out}")
     if gt is not None and len(sparse) >= 4:
-        from bodiff_jax.metrics import metrics_markdown, motion_metrics
+        from bodiff_jax.evaluation.metrics import metrics_markdown, motion_metrics
 
         m = motion_metrics(placed["positions"], placed["pose_aa"], gt["positions"],
                            gt["pose_aa"])
         print(metrics_markdown({method: m}, ("mpjpe_cm", "mpjre_deg", "mpjve_cm_s",
                                              "jitter_km_s3", "hand_pe_cm")), end="")
     if args.bvh:
-        from bodiff_jax import export
-        from bodiff_jax.geometry_np import detect_up_axis
+        from bodiff_jax.io import export
+        from bodiff_jax.geometry.geometry_np import detect_up_axis
 
         up = {"z-up": 2, "y-up": 1}.get(args.bvh_axes,
                                         detect_up_axis(placed["positions"])[0])
@@ -192,12 +193,12 @@ def _main(argv: list[str] | None = None) -> int:
                          fps=60.0, z_up_to_y_up=(up == 2))
         print(f"wrote {args.bvh}")
     if args.amass_npz:
-        from bodiff_jax import export
+        from bodiff_jax.io import export
 
         export.write_amass_npz(args.amass_npz, placed["pose_aa"], placed["trans"], fps=60.0)
         print(f"wrote {args.amass_npz}")
     if args.gif:
-        from bodiff_jax import viz
+        from bodiff_jax.io import viz
 
         seqs = [placed["positions"]] + ([np.asarray(gt["positions"])] if gt is not None else [])
         labels = [method] + (["ground truth"] if gt is not None else [])

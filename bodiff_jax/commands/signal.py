@@ -117,7 +117,7 @@ def signal_from_bvh(path, *, joints: str | None = None, joint_map: str | None = 
     """The (T, 54) training-frame signal of a BVH file: placed (units, up axis, floor),
     retargeted onto the SMPL body and prepared as training data is (see the module docstring).
     joints: "HEAD,LEFT,RIGHT" joint names; joint_map: a JSON file role -> joint name."""
-    from bodiff_jax.body_model import load_body_model
+    from bodiff_jax.geometry.body_model import load_body_model
     from bodiff_jax.data import bvh, bvh_rigs, retarget
     from bodiff_jax.data.prepare import prepare_sequence
 
@@ -153,7 +153,7 @@ def signal_from_bvh(path, *, joints: str | None = None, joint_map: str | None = 
 
 def signal_from_amass(path, body_model="default") -> np.ndarray:
     """The (T, 54) signal of an AMASS .npz, as training data is prepared."""
-    from bodiff_jax.body_model import load_body_model
+    from bodiff_jax.geometry.body_model import load_body_model
     from bodiff_jax.data.amass import load_amass_sequence
     from bodiff_jax.data.prepare import prepare_sequence
 
@@ -236,7 +236,7 @@ def write_npy(path: Path, arr: np.ndarray) -> Path:
     """An .npy written atomically (a temporary name, then moved into place)."""
     import io
 
-    from bodiff_jax import fileio
+    from bodiff_jax.io import fileio
 
     buf = io.BytesIO()
     np.save(buf, np.asarray(arr))

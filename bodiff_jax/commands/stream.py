@@ -45,7 +45,8 @@ from typing import Any
 
 import numpy as np
 
-from bodiff_jax import tracker_fit, vr
+from bodiff_jax.inference import tracker_fit
+from bodiff_jax import vr
 from bodiff_jax.commands import _common as C
 from bodiff_jax.errors import UserError
 from bodiff_jax.vr import records, sinks, sources
@@ -248,7 +249,7 @@ def load_model(args):
 def make_streamer(args, params, model_config, diffusion_config):
     import jax
 
-    from bodiff_jax.inference import Streamer
+    from bodiff_jax.inference.sequence import Streamer
 
     return Streamer(params, model_config, steps=args.steps, sampler=args.sampler, eta=args.eta,
                     warm_start=args.warm_start, warm_start_frac=args.warm_start_frac,
@@ -260,7 +261,7 @@ def apply_mode(args) -> None:
     """--mode: replace the step settings by the preset's (inference.STREAMER_MODES)."""
     if args.mode is None:
         return
-    from bodiff_jax.inference import STREAMER_MODES
+    from bodiff_jax.inference.sequence import STREAMER_MODES
 
     preset = STREAMER_MODES[args.mode]
     args.steps = preset["steps"]
@@ -476,7 +477,7 @@ def _run(args, adapter, streamer, udp, messages, say, stack) -> int:
          f"{counts.missing} input records missing (timestamp gaps){kernel}; "
          f"input: {messages.summary()}")
     if args.gif and gif_positions:
-        from bodiff_jax.viz import animate_skeletons
+        from bodiff_jax.io.viz import animate_skeletons
 
         path = animate_skeletons([np.stack(gif_positions)], ["streamed"], args.gif,
                                  fps=25.0, source_fps=args.fps,

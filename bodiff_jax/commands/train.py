@@ -68,7 +68,7 @@ def _base_parser(add_help: bool) -> argparse.ArgumentParser:
     parser.add_argument("--restart", action="store_true",
                         help="start again at step 0 when every checkpoint step in --workdir is "
                              "damaged (refused otherwise)")
-    from bodiff_jax import distributed as D
+    from bodiff_jax.training import distributed as D
 
     group = parser.add_argument_group(
         "several processes (default: JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES / "
@@ -91,10 +91,10 @@ def _base_parser(add_help: bool) -> argparse.ArgumentParser:
 
 def distributed_settings(args: argparse.Namespace, environ=None):
     """The DistributedSettings of parsed `bodiff train` options and `environ` (default
-    os.environ): bodiff_jax.distributed.resolve. Raises UserError naming the option."""
+    os.environ): bodiff_jax.training.distributed.resolve. Raises UserError naming the option."""
     import os
 
-    from bodiff_jax import distributed as D
+    from bodiff_jax.training import distributed as D
 
     options = D.DistributedOptions(
         coordinator=args.coordinator, num_processes=args.num_processes,
@@ -181,7 +181,7 @@ def check_resumable(cfg, workdir: str | Path) -> Path | None:
     none) must have been trained with the same model, diffusion and data window as `cfg`;
     raises UserError naming every difference otherwise. A damaged step is left to training
     (which skips it)."""
-    from bodiff_jax import checkpoint as ckpt_lib
+    from bodiff_jax.training import checkpoint as ckpt_lib
 
     ckpts = Path(workdir) / "checkpoints"
     if not ckpts.is_dir():
@@ -208,7 +208,7 @@ def main(argv: list[str] | None = None) -> int:
     """`bodiff train`: exit status 0, or 2 with one line on stderr for a user error. In a
     multi-process run that lost another process: one line and exit status 1 at once (the
     distributed runtime's shutdown would otherwise wait for the lost process, then abort)."""
-    from bodiff_jax import distributed as D
+    from bodiff_jax.training import distributed as D
     from bodiff_jax.commands import _common
 
     try:
@@ -240,9 +240,9 @@ def _main(argv: list[str]) -> int:
     if resumed is not None and settings.process_id == 0:
         print(f"[train] resuming {args.workdir} from {resumed.name} (config checked)",
               file=sys.stderr, flush=True)
-    from bodiff_jax import checkpoint as ckpt_lib
-    from bodiff_jax import distributed as D
-    from bodiff_jax.train import train_and_evaluate
+    from bodiff_jax.training import checkpoint as ckpt_lib
+    from bodiff_jax.training import distributed as D
+    from bodiff_jax.training.train import train_and_evaluate
 
     if settings.distributed:
         if settings.process_id == 0:

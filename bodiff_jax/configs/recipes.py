@@ -151,7 +151,7 @@ def experiment_config(model, *, name: str, data_root: str | os.PathLike | None,
     wins); training time (docs/learning_curves.md): BoDiffusion MPJPE 5.66 / 4.69 / 4.31 /
     4.09 / 4.09 cm after 1 / 2.5 / 5 / 10 / 17.5 min, ahead of AvatarPoser at every mark, a
     plateau after 10 min at 2 x 160; post-processing at sampling time (not part of this
-    config): the 1-frame Gaussian filter (bodiff_jax.smoothing: jitter 0.22 -> 0.09 km/s^3,
+    config): the 1-frame Gaussian filter (bodiff_jax.inference.smoothing: jitter 0.22 -> 0.09 km/s^3,
     MPJPE unchanged) and the tracker fit (H-PE 8 -> 0.02 cm, MPJPE 4.9 -> 3.8). Not measured
     at this size: min-SNR weighting, auxiliary FK losses, width / depth / heads, lr / batch /
     EMA sweeps.

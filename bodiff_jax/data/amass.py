@@ -27,8 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-from bodiff_jax import fileio
-from bodiff_jax.geometry_np import (
+from bodiff_jax.io import fileio
+from bodiff_jax.geometry.geometry_np import (
     axis_angle_to_quaternion,
     quaternion_slerp,
     quaternion_to_axis_angle,

@@ -35,7 +35,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from bodiff_jax.geometry_np import (
+from bodiff_jax.geometry.geometry_np import (
     axis_angle_to_matrix,
     forward_kinematics,
     matrix_to_quaternion,
@@ -45,7 +45,7 @@ from bodiff_jax.geometry_np import (
     rot_axis,
     sixd_to_matrix,
 )
-from bodiff_jax.skeleton import HEAD, LEFT_WRIST, NUM_JOINTS, RIGHT_WRIST, SMPL_PARENTS
+from bodiff_jax.geometry.skeleton import HEAD, LEFT_WRIST, NUM_JOINTS, RIGHT_WRIST, SMPL_PARENTS
 
 __all__ = [
     "MIRROR_JOINTS",

@@ -40,12 +40,12 @@ from pathlib import Path
 
 import numpy as np
 
-from bodiff_jax import fileio
-from bodiff_jax.body_model import load_body_model
+from bodiff_jax.io import fileio
+from bodiff_jax.geometry.body_model import load_body_model
 from bodiff_jax.data import bvh, prepare, retarget
 from bodiff_jax.data.amass import read_split_file
-from bodiff_jax.data.synthetic import default_synthetic_root
-from bodiff_jax.skeleton import JOINT_NAMES
+from bodiff_jax.data.synthetic.motion_set import default_synthetic_root
+from bodiff_jax.geometry.skeleton import JOINT_NAMES
 
 BUNDLE = "bandai_smpl.npz"
 SET_VERSION = 1

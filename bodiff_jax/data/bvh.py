@@ -34,7 +34,7 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 from bodiff_jax.data import bvh_rigs
-from bodiff_jax.geometry_np import rot_axis
+from bodiff_jax.geometry.geometry_np import rot_axis
 
 _AXES = {"X": 0, "Y": 1, "Z": 2}
 # Head-to-ankle path length of a standing adult (the SMPL default skeleton: 1.56 m).

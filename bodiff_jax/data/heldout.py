@@ -17,8 +17,8 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from bodiff_jax.body_model import load_body_model
-from bodiff_jax.data import synthetic
+from bodiff_jax.geometry.body_model import load_body_model
+from bodiff_jax.data.synthetic import motion_set as synthetic
 from bodiff_jax.data.amass import read_split_file
 from bodiff_jax.data.prepare import default_prepared_dir, prepare_dataset
 

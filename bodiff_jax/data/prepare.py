@@ -57,9 +57,10 @@ from typing import Any
 import jax
 import numpy as np
 
-from bodiff_jax import fileio, kinematics, rotations, tracking
-from bodiff_jax.body_model import load_body_model
-from bodiff_jax.data import synthetic
+from bodiff_jax.io import fileio
+from bodiff_jax.geometry import kinematics, rotations, tracking
+from bodiff_jax.geometry.body_model import load_body_model
+from bodiff_jax.data.synthetic import motion_set as synthetic
 from bodiff_jax.data.amass import (
     SPLITS,
     AmassFormatError,

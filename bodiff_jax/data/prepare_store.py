@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from bodiff_jax import fileio
+from bodiff_jax.io import fileio
 from bodiff_jax.data.amass import resolve_amass_path
 from bodiff_jax.data.splits import PREP_VERSION
 from bodiff_jax.errors import UserError

@@ -34,9 +34,9 @@ import dataclasses
 
 import numpy as np
 
-from bodiff_jax import geometry_np as gnp
+from bodiff_jax.geometry import geometry_np as gnp
 from bodiff_jax.data.bvh import BvhScene, path_between
-from bodiff_jax.skeleton import NUM_JOINTS, SMPL_PARENTS, default_rest_offsets
+from bodiff_jax.geometry.skeleton import NUM_JOINTS, SMPL_PARENTS, default_rest_offsets
 
 _X, _Z = np.array([1.0, 0.0, 0.0]), np.array([0.0, 0.0, 1.0])
 # SMPL joint -> BVH role giving its target position (None: placed along a chain)

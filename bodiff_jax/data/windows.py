@@ -42,8 +42,8 @@ from typing import Any
 import numpy as np
 
 from bodiff_jax.data.augment import AugmentConfig, augment_motion, estimate_offsets
-from bodiff_jax.geometry_np import matrix_to_axis_angle, matrix_to_sixd
-from bodiff_jax.skeleton import HEAD
+from bodiff_jax.geometry.geometry_np import matrix_to_axis_angle, matrix_to_sixd
+from bodiff_jax.geometry.skeleton import HEAD
 
 DEFAULT_WINDOW = 41
 FIELDS = ("x0", "sparse", "positions", "pose_aa", "head_global", "trans")

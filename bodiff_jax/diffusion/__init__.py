@@ -1,7 +1,7 @@
 """Gaussian diffusion for BoDiffusion: schedules, the Gaussian maths, and the samplers.
 
 Nothing in this package knows a network: the samplers take a `model_fn`, and the training
-loss that calls a model lives in bodiff_jax.losses.
+loss that calls a model lives in bodiff_jax.training.losses.
 """
 
 from bodiff_jax.diffusion.gaussian import (

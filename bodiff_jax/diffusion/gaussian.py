@@ -1,6 +1,6 @@
 """Gaussian diffusion maths, pure functions of a Schedule: the forward process q, its
 posterior, the network's p(x_{t-1} | x_t) and the variational-bound terms. The training loss
-(bodiff_jax.losses) and the samplers (diffusion/sampler.py) are built from these; nothing
+(bodiff_jax.training.losses) and the samplers (diffusion/sampler.py) are built from these; nothing
 here knows a network.
 
 Arrays: x0, x_t, eps (B, ..., C) with the batch first (for the DiT: (B, W, 22, 6)); t (B,)

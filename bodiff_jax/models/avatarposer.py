@@ -20,13 +20,13 @@ Variants (`AvatarPoserConfig.<preset>()`):
     large()         AvatarPoser-Large: D 512, 7 layers, 8 heads, FFN 2048: 22,391,428 params
     tiny()          D 32, 1 layer, for tests and the CPU demo
 
-Loss (`bodiff_jax.losses.avatarposer_loss`): orient_weight * L1(root 6D) + rot_weight * L1(joints 1..21 6D)
+Loss (`bodiff_jax.training.losses.avatarposer_loss`): orient_weight * L1(root 6D) + rot_weight * L1(joints 1..21 6D)
 + pos_weight * L1(joint positions), the positions from FK with the default skeleton and zero
 root translation for both the prediction and the target (root-relative: the training batches
 carry rotations only, and a root-relative FK loss is what AvatarPoser's FK term measures up to
 the translation it copies from the target). Official AvatarPoser weights: 0.02, 1, 1.
 
-Inference over a sequence (`bodiff_jax.inference.regress_sequence`): "last" runs one causal window per frame
+Inference over a sequence (`bodiff_jax.inference.sequence.regress_sequence`): "last" runs one causal window per frame
 (the past W frames, frame 0 repeated before the start); "sequence" cuts the sequence into
 stride-W windows (the last one shifted back to end at the final frame) so every frame is
 predicted once. `inference.ik_refine` optionally moves the arm joints so the wrists reach the tracked

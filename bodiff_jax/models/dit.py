@@ -40,7 +40,7 @@ Parameter layout differs from the official state dict in one place, for speed: t
 modulation weights of all blocks live in one array `adaln.kernel` (D, depth, 6, D) so that the
 modulations of every block come from a single matmul on the timestep embedding; chunk order
 along the 6-axis is DiT's (shift_msa, scale_msa, gate_msa, shift_mlp, scale_mlp, gate_mlp).
-`bodiff_jax.convert` maps official names to this layout and back. The positional embedding is
+`bodiff_jax.io.convert` maps official names to this layout and back. The positional embedding is
 not a parameter: "zero" (official: a frozen zero buffer) adds nothing, "sincos" adds a fixed
 table, so the official model has exactly 21,942,270 parameters.
 """

@@ -4,7 +4,7 @@ Everything here is NumPy float64 on the host (a handful of 3x3 matrices a frame:
 dispatch on the per-frame path). One concept a module:
 
 =================  ==========================================================================
-geometry           quaternion orders of device conventions (the rest: bodiff_jax.geometry_np)
+geometry           quaternion orders of device conventions (the rest: bodiff_jax.geometry.geometry_np)
 conventions        the training frame; OpenXR / Unity / generic / smpl device conventions
 adapter            device-to-joint mapping; `DeviceAdapter`: device poses <-> joint poses
 calibration        `Calibration` (scale, yaw, floor, rotational offsets); `calibrate`

@@ -23,7 +23,7 @@ import dataclasses
 
 import numpy as np
 
-from bodiff_jax.geometry_np import matrix_to_quaternion, quaternion_to_matrix, rot_z
+from bodiff_jax.geometry.geometry_np import matrix_to_quaternion, quaternion_to_matrix, rot_z
 from bodiff_jax.vr.calibration import Calibration
 from bodiff_jax.vr.conventions import DEVICES, M_XR_TO_TRAIN, Convention
 

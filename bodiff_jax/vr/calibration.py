@@ -17,9 +17,9 @@ from typing import Protocol
 
 import numpy as np
 
-from bodiff_jax import fileio
-from bodiff_jax import skeleton as sk
-from bodiff_jax.geometry_np import (
+from bodiff_jax.io import fileio
+from bodiff_jax.geometry import skeleton as sk
+from bodiff_jax.geometry.geometry_np import (
     forward_kinematics,
     matrix_to_quaternion,
     quaternion_to_matrix,

@@ -1,7 +1,7 @@
 """Quaternion orders of the device conventions: trackers send (w, x, y, z) or (x, y, z, w).
 
 Everything else of the host-side geometry (quaternions, 6D, axis-angle, forward kinematics in
-NumPy) is `bodiff_jax.geometry_np`, which works in (w, x, y, z).
+NumPy) is `bodiff_jax.geometry.geometry_np`, which works in (w, x, y, z).
 """
 
 from __future__ import annotations

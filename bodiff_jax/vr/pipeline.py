@@ -16,8 +16,8 @@ from typing import Any
 
 import numpy as np
 
-from bodiff_jax import skeleton as sk
-from bodiff_jax.geometry_np import forward_kinematics, sixd_to_matrix
+from bodiff_jax.geometry import skeleton as sk
+from bodiff_jax.geometry.geometry_np import forward_kinematics, sixd_to_matrix
 from bodiff_jax.vr.adapter import DeviceAdapter
 from bodiff_jax.vr.calibration import Calibration, CalibrationError, calibrate, reference_pose
 from bodiff_jax.vr.resample import OK, DeviceFrame

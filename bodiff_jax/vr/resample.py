@@ -22,7 +22,7 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
-from bodiff_jax.geometry_np import quaternion_normalize, quaternion_slerp
+from bodiff_jax.geometry.geometry_np import quaternion_normalize, quaternion_slerp
 from bodiff_jax.vr.conventions import DEVICES
 
 STATUS_NAMES: tuple[str, ...] = ("ok", "interpolated", "held", "lost")

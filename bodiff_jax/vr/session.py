@@ -16,7 +16,7 @@ from collections.abc import Iterable, Iterator
 
 import numpy as np
 
-from bodiff_jax import fileio
+from bodiff_jax.io import fileio
 from bodiff_jax.vr.conventions import DEVICES
 from bodiff_jax.vr.geometry import quat_to_order
 from bodiff_jax.vr.records import (

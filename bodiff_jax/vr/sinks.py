@@ -39,9 +39,9 @@ from typing import Any, BinaryIO, TextIO
 
 import numpy as np
 
-from bodiff_jax import skeleton as sk
+from bodiff_jax.geometry import skeleton as sk
 from bodiff_jax.errors import UserError
-from bodiff_jax.geometry_np import matrix_to_axis_angle, sixd_to_matrix
+from bodiff_jax.geometry.geometry_np import matrix_to_axis_angle, sixd_to_matrix
 from bodiff_jax.vr.conventions import DEVICES
 from bodiff_jax.vr.pipeline import PoseRecord
 from bodiff_jax.vr.resample import STATUS_NAMES

@@ -8,9 +8,9 @@ import math
 
 import numpy as np
 
-from bodiff_jax import skeleton as sk
-from bodiff_jax.data.synthetic import SyntheticConfig, generate_sequence
-from bodiff_jax.geometry_np import axis_angle_to_matrix, forward_kinematics
+from bodiff_jax.geometry import skeleton as sk
+from bodiff_jax.data.synthetic.motion_set import SyntheticConfig, generate_sequence
+from bodiff_jax.geometry.geometry_np import axis_angle_to_matrix, forward_kinematics
 from bodiff_jax.vr.adapter import DeviceAdapter
 from bodiff_jax.vr.calibration import reference_pose
 from bodiff_jax.vr.session import session_jsonl_lines

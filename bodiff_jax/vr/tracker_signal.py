@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from bodiff_jax.geometry_np import matrix_to_sixd
+from bodiff_jax.geometry.geometry_np import matrix_to_sixd
 
 
 class TrackerSignal:

@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bodiff_jax import rotations
+from bodiff_jax.geometry import rotations
 
 __all__ = ["DEFAULT_SIGMA", "gaussian_kernel", "smooth_rotations"]
 

@@ -7,7 +7,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from bodiff_jax import fileio
+from bodiff_jax.io import fileio
 
 
 def truncate_metrics(path: Path, step: int) -> int:

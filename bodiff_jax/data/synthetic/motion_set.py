@@ -64,11 +64,16 @@ from pathlib import Path
 
 import numpy as np
 
-from bodiff_jax import fileio
-from bodiff_jax import geometry_np as gnp
-from bodiff_jax.data import synth_body, synth_channels, synth_plan, synth_pose
-from bodiff_jax.data.synth_plan import ACTIVITIES
-from bodiff_jax.skeleton import SMPL_PARENTS, default_rest_offsets
+from bodiff_jax.io import fileio
+from bodiff_jax.geometry import geometry_np as gnp
+from bodiff_jax.data.synthetic import (
+    body as synth_body,
+    channels as synth_channels,
+    plan as synth_plan,
+    pose as synth_pose,
+)
+from bodiff_jax.data.synthetic.plan import ACTIVITIES
+from bodiff_jax.geometry.skeleton import SMPL_PARENTS, default_rest_offsets
 
 __all__ = [
     "ACTIVITIES",
@@ -381,15 +386,15 @@ def code_digest() -> str:
     """Digest of the generator's source: a cached set made by other code is made again."""
     h = hashlib.sha256()
     here = Path(__file__).parent
-    for name in ("synthetic.py", "synth_plan.py", "synth_channels.py", "synth_body.py",
-                 "synth_pose.py", "synth_rig.py", "../geometry_np.py"):
+    for name in ("motion_set.py", "plan.py", "channels.py", "body.py",
+                 "pose.py", "rig.py", "../../geometry/geometry_np.py"):
         h.update((here / name).read_bytes())
     return h.hexdigest()[:16]
 
 
 def _manifest(num_train, num_test, seed, config, heldout=None, num_heldout=0) -> dict:
     out = {
-        "generator": "bodiff_jax.data.synthetic",
+        "generator": "bodiff_jax.data.synthetic.motion_set",
         "generator_version": GENERATOR_VERSION,
         "code_digest": code_digest(),
         "num_train": int(num_train),
@@ -539,7 +544,7 @@ def _replaceable(root: Path) -> bool:
     if not any(root.iterdir()):
         return True
     manifest = read_manifest(root)
-    return isinstance(manifest, dict) and manifest.get("generator") == "bodiff_jax.data.synthetic"
+    return isinstance(manifest, dict) and manifest.get("generator") == "bodiff_jax.data.synthetic.motion_set"
 
 
 def default_synthetic_root(heldout: str | None = None) -> Path:

@@ -32,9 +32,9 @@ from typing import NamedTuple
 
 import numpy as np
 
-from bodiff_jax import fileio
-from bodiff_jax.geometry_np import rot_axis
-from bodiff_jax.skeleton import JOINT_NAMES, SMPL_PARENTS
+from bodiff_jax.io import fileio
+from bodiff_jax.geometry.geometry_np import rot_axis
+from bodiff_jax.geometry.skeleton import JOINT_NAMES, SMPL_PARENTS
 
 _AXES = {"X": 0, "Y": 1, "Z": 2}
 END_SITE_LENGTH = 0.10  # metres

@@ -9,13 +9,13 @@ Pieces, each usable on its own:
   decay) with optional linear warmup, cosine decay and global-norm clipping.
 - `make_train_step(loss_fn, optimizer, ...)`: one pure update over any
   `loss_fn(params, key, batch) -> (scalar loss, metrics)`; the loss of each model comes from
-  `bodiff_jax.losses.make_loss_fn` (the diffusion loss for denoisers, AvatarPoser's L1 loss),
+  `bodiff_jax.training.losses.make_loss_fn` (the diffusion loss for denoisers, AvatarPoser's L1 loss),
   the initial parameters from the model table (`bodiff_jax.models.init_params`).
 - Data parallel: a Mesh over all devices (of all processes) with one axis 'data'; the batch is
   sharded over it, params / optimizer state replicated. Several processes (hosts):
   `train_and_evaluate(..., distributed=DistributedSettings)` (what `bodiff train
   --coordinator --num-processes --process-id` passes), else the settings that
-  `bodiff_jax.distributed.resolve` finds in the environment (JAX_COORDINATOR_ADDRESS /
+  `bodiff_jax.training.distributed.resolve` finds in the environment (JAX_COORDINATOR_ADDRESS /
   JAX_NUM_PROCESSES / JAX_PROCESS_ID, a SLURM step, Open MPI; BODIFF_MULTIHOST=1 leaves the
   detection to JAX). The global batch is train.batch_size x jax.device_count() whatever the
   number of processes: every process draws the same global batch of windows and feeds its
@@ -24,7 +24,7 @@ Pieces, each usable on its own:
   number of processes / devices; logs, metrics and the progress bar come from process 0.
 
 The loop resumes from the newest complete checkpoint in `workdir/checkpoints` (see
-bodiff_jax.checkpoint), draws windows with a seeded `WindowSampler` whose state is
+bodiff_jax.training.checkpoint), draws windows with a seeded `WindowSampler` whose state is
 checkpointed (`train_sampler`: the training windows, augmented per config.data.augment),
 uses the key `fold_in(key_train, step)` at step `step`, and so gives bitwise the
 same parameters whether or not it was interrupted (on CPU). It writes `workdir/config.json`,
@@ -57,27 +57,20 @@ import optax
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from bodiff_jax import checkpoint as ckpt_lib
+from bodiff_jax.training import checkpoint as ckpt_lib
 from bodiff_jax import config as config_lib
-from bodiff_jax import distributed as dist_lib
-from bodiff_jax import (
-    fileio,
-    kinematics,
-    machine,
-    models,
-    rotations,
-    skeleton,
-    tracking,
-    train_clock,
-    train_log,
-)
+from bodiff_jax.training import distributed as dist_lib
+from bodiff_jax.io import fileio
+from bodiff_jax.geometry import kinematics, rotations, skeleton, tracking
+from bodiff_jax import machine, models
+from bodiff_jax.training import train_clock, train_log
 from bodiff_jax.config import ExperimentConfig, TrainConfig
 from bodiff_jax.data.prepare import prepare_synthetic_default
 from bodiff_jax.data.splits import open_split
 from bodiff_jax.data.windows import Prefetcher, WindowSampler
 from bodiff_jax.errors import UserError
-from bodiff_jax.inference import sample_sequence
-from bodiff_jax.losses import LossFn, make_loss_fn
+from bodiff_jax.inference.sequence import sample_sequence
+from bodiff_jax.training.losses import LossFn, make_loss_fn
 
 __all__ = [
     "Prefetcher",

@@ -8,7 +8,7 @@ from __future__ import annotations
 import jax
 import numpy as np
 
-from bodiff_jax import kinematics, rotations, skeleton, tracking
+from bodiff_jax.geometry import kinematics, rotations, skeleton, tracking
 
 __all__ = ["place_prediction"]
 

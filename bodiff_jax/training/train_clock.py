@@ -1,6 +1,6 @@
 """The training clock: the time budget's plan and the snapshots at clock marks.
 
-`train_and_evaluate` (bodiff_jax.train) keeps one clock a run: seconds of training that start
+`train_and_evaluate` (bodiff_jax.training.train) keeps one clock a run: seconds of training that start
 after the first step has compiled and run and stop during evaluation and checkpointing.
 `BudgetPlan` turns a `TrainConfig.time_budget_s` into the number of steps that fit (measured
 again at `REESTIMATE_AT`), `Snapshots` saves the state when the clock passes each
@@ -15,8 +15,8 @@ import shutil
 import time
 from pathlib import Path
 
-from bodiff_jax import checkpoint as ckpt_lib
-from bodiff_jax import fileio
+from bodiff_jax.training import checkpoint as ckpt_lib
+from bodiff_jax.io import fileio
 from bodiff_jax.config import TrainConfig
 
 MEASURE_STEPS = 20  # steps a time budget times before it fixes its schedule

@@ -45,7 +45,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from bodiff_jax import fileio
+from bodiff_jax.io import fileio
 
 FID_NAME = "FID (bodiff extractor)"
 _FORMAT_VERSION = 1

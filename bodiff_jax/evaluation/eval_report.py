@@ -12,10 +12,10 @@ from typing import Any
 
 import numpy as np
 
-from bodiff_jax import metrics as metrics_lib
-from bodiff_jax.fid import FID_NAME
-from bodiff_jax.fileio import write_json, write_text
-from bodiff_jax.metrics import TABLE1_COLUMNS
+from bodiff_jax.evaluation import metrics as metrics_lib
+from bodiff_jax.evaluation.fid import FID_NAME
+from bodiff_jax.io.fileio import write_json, write_text
+from bodiff_jax.evaluation.metrics import TABLE1_COLUMNS
 
 __all__ = ["ALL_COLUMNS", "SEQUENCE_COLUMNS", "EvalResult", "results_markdown", "write_results"]
 

@@ -2,7 +2,7 @@
 
 Orthonormal frames and closed-form two-bone inverse kinematics over any number of leading
 axes, in float64 NumPy (generation runs on the host; JAX is not needed here); rotations and
-forward kinematics are `bodiff_jax.geometry_np`.
+forward kinematics are `bodiff_jax.geometry.geometry_np`.
 Conventions: matrices act on column vectors, axis-angle = unit axis times angle (radians),
 SMPL frame (Y up, +Z forward, +X the body's left).
 """
@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from bodiff_jax.geometry_np import axis_angle_to_matrix
+from bodiff_jax.geometry.geometry_np import axis_angle_to_matrix
 
 _EPS = 1e-9
 

@@ -43,7 +43,8 @@ import orbax.checkpoint as ocp
 from etils import epath
 
 from bodiff_jax import config as config_lib
-from bodiff_jax import fileio, models
+from bodiff_jax.io import fileio
+from bodiff_jax import models
 from bodiff_jax.errors import UserError
 from bodiff_jax.provenance import provenance
 

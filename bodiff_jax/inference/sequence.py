@@ -25,7 +25,7 @@ sequence frame, the adaLN modulations once per respaced timestep); `fast=False` 
 
 Regressors (AvatarPoser) predict a whole sequence with `regress_sequence` (one causal window a
 frame, or stride-W windows), optionally refined by `ik_refine`; `predict_sequence` serves
-both kinds. The window plans are bodiff_jax/window_plan.py's.
+both kinds. The window plans are bodiff_jax/inference/window_plan.py's.
 """
 
 from __future__ import annotations
@@ -41,13 +41,14 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from bodiff_jax import kinematics, models, rotations, skeleton, tracking
+from bodiff_jax.geometry import kinematics, rotations, skeleton, tracking
+from bodiff_jax import models
 from bodiff_jax.diffusion import sampler as sampler_lib
 from bodiff_jax.diffusion.gaussian import q_sample
 from bodiff_jax.diffusion.schedule import DiffusionConfig, Schedule, sampling_schedule
-from bodiff_jax.smoothing import smooth_rotations
-from bodiff_jax.tracker_fit import fit_to_trackers
-from bodiff_jax.window_plan import pad_sequence, plan_windows, unpad_sequence
+from bodiff_jax.inference.smoothing import smooth_rotations
+from bodiff_jax.inference.tracker_fit import fit_to_trackers
+from bodiff_jax.inference.window_plan import pad_sequence, plan_windows, unpad_sequence
 
 
 def _bind(apply_fn, params, sparse, timesteps):

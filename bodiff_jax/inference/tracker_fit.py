@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bodiff_jax import kinematics, rotations, skeleton, tracking
+from bodiff_jax.geometry import kinematics, rotations, skeleton, tracking
 
 __all__ = ["FIT_JOINTS", "TrackerFit", "fit_frames", "fit_to_trackers"]
 

@@ -30,9 +30,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bodiff_jax.kinematics import forward_kinematics
-from bodiff_jax.rotations import axis_angle_to_matrix
-from bodiff_jax.skeleton import (
+from bodiff_jax.geometry.kinematics import forward_kinematics
+from bodiff_jax.geometry.rotations import axis_angle_to_matrix
+from bodiff_jax.geometry.skeleton import (
     NUM_JOINTS,
     SMPL_PARENTS,
     default_rest_offsets,

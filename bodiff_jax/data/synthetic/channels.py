@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from bodiff_jax.data.synth_plan import (
+from bodiff_jax.data.synthetic.plan import (
     ACT,
     GRAVITY,
     envelope,

@@ -22,9 +22,10 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from bodiff_jax import fileio, geometry_np
+from bodiff_jax.io import fileio
+from bodiff_jax.geometry import geometry_np
 from bodiff_jax.errors import UserError
-from bodiff_jax.skeleton import (
+from bodiff_jax.geometry.skeleton import (
     JOINT_NAMES,
     NUM_JOINTS,
     PELVIS,

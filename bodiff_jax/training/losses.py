@@ -20,7 +20,8 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from bodiff_jax import kinematics, models, rotations, skeleton
+from bodiff_jax.geometry import kinematics, rotations, skeleton
+from bodiff_jax import models
 from bodiff_jax.config import ExperimentConfig
 from bodiff_jax.diffusion.gaussian import (
     mean_flat,

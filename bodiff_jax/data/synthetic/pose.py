@@ -10,11 +10,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from bodiff_jax import geometry_np as gnp
-from bodiff_jax.data import synth_plan as plan
-from bodiff_jax.data import synth_rig as rig
-from bodiff_jax.data.synth_body import SIDES, heading_axes, lower_envelope
-from bodiff_jax.skeleton import rest_joints_from_offsets
+from bodiff_jax.geometry import geometry_np as gnp
+from bodiff_jax.data.synthetic import plan
+from bodiff_jax.data.synthetic import rig
+from bodiff_jax.data.synthetic.body import SIDES, heading_axes, lower_envelope
+from bodiff_jax.geometry.skeleton import rest_joints_from_offsets
 
 LEFT, RIGHT = 0, 1
 _BALLS, _ANKLES, _KNEES, _HIPS = (10, 11), (7, 8), (4, 5), (1, 2)

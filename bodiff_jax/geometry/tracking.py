@@ -19,8 +19,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from bodiff_jax.errors import UserError
-from bodiff_jax.rotations import matrix_to_sixd, relative_rotation, sixd_to_matrix
-from bodiff_jax.skeleton import HEAD, NUM_JOINTS, TRACKED_JOINTS
+from bodiff_jax.geometry.rotations import matrix_to_sixd, relative_rotation, sixd_to_matrix
+from bodiff_jax.geometry.skeleton import HEAD, NUM_JOINTS, TRACKED_JOINTS
 
 SPARSE_DIM = 54
 SPARSE_ROT = slice(0, 18)

@@ -1,7 +1,7 @@
 """Host-side rotation and kinematics helpers in NumPy: the one copy every host path uses (data
 preparation, the synthetic set, augmentation, metrics, the VR per-frame path).
 
-The same conventions as `bodiff_jax.rotations` (its names too, so that one reads as the other):
+The same conventions as `bodiff_jax.geometry.rotations` (its names too, so that one reads as the other):
 matrices act on column vectors; 6D = the first two COLUMNS of R, ``[R00, R10, R20, R01, R11,
 R21]``; axis-angle = unit axis times angle (radians); quaternions (w, x, y, z). Quaternion
 orders of device conventions live in `bodiff_jax.vr.geometry`.
@@ -16,7 +16,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from bodiff_jax.skeleton import (
+from bodiff_jax.geometry.skeleton import (
     HEAD,
     LEFT_ANKLE,
     RIGHT_ANKLE,

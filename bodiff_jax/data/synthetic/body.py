@@ -13,7 +13,7 @@ import math
 
 import numpy as np
 
-from bodiff_jax.data import synth_plan as plan
+from bodiff_jax.data.synthetic import plan
 
 SIDES = (1.0, -1.0)  # +X is the body's left
 MIN_STEP_SEP = 0.15  # metres between the balls of the feet, across the heading

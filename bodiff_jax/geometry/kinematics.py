@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bodiff_jax.skeleton import SMPL_PARENTS, joint_depths, validate_parents
+from bodiff_jax.geometry.skeleton import SMPL_PARENTS, joint_depths, validate_parents
 
 
 @functools.lru_cache(maxsize=32)

@@ -33,8 +33,8 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-from bodiff_jax.geometry_np import axis_angle_to_matrix, geodesic_angle
-from bodiff_jax.skeleton import (  # numpy-only modules: metrics stay free of jax
+from bodiff_jax.geometry.geometry_np import axis_angle_to_matrix, geodesic_angle
+from bodiff_jax.geometry.skeleton import (  # numpy-only modules: metrics stay free of jax
     HAND_JOINTS,
     LOWER_JOINTS,
     LOWER_JOINTS_NO_PELVIS,
@@ -140,7 +140,7 @@ def velocity(positions: np.ndarray, fps: float) -> np.ndarray:
 def per_joint_position_error_cm(pred_positions, gt_positions) -> np.ndarray:
     """Mean joint distance per joint over the frames. (T, 22, 3) x2 metres -> (22,) cm.
 
-    For :func:`bodiff_jax.viz.plot_per_joint_error`.
+    For :func:`bodiff_jax.io.viz.plot_per_joint_error`.
     """
     pred = _as_positions(pred_positions, "pred_positions")
     gt = _as_positions(gt_positions, "gt_positions")

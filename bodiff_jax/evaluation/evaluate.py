@@ -22,7 +22,7 @@ translated so that its head joint sits exactly on the tracked head position (spa
 36:39), which is the evaluation protocol of the paper. The root translation reported by
 `place_prediction` is the one that puts the FK body there.
 
-FID: an autoencoder over 41-frame windows of joint positions (bodiff_jax.fid), trained once on
+FID: an autoencoder over 41-frame windows of joint positions (bodiff_jax.evaluation.fid), trained once on
 the training split's windows and cached in `<cache>/fid/` under a digest of the data and the
 extractor settings (the cache is $BODIFF_CACHE or ~/.cache/bodiff_jax). FID compares windows of
 the ground-truth test positions with windows of the predicted, head-aligned ones; numbers are
@@ -44,19 +44,22 @@ from typing import Any
 import jax
 import numpy as np
 
-from bodiff_jax import checkpoint as ckpt_lib
+from bodiff_jax.training import checkpoint as ckpt_lib
 from bodiff_jax import config as config_lib
-from bodiff_jax import convert, fid, models, skeleton
-from bodiff_jax import metrics as metrics_lib
-from bodiff_jax.body_model import load_body_model
+from bodiff_jax.io import convert
+from bodiff_jax.evaluation import fid
+from bodiff_jax import models
+from bodiff_jax.geometry import skeleton
+from bodiff_jax.evaluation import metrics as metrics_lib
+from bodiff_jax.geometry.body_model import load_body_model
 from bodiff_jax.data.bandai import prepare_real_default
 from bodiff_jax.data.prepare import prepare_synthetic_default
 from bodiff_jax.data.prepare_store import body_model_fingerprint
 from bodiff_jax.data.splits import open_split
-from bodiff_jax.eval_report import EvalResult, write_results
-from bodiff_jax.inference import predict_sequence
-from bodiff_jax.metrics import METRIC_KEYS
-from bodiff_jax.placement import place_prediction
+from bodiff_jax.evaluation.eval_report import EvalResult, write_results
+from bodiff_jax.inference.sequence import predict_sequence
+from bodiff_jax.evaluation.metrics import METRIC_KEYS
+from bodiff_jax.inference.placement import place_prediction
 
 __all__ = [
     "EvalOptions",
