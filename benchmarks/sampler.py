@@ -133,7 +133,7 @@ def child_jax(args) -> dict:
     import jax
     import numpy as np
 
-    from bodiff_jax.inference import sequence as inference
+    from bodiff_jax.inference import sequence as inference, window_plan
     from bodiff_jax import models
     from bodiff_jax.diffusion import sampler as SM
 
@@ -158,7 +158,7 @@ def child_jax(args) -> dict:
         "window_chunk": args.window_chunk,
         **impl_kw,
     }
-    plan = inference.plan_windows(T, config.window, args.stride, window_chunk=args.window_chunk)
+    plan = window_plan.plan_windows(T, config.window, args.stride, window_chunk=args.window_chunk)
     holder = {}
     _install_compile_clock()
 
@@ -205,7 +205,7 @@ def child_jax(args) -> dict:
     same_bucket = [
         t2
         for t2 in range(T - 1, max(T - 20, 0), -1)
-        if inference.plan_windows(t2, config.window, args.stride).padded_windows == plan.padded_windows
+        if window_plan.plan_windows(t2, config.window, args.stride).padded_windows == plan.padded_windows
     ]
     if same_bucket and not args.no_bucket_check:
         t2 = same_bucket[0]  # with the same kind of init as the first call (given noise)

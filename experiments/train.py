@@ -1,6 +1,6 @@
 """Train from a config: a thin script over `bodiff train` (same options).
 
-    python experiments/train.py --config tiny --workdir runs/tiny --train.num_steps 2000
+    python experiments/train.py --config tiny --workdir runs/tiny --train.num-steps 2000
 """
 
 import sys

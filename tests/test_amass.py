@@ -298,11 +298,11 @@ def test_protocol1_lists_and_resolution(tmp_path):
         amass.protocol1_split("KIT", "train")
     with pytest.raises(ValueError, match="split"):
         amass.protocol1_split("CMU", "val")
-    files = amass.protocol1_files(tmp_path, "test")
+    files = [amass.resolve_amass_path(tmp_path, p) for p in amass.protocol1_relpaths("test")]
     assert len(files) == 22 + 307 + 208
     assert files[0] == tmp_path / amass.protocol1_split("MPI_HDM05", "test")[0]
     (tmp_path / "BMLrub").mkdir()  # later AMASS release folder name
-    files = amass.protocol1_files(tmp_path, "test")
+    files = [amass.resolve_amass_path(tmp_path, p) for p in amass.protocol1_relpaths("test")]
     assert files[22] == tmp_path / "BMLrub/rub098/0004_motorcycle_poses.npz"
 
 

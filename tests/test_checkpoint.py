@@ -64,25 +64,25 @@ def test_keeps_only_the_last_k(tmp_path):
     assert ckpt.CheckpointStore(tmp_path / "ck").steps() == [3, 4]
 
 
-def test_load_for_inference_needs_only_the_step_directory(tmp_path):
+def test_load_inference_checkpoint_needs_only_the_step_directory(tmp_path):
     cfg = tiny_config()
     states, _ = save_steps(tmp_path / "work" / "checkpoints", cfg)
     alone = tmp_path / "copied_elsewhere"
     shutil.copytree(tmp_path / "work" / "checkpoints" / "2", alone)
     shutil.rmtree(tmp_path / "work")
-    ema, params, loaded_cfg = ckpt.load_for_inference(alone)
+    ema, params, loaded_cfg, *_ = ckpt.load_inference_checkpoint(alone)
     assert loaded_cfg == cfg
     assert_trees_equal(ema, states[2].ema_params)
     assert_trees_equal(params, states[2].params)
 
 
-def test_load_for_inference_from_workdir_takes_the_newest(tmp_path):
+def test_load_inference_checkpoint_from_workdir_takes_the_newest(tmp_path):
     cfg = tiny_config()
     states, _ = save_steps(tmp_path / "checkpoints", cfg)
-    _, params, _ = ckpt.load_for_inference(tmp_path)
+    _, params, *_ = ckpt.load_inference_checkpoint(tmp_path)
     assert_trees_equal(params, states[2].params)
     with pytest.raises(FileNotFoundError, match="no committed checkpoint"):
-        ckpt.load_for_inference(tmp_path / "checkpoints" / "2" / "data")
+        ckpt.load_inference_checkpoint(tmp_path / "checkpoints" / "2" / "data")
 
 
 def test_relative_paths_load_and_restore(tmp_path, monkeypatch):
@@ -91,7 +91,7 @@ def test_relative_paths_load_and_restore(tmp_path, monkeypatch):
     cfg = tiny_config()
     states, abstract = save_steps(tmp_path / "work" / "checkpoints", cfg)
     monkeypatch.chdir(tmp_path)
-    _, params, _ = ckpt.load_for_inference(Path("work"))
+    _, params, *_ = ckpt.load_inference_checkpoint(Path("work"))
     assert_trees_equal(params, states[2].params)
     restored = ckpt.restore_step_dir(Path("work/checkpoints/1"), abstract, cfg)
     assert_trees_equal(restored.state, states[1])
@@ -160,11 +160,11 @@ def test_interrupted_save_tmp_dir_is_ignored(tmp_path):
     assert store.restore_latest(abstract, cfg).step == 1
 
 
-def test_load_for_inference_skips_a_damaged_step(tmp_path):
+def test_load_inference_checkpoint_skips_a_damaged_step(tmp_path):
     cfg = tiny_config()
     states, _ = save_steps(tmp_path / "checkpoints", cfg)
     _truncate_largest(tmp_path / "checkpoints" / "2")
-    _, params, _ = ckpt.load_for_inference(tmp_path)
+    _, params, *_ = ckpt.load_inference_checkpoint(tmp_path)
     assert_trees_equal(params, states[1].params)
     assert (tmp_path / "checkpoints" / "2").is_dir()  # inference never moves files
 

@@ -59,28 +59,13 @@ def test_sampler_choices_come_from_one_constant(name):
     assert tuple(sampler.choices) == SAMPLERS
 
 
-def test_old_spellings_are_hidden_aliases(capsys):
-    p = sample.build_parser()
-    base = ["--checkpoint", "x", "--input", "y"]
-    assert p.parse_args(base + ["--raw-params"]).no_ema is True
-    assert "--raw-params is deprecated, use --no-ema" in capsys.readouterr().err
-    assert p.parse_args(base + ["--no-progress"]).quiet is True
-    assert p.parse_args(base).gif_frames == 300 and not p.parse_args(base).no_ema
-    s = stream._parser().parse_args(["--random-tiny", "--gif-max-frames", "7"])
-    assert s.gif_frames == 7
-    assert evaluate_cmd.build_parser().parse_args(
-        ["--checkpoint", "x", "--data.root", "d"]).data == "d"
-    assert prepare._parser().parse_args(["--no-progress"]).quiet is True
-    helps = p.format_help() + stream._parser().format_help()
-    for old in ("--raw-params", "--no-progress", "--gif-max-frames"):
-        assert old not in helps
-
-
-def test_train_flags_are_hyphenated_with_the_field_names_accepted():
+def test_train_flags_are_hyphenated():
     cfg, _ = train.resolve_config(["--config", "tiny", "--train.time-budget-s", "5",
-                                   "--train.num_steps", "7", "--data", "/d", "--quiet"])
+                                   "--train.num-steps", "7", "--data", "/d", "--quiet"])
     assert cfg.train.time_budget_s == 5.0 and cfg.train.num_steps == 7
     assert cfg.data.root == "/d" and cfg.train.progress_bar is False
+    with pytest.raises(SystemExit):
+        train.resolve_config(["--config", "tiny", "--train.num_steps", "7"])
     text = subprocess.run([sys.executable, "-m", "bodiff_jax", "train", "--help"], check=True,
                           capture_output=True, text=True, timeout=120, cwd=ROOT).stdout
     assert "--train.time-budget-s V" in text and "--train.time_budget_s V" not in text

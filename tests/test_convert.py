@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from reference_numpy_dit import official_forward
 
-from bodiff_jax.io import convert
+from bodiff_jax.io import convert, fileio
 from bodiff_jax.models import DiTConfig, count_params, denoise, init_params
 from bodiff_jax.models.layers import sincos_pos_embed
 
@@ -133,7 +133,7 @@ def test_round_trip_export_load(tmp_path):
     assert got == config
     chex.assert_trees_all_equal(back, params)  # a transpose is exact
     # Through an .npz file, with the config read off the shapes (tiny has 4 heads, not 64 / 64).
-    path = convert.save_official_npz(tmp_path / "tiny.npz", params)
+    path = fileio.write_npz(tmp_path / "tiny.npz", convert.export_official_state_dict(params))
     back2, got2 = convert.load_official_weights(path)
     assert got2 == dataclasses.replace(config, heads=1)
     chex.assert_trees_all_equal(back2, params)

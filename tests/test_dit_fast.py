@@ -24,7 +24,18 @@ VARIANTS = {
 }
 
 _ref = jax.jit(denoise, static_argnums=1)
-_fast = jax.jit(dit_fast.denoise_fast, static_argnums=1, static_argnames=("dtype", "scan_blocks"))
+
+
+def _denoise_fast(params, config, x_t, t, sparse, *, dtype=jnp.float32, scan_blocks=False):
+    """`models.denoise` on the optimized path, its pieces composed as the samplers do."""
+    prepared = dit_fast.prepare_inference(params, config, dtype=dtype)
+    mods = dit_fast.time_modulations(prepared, config, jnp.asarray(t))
+    cond = dit_fast.condition_term(prepared, config, jnp.asarray(sparse))
+    return dit_fast.denoise_prepared(prepared, config, jnp.asarray(x_t), mods, cond,
+                                     scan_blocks=scan_blocks)
+
+
+_fast = jax.jit(_denoise_fast, static_argnums=1, static_argnames=("dtype", "scan_blocks"))
 
 
 def _random_params(config, seed=0):

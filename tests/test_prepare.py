@@ -268,7 +268,7 @@ def test_cli_prepares_the_tree(prepared, model_path, tmp_path, capsys):
         str(model_path),
         "--out",
         str(tmp_path / "o"),
-        "--no-progress",
+        "--quiet",
     ]
     assert prepare_cmd.main(argv) == 0
     text = capsys.readouterr().out
@@ -281,7 +281,7 @@ def test_cli_synthetic(tmp_path, monkeypatch, capsys):
 
     root = synthetic.write_synthetic_set(tmp_path / "synth", num_train=3, num_test=2, seed=2)
     monkeypatch.setattr(synthetic, "ensure_default_set", lambda **kwargs: root)
-    assert prepare_cmd.main(["--synthetic", "--no-progress"]) == 0
+    assert prepare_cmd.main(["--synthetic", "--quiet"]) == 0
     assert "train: " in capsys.readouterr().out
     assert len(splits_lib.open_split(tmp_path / "prepared" / "synth", "test")) >= 1
     assert prepare_cmd.main(["--synthetic", "--amass-root", str(root)]) == 2

@@ -88,7 +88,7 @@ def test_cli_refuses_the_root_as_out_with_rc_2(tmp_path, capsys):
     (root / "splits" / "test_split.txt").write_text("")
     before = _snapshot(root)
     rc = prepare_cmd.main(["--amass-root", str(root), "--body-model", "default",
-                           "--out", str(root), "--no-progress"])
+                           "--out", str(root), "--quiet"])
     err = capsys.readouterr().err
     assert rc == 2 and "AMASS root" in err and "Traceback" not in err
     assert _snapshot(root) == before

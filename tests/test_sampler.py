@@ -101,7 +101,7 @@ def run_core(
 ):
     """Plan windows, pad, and run the jitted scan sampler; returns (x (T, J, C), plan, key)."""
     rng = np.random.default_rng(seed)
-    plan = inference.plan_windows(num_frames, W, STRIDE, window_chunk=window_chunk)
+    plan = window_plan.plan_windows(num_frames, W, STRIDE, window_chunk=window_chunk)
     init = rng.standard_normal((num_frames, J, C)).astype(np.float32) if init is None else init
     sparse = rng.standard_normal((num_frames, 54)).astype(np.float32) if sparse is None else sparse
     n_rev = SM.num_reverse_steps(rule, steps)
@@ -147,17 +147,17 @@ def index_sparse(num_frames):
 
 def test_plan_covers_every_frame_and_aligns_the_last_window():
     for t in (41, 60, 61, 100, 30, 1000):
-        plan = inference.plan_windows(t, W, STRIDE)
+        plan = window_plan.plan_windows(t, W, STRIDE)
         real = plan.starts[: plan.num_windows]
         eff = t + plan.front_pad
         assert real[-1] == eff - W and np.all(np.diff(real) > 0)
         assert np.all(plan.counts[:eff] >= 1) and np.all(plan.counts[eff:] == 0)
         assert plan.padded_windows == window_plan.bucket_windows(plan.num_windows) >= plan.num_windows
         assert plan.padded_windows % plan.chunk == 0
-    assert inference.plan_windows(30, W, STRIDE).front_pad == 11
-    np.testing.assert_array_equal(inference.plan_windows(70, W, STRIDE).starts, [0, 20, 29])
+    assert window_plan.plan_windows(30, W, STRIDE).front_pad == 11
+    np.testing.assert_array_equal(window_plan.plan_windows(70, W, STRIDE).starts, [0, 20, 29])
     # T = 6400 at stride 20: 319 windows, padded to 320 (not 512) and chunked below 256.
-    big = inference.plan_windows(6400, W, STRIDE)
+    big = window_plan.plan_windows(6400, W, STRIDE)
     assert (big.num_windows, big.padded_windows, big.chunk) == (319, 320, 160)
 
 
@@ -276,7 +276,7 @@ def test_bad_options_raise():
     with pytest.raises(ValueError, match="no reverse step"):
         SM.num_reverse_steps("official", 1)
     with pytest.raises(ValueError, match="stride"):
-        inference.plan_windows(100, 41, 0)
+        window_plan.plan_windows(100, 41, 0)
 
 
 def test_ddpm_keeps_the_learned_variance_in_range_official_does_not():

@@ -24,6 +24,9 @@ from bodiff_jax import vr
 from bodiff_jax.commands import stream
 from bodiff_jax.vr import records, session
 from bodiff_jax.vr import synthetic as vsyn
+from bodiff_jax.vr.pipeline import StreamPipeline, run_frames
+from bodiff_jax.vr.sinks import read_npy_stream
+from bodiff_jax.vr.sources import parse_host_port
 
 STEPS = 4
 TRACKED = list(sk.TRACKED_JOINTS)
@@ -79,7 +82,7 @@ def _stream_lines(lines, pipeline, *, lookahead=0.0):
     for n, line in enumerate(lines):
         frames += session.feed(rs, parser.parse_json(line, f"line {n + 1}"))
     frames += rs.flush()
-    return stream.run_frames(pipeline, frames)
+    return run_frames(pipeline, frames)
 
 
 def _gt_sparse(motion):
@@ -92,7 +95,7 @@ def test_streamed_signal_is_the_sparse_signal_of_the_motion(name, motion):
     cal = vr.Calibration(scale=0.95, yaw=0.3, translation=(0.2, -0.1, 0.0))
     ad = _adapter(name, cal)
     fake = FakeStreamer()
-    recs = _stream_lines(_session_lines(ad, motion), stream.StreamPipeline(fake, ad))
+    recs = _stream_lines(_session_lines(ad, motion), StreamPipeline(fake, ad))
     gt = _gt_sparse(motion)
     assert [r.frame for r in recs] == list(range(1, gt.shape[0] + 1))  # frame 0: no velocity
     np.testing.assert_allclose(np.stack(fake.pushed), gt.astype(np.float32), atol=1e-6)
@@ -109,7 +112,7 @@ def test_streamed_poses_equal_a_direct_streamer_run(tiny, motion):
     params, cfg = tiny
     make = lambda: Streamer(params, cfg, steps=STEPS, key=jax.random.key(7))
     ad = _adapter("unity", vr.Calibration(scale=1.05, yaw=-1.0))
-    recs = _stream_lines(_session_lines(ad, motion), stream.StreamPipeline(make(), ad))
+    recs = _stream_lines(_session_lines(ad, motion), StreamPipeline(make(), ad))
     direct = make()
     want = np.stack([np.asarray(direct.push(f)) for f in _gt_sparse(motion).astype(np.float32)])
     got = np.stack([r.local6d for r in recs])
@@ -135,7 +138,7 @@ def test_calibration_in_the_stream_recovers_the_user(motion):
     lines = session.session_jsonl_lines(times, np.concatenate([p0, p1]), np.concatenate([q0, q1]),
                                    quat_order="xyzw")
     msgs = []
-    pipe = stream.StreamPipeline(FakeStreamer(), _adapter("openxr"), calibrate_seconds=1.0,
+    pipe = StreamPipeline(FakeStreamer(), _adapter("openxr"), calibrate_seconds=1.0,
                                  on_message=msgs.append)
     recs = _stream_lines(lines, pipe)
     cal = pipe.adapter.calibration
@@ -168,7 +171,7 @@ def test_command_subprocess_matches_the_in_process_core(tiny, motion, tmp_path):
     params, cfg = tiny
     from bodiff_jax.inference.sequence import Streamer
 
-    pipe = stream.StreamPipeline(Streamer(params, cfg, steps=STEPS, key=jax.random.key(0)), ad)
+    pipe = StreamPipeline(Streamer(params, cfg, steps=STEPS, key=jax.random.key(0)), ad)
     recs = _stream_lines(lines, pipe, lookahead=0.5)
     # the command writes 6 decimals; float32 results agree to ~1e-6 between processes
     np.testing.assert_allclose(np.array([g["rot6d"] for g in got]),
@@ -194,7 +197,7 @@ def test_npy_stream_output_in_device_frame_and_axis_angle(motion, tmp_path, caps
                             "--rotations", "aa", "--positions-frame", "device", "--out", str(out)],
                            capsys)
     assert rc == 0, err
-    header, arr = stream.read_npy_stream(out)
+    header, arr = read_npy_stream(out)
     assert header["record_floats"] == 1 + 1 + 3 + 1 + 66 + 66 + 2  # + dropped, input_lost
     assert header["version"] == 2 and np.all(arr["dropped"] == 0) and np.all(arr["input_lost"] == 0)
     assert arr["rot_aa"].shape == (7, 22, 3) and arr["positions"].shape == (7, 22, 3)
@@ -257,10 +260,10 @@ def test_udp_input_end_to_end(motion, capsys, monkeypatch):
 
 def test_udp_refuses_non_loopback_hosts(capsys):
     with pytest.raises(ValueError, match="not a loopback address"):
-        stream.parse_host_port("0.0.0.0:9000")
+        parse_host_port("0.0.0.0:9000")
     with pytest.raises(ValueError, match="HOST:PORT"):
-        stream.parse_host_port("9000")
-    assert stream.parse_host_port("0.0.0.0:9000", allow_remote=True) == ("0.0.0.0", 9000)
+        parse_host_port("9000")
+    assert parse_host_port("0.0.0.0:9000", allow_remote=True) == ("0.0.0.0", 9000)
     rc = stream.main(["--random-tiny", "--udp", "0.0.0.0:9000"])
     assert rc == 2 and "--allow-remote" in capsys.readouterr().err
 
@@ -269,7 +272,7 @@ def test_synthetic_replay_with_a_gif(tmp_path, capsys):
     gif = tmp_path / "s.gif"
     rc, out, err = _run_main(["--synthetic", "1", "--synthetic-seconds", "0.5", "--convention",
                               "generic", "--up", "+z", "--forward", "+x", "--gif", str(gif),
-                              "--gif-max-frames", "4", "--max-frames", "12"], capsys)
+                              "--gif-frames", "4", "--max-frames", "12"], capsys)
     assert rc == 0, err
     assert len(out.splitlines()) == 12 and gif.stat().st_size > 0
 

@@ -251,9 +251,9 @@ def test_cli_dotted_overrides_print_and_help(capsys, tmp_path):
     from bodiff_jax.commands import train as cmd
 
     cfg, _ = cmd.resolve_config(["--config", "tiny", "--train.lr", "3e-5", "--model.width",
-                                 "96", "--model.heads", "4", "--train.grad_clip", "none",
-                                 "--train.num_steps", "2e3", "--train.lr_schedule", "constant",
-                                 "--model.adaln_zero", "true", "--name", "x"])
+                                 "96", "--model.heads", "4", "--train.grad-clip", "none",
+                                 "--train.num-steps", "2e3", "--train.lr-schedule", "constant",
+                                 "--model.adaln-zero", "true", "--name", "x"])
     assert (cfg.train.lr, cfg.model.width, cfg.train.grad_clip) == (3e-5, 96, None)
     assert (cfg.train.num_steps, cfg.train.lr_schedule, cfg.model.adaln_zero) == (
         2000, "constant", True)

@@ -20,7 +20,7 @@ from bodiff_jax.commands import train as train_cmd
 from bodiff_jax.config import DataConfig, ExperimentConfig, TrainConfig
 from bodiff_jax.configs import recipes
 from bodiff_jax.data.augment import AugmentConfig
-from bodiff_jax.data.windows import WindowSampler
+from bodiff_jax.data.windows import Prefetcher, WindowSampler
 from bodiff_jax.models import DiTConfig
 from bodiff_jax.geometry.skeleton import default_rest_offsets
 
@@ -134,8 +134,8 @@ def test_command_line_sets_the_augmentation(capsys):
     cfg, _ = train_cmd.resolve_config(["--config", "tiny", "--data.augment.mirror-prob", "0.5",
                                        "--data.augment.stretch", "0.8,1.25",
                                        "--data.augment.yaw", "true",
-                                       "--data.augment.pos_noise_m", "0.005",
-                                       "--train.time_budget_s", "30"])
+                                       "--data.augment.pos-noise-m", "0.005",
+                                       "--train.time-budget-s", "30"])
     assert cfg.data.augment == AugmentConfig(yaw=True, mirror_prob=0.5, stretch=(0.8, 1.25),
                                              pos_noise_m=0.005)
     assert cfg.train.time_budget_s == 30.0
@@ -163,7 +163,7 @@ def test_prefetcher_gives_the_samplers_batches_and_state(split):
     cfg = config(recipes.RECIPE_AUGMENT)
     ref, sampler = train.train_sampler(cfg, split, 4), train.train_sampler(cfg, split, 4)
     sampler.restore({"seed": sampler.seed, "batch_index": 2})
-    pre = train.Prefetcher(sampler, depth=2)
+    pre = Prefetcher(sampler, depth=2)
     try:
         for k in (2, 3, 4):
             for x, y in zip(pre.next(), ref.batch(k), strict=True):

@@ -1,15 +1,14 @@
 """What the `bodiff` commands share: the help formatter, the parent parsers of the common
-options (one vocabulary), the deprecated spellings kept as hidden aliases, the checkpoint
-resolver and the preflight checks.
+options (one vocabulary), the checkpoint resolver and the preflight checks.
 
-The vocabulary (old spellings still accepted for one release, with a note on stderr):
+The vocabulary:
 
     --checkpoint PATH   a training workdir, a step folder, or official weights (.pt / .npz)
-    --no-ema            the raw parameters instead of the EMA ones        (was --raw-params)
-    --quiet             no progress output                                (was --no-progress)
-    --data DIR          a prepared data directory (`bodiff prepare --out`) (was --data.root)
+    --no-ema            the raw parameters instead of the EMA ones
+    --quiet             no progress output
+    --data DIR          a prepared data directory (`bodiff prepare --out`)
     --gif PATH          an animation (.gif, or .mp4 with ffmpeg)
-    --gif-frames N      animation frames at most                          (was --gif-max-frames)
+    --gif-frames N      animation frames at most
     --steps / --sampler / --stride / --seed   the sampling settings (sampler names: SAMPLERS)
 """
 
@@ -109,46 +108,17 @@ def split_doc(doc: str) -> tuple[str, str, str]:
 
 
 # ---------------------------------------------------------------------------------------------
-# Deprecated spellings
-
-
-class _Deprecated(argparse.Action):
-    """A hidden old spelling: stores like its replacement and says so on stderr."""
-
-    def __init__(self, option_strings, dest, *, new: str, const=None, nargs=None, **kw):
-        self.new = new
-        super().__init__(option_strings, dest, nargs=nargs, const=const, **kw)
-
-    def __call__(self, parser, namespace, values, option_string=None):
-        print(f"{parser.prog}: note: {option_string} is deprecated, use {self.new}",
-              file=sys.stderr)
-        setattr(namespace, self.dest, self.const if self.nargs == 0 else values)
-
-
-def add_alias(parser, old: str, new: str, dest: str, *, flag: bool = False,
-              const: Any = True, type=None) -> None:
-    """Accept `old` as a hidden synonym of `new` (both store into `dest`)."""
-    if flag:
-        parser.add_argument(old, dest=dest, action=_Deprecated, new=new, nargs=0, const=const,
-                            default=argparse.SUPPRESS, help=argparse.SUPPRESS)
-    else:
-        parser.add_argument(old, dest=dest, action=_Deprecated, new=new, type=type,
-                            default=argparse.SUPPRESS, help=argparse.SUPPRESS)
-
-
-# ---------------------------------------------------------------------------------------------
 # Parent parsers
 
 
 def checkpoint_options(*, required: bool = True, title: str = "model"
                        ) -> argparse.ArgumentParser:
-    """--checkpoint PATH and --no-ema (old: --raw-params)."""
+    """--checkpoint PATH and --no-ema."""
     p = argparse.ArgumentParser(add_help=False)
     g = p.add_argument_group(title)
     g.add_argument("--checkpoint", required=required, metavar="PATH", help=CHECKPOINT_HELP)
     g.add_argument("--no-ema", action="store_true",
                    help="use the raw parameters instead of the EMA ones (training checkpoints)")
-    add_alias(p, "--raw-params", "--no-ema", "no_ema", flag=True)
     return p
 
 
@@ -207,15 +177,14 @@ def smooth_sigma_for(choice: str, model) -> float:
 
 
 def progress_options() -> argparse.ArgumentParser:
-    """--quiet (old: --no-progress)."""
+    """--quiet."""
     p = argparse.ArgumentParser(add_help=False)
     p.add_argument("--quiet", action="store_true", help="no progress output")
-    add_alias(p, "--no-progress", "--quiet", "quiet", flag=True)
     return p
 
 
 def gif_options(*, frames: int) -> argparse.ArgumentParser:
-    """--gif PATH, --gif-frames N (old: --gif-max-frames)."""
+    """--gif PATH, --gif-frames N."""
     p = argparse.ArgumentParser(add_help=False)
     g = p.add_argument_group("animation")
     g.add_argument("--gif", default=None, metavar="PATH",
@@ -223,16 +192,14 @@ def gif_options(*, frames: int) -> argparse.ArgumentParser:
                         "viz extra's imageio-ffmpeg)")
     g.add_argument("--gif-frames", type=int, default=frames, metavar="N",
                    help="animation frames at most (at 25 fps)")
-    add_alias(p, "--gif-max-frames", "--gif-frames", "gif_frames", type=int)
     return p
 
 
 def data_options(*, help_default: str) -> argparse.ArgumentParser:
-    """--data DIR (old: --data.root)."""
+    """--data DIR."""
     p = argparse.ArgumentParser(add_help=False)
     p.add_argument("--data", default=None, metavar="DIR",
                    help=f"prepared data directory (`bodiff prepare --out`); {help_default}")
-    add_alias(p, "--data.root", "--data", "data")
     return p
 
 
@@ -263,11 +230,6 @@ class Model(NamedTuple):
         if self.kind == "official":
             return f"official weights {self.source}"
         return str(self.source)
-
-
-def is_weights_file(path: str | os.PathLike) -> bool:
-    p = Path(path)
-    return p.is_file() and p.suffix.lower() in WEIGHT_SUFFIXES
 
 
 def resolve_model(path: str | os.PathLike, *, use_ema: bool = True,

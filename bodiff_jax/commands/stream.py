@@ -39,7 +39,7 @@ import dataclasses
 import math
 import os
 import sys
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -54,19 +54,14 @@ from bodiff_jax.vr.latency import LatencyMeter
 from bodiff_jax.vr.pipeline import (
     StreamPipeline,
     StreamStats,
-    run_frames,
     stream_batches,
-    stream_records,  # noqa: F401  (importable from here)
     warm_up,
 )
 from bodiff_jax.vr.session import FORMATS
-from bodiff_jax.vr.sinks import read_npy_stream
-from bodiff_jax.vr.sources import UdpSource, parse_host_port
+from bodiff_jax.vr.sources import UdpSource
 from bodiff_jax.vr.synthetic import synthetic_session_lines
 
-# Defined here before they moved to bodiff_jax.vr; still importable from here.
-__all__ = ["StreamPipeline", "UdpSource", "main", "parse_host_port", "read_npy_stream",
-           "run_frames"]
+__all__ = ["main"]
 
 
 def _log(msg: str) -> None:
@@ -197,7 +192,6 @@ def _parser() -> argparse.ArgumentParser:
     o.add_argument("--latency-every", type=int, default=60,
                    help="print the running latency every N frames (0: only the summary)")
     o.add_argument("--quiet", action="store_true", help="no messages but errors and the summary")
-    C.add_alias(o, "--no-progress", "--quiet", "quiet", flag=True)
     return p
 
 

@@ -13,7 +13,7 @@
 
 Every field of the config's dataclasses is an option `--<section>.<field>` (sections: name,
 model, diffusion, data, train) with hyphens (`--train.time-budget-s`; the field's own name
-`--train.time_budget_s` is accepted too), parsed with the field's type: ints, floats, booleans
+`--train.time-budget-s` is accepted too), parsed with the field's type: ints, floats, booleans
 (true/false), `none` for optional fields, choices for Literal fields, comma lists for tuples.
 Nested sections take one more dot (`--data.augment.mirror-prob 0.5`,
 `--data.augment.stretch 0.8,1.25`). `--data DIR` is `--data.root DIR`, `--quiet` is
@@ -62,7 +62,7 @@ def _base_parser(add_help: bool) -> argparse.ArgumentParser:
     parser.add_argument("--budget-s", type=float, default=None, metavar="S",
                         help="seconds of training (the clock starts after the first step has "
                              "compiled; the lr schedule is laid over the steps that fit): "
-                             "the same as --train.time_budget_s S")
+                             "the same as --train.time-budget-s S")
     parser.add_argument("--print-config", action="store_true",
                         help="print the resolved config as JSON and exit")
     parser.add_argument("--restart", action="store_true",
@@ -138,9 +138,6 @@ def _add_field_options(parser: argparse.ArgumentParser, cfg) -> dict[str, object
             flag = f"--{section}.{name.replace('_', '-')}"
             group.add_argument(flag, dest=dest, default=None,
                                metavar="V", help=f"{_type_name(tp)} (now {value!r})")
-            if "_" in name:  # the field's own spelling, accepted silently
-                group.add_argument(f"--{section}.{name}", dest=dest, default=argparse.SUPPRESS,
-                                   help=argparse.SUPPRESS)
     short = parser.add_argument_group("short forms")
     if "ovr__data__root" in types:
         short.add_argument("--data", dest="ovr__data__root", default=argparse.SUPPRESS,

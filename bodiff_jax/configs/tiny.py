@@ -6,7 +6,7 @@ steps and cosine decay, gradient clip 1.0, EMA 0.999 (with EMA warm-up), up to 2
 must carry the 132 noise values (22 joints x 6) it predicts, and below ~132 the MSE stalls.
 
     bodiff train --config tiny --workdir runs/tiny
-    bodiff train --config tiny --workdir runs/tiny_short --train.time_budget_s 120
+    bodiff train --config tiny --workdir runs/tiny_short --train.time-budget-s 120
 
 Prediction target: x0 with a fixed variance (DiffusionConfig(predict="x0", learn_sigma=False);
 the learned-variance vb term made the t = 0 prediction the worst, see

@@ -361,8 +361,3 @@ def resolve_amass_path(amass_root: str | os.PathLike, relpath: str) -> Path:
             if (root / alias).exists():
                 return root / alias / rest
     return path
-
-
-def protocol1_files(amass_root: str | os.PathLike, split: str) -> list[Path]:
-    """Protocol-1 files of a split resolved against an AMASS root (existing or not)."""
-    return [resolve_amass_path(amass_root, p) for p in protocol1_relpaths(split)]

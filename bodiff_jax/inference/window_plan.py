@@ -3,8 +3,7 @@
 Host-side NumPy / Python values computed once per call: `plan_windows` places windows at a
 stride with the last one aligned to the sequence end (every frame covered), pads a sequence
 shorter than W at the front, and rounds the window count up to a bucket (`bucket_windows`) so
-that lengths of one bucket share a compiled sampler. `inference` runs the plans (and re-exports
-these names).
+that lengths of one bucket share a compiled sampler. `inference.sequence` runs the plans.
 """
 
 from __future__ import annotations

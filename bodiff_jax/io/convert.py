@@ -29,7 +29,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bodiff_jax.io import fileio
 from bodiff_jax.config import DataConfig, ExperimentConfig
 from bodiff_jax.diffusion.schedule import DiffusionConfig
 from bodiff_jax.errors import UserError
@@ -373,10 +372,3 @@ def _config_from_params(params) -> DiTConfig:
         final_layer="adaln" if "final_adaln" in params else "linear",
         learn_sigma=int(out_channels) == 2 * base.feats,
     )  # fmt: skip
-
-
-def save_official_npz(path, params, config: DiTConfig | None = None) -> Path:
-    """Write the official-layout state dict as an `.npz` (atomic, see bodiff_jax.io.fileio)."""
-    path = Path(path)
-    state = export_official_state_dict(params, config)
-    return fileio.write_npz(path, state)

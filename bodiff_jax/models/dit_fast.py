@@ -48,7 +48,6 @@ import jax.numpy as jnp
 from bodiff_jax.models.dit import (
     BLOCK_CHUNKS,
     DiTConfig,
-    check_inputs,
     fold_input_kernel,
     fold_output_kernel,
 )
@@ -256,23 +255,6 @@ def denoise_prepared(
         h = (layer_norm(h.reshape(b, w, d)) * (1.0 + fm[:, 1]) + fm[:, 0]).reshape(n, d)
     out = _mm(h, prepared.out_kernel) + prepared.out_bias  # (B*W, J*out_c)
     return out.reshape(b, w, config.num_joints, config.out_channels)
-
-
-def denoise_fast(
-    params, config: DiTConfig, x_t, t, sparse, *, dtype=jnp.float32, scan_blocks: bool = False
-):
-    """Drop-in `models.denoise` on the optimized path (prepares the weights inside: under jit
-    with constant params XLA folds that once; samplers should call the pieces themselves).
-    x_t (B, W, J, F), t (B,) or () shared, sparse (B, W, S) -> (B, W, J, out_channels)."""
-    check_inputs(config, x_t, t, sparse)
-    if config.pos_embed == "sincos" and x_t.shape[1] != config.window:
-        raise ValueError(
-            f"pos_embed='sincos' was built for W = {config.window} frames, got x_t {x_t.shape}"
-        )
-    prepared = prepare_inference(params, config, dtype=dtype)
-    mods = time_modulations(prepared, config, jnp.asarray(t))
-    cond = condition_term(prepared, config, jnp.asarray(sparse))
-    return denoise_prepared(prepared, config, jnp.asarray(x_t), mods, cond, scan_blocks=scan_blocks)
 
 
 class SamplerWeights(NamedTuple):

@@ -56,7 +56,6 @@ __all__ = [
     "InferenceCheckpoint",
     "Restored",
     "find_checkpoint_dir",
-    "load_for_inference",
     "load_inference_checkpoint",
 ]
 
@@ -489,9 +488,3 @@ def load_inference_checkpoint(path: str | os.PathLike) -> InferenceCheckpoint:
         return InferenceCheckpoint(restored["ema_params"], restored["params"], cfg, step_dir,
                                    step)
     raise CorruptCheckpointError(f"{path}: every checkpoint step is damaged (see the reports)")
-
-
-def load_for_inference(path: str | os.PathLike):
-    """(ema_params, params, ExperimentConfig) of `load_inference_checkpoint(path)`."""
-    ck = load_inference_checkpoint(path)
-    return ck.ema_params, ck.params, ck.config

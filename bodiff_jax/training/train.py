@@ -73,7 +73,6 @@ from bodiff_jax.inference.sequence import sample_sequence
 from bodiff_jax.training.losses import LossFn, make_loss_fn
 
 __all__ = [
-    "Prefetcher",
     "TrainState",
     "init_train_state",
     "make_init_fn",

@@ -12,7 +12,7 @@ import csv
 import io
 import json
 import os
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable
 
 import numpy as np
 
@@ -38,17 +38,6 @@ def sniff_format(path: str | os.PathLike, first_line: str = "") -> str:
         return "csv"
     s = first_line.lstrip()
     return "jsonl" if (not s or s.startswith("{")) else "csv"
-
-
-def iter_samples(
-    lines: Iterable[str], parser: RecordParser, *, fmt: str = "jsonl", name: str = "line"
-) -> Iterator[Sample]:
-    """Samples of text lines (numbered from 1 in messages: '<name> 12')."""
-    if fmt not in ("jsonl", "csv"):
-        raise ValueError(f"format must be 'jsonl' or 'csv', got {fmt!r}")
-    parse = parser.parse_json if fmt == "jsonl" else parser.parse_csv_line
-    for n, line in enumerate(lines, start=1):
-        yield from parse(line, f"{name} {n}")
 
 
 def feed(resampler: Resampler, samples: Iterable[Sample]) -> list[DeviceFrame]:
