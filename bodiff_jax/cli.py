@@ -19,7 +19,7 @@ from bodiff_jax.errors import EXIT_INTERNAL, EXIT_USER, UserError
 COMMANDS: dict[str, str] = {
     "demo": "build the synthetic set, train BoDiffusion and AvatarPoser briefly, evaluate, animate",
     "prepare": "turn AMASS (or synthetic) .npz files into training/test arrays",
-    "train": "train a model from a config (`--config tiny|official`, dotted overrides)",
+    "train": "train a model from a config (`--config tiny`, official, demo_bodiffusion, ...)",
     "evaluate": "evaluate a checkpoint on a prepared split (metrics JSON + Markdown)",
     "sample": "sample full-body motion for a sparse signal or an AMASS file",
     "stream": "online streaming from tracker frames (stdin JSON lines, UDP, or a recording)",
@@ -34,7 +34,8 @@ def _usage() -> str:
     width = max(len(n) for n in COMMANDS)
     for name, desc in COMMANDS.items():
         lines.append(f"  {name:<{width}}  {desc}")
-    lines += ["", "`bodiff <command> --help` shows a command's options;",
+    lines += ["", "options:", "  -h, --help     this message", "  -V, --version  the version",
+              "", "`bodiff <command> --help` shows a command's options;",
               "`--debug` shows the traceback of an error."]
     return "\n".join(lines)
 

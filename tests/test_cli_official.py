@@ -204,7 +204,7 @@ def test_evaluate_and_stream_use_the_same_resolver(weights, tmp_path, capsys, mo
     monkeypatch.setattr(C, "resolve_model", spy)
     # stream: 4 poses from the official-layout file
     out = tmp_path / "poses.jsonl"
-    assert scmd.main(["--checkpoint", str(weights[0]), "--synthetic", "0",
+    assert scmd.main(["--checkpoint", str(weights[0]), "--synthetic",
                       "--synthetic-seconds", "0.3", "--max-frames", "4", "--steps", "2",
                       "--out", str(out), "--quiet"]) == 0
     assert len(out.read_text().splitlines()) == 4

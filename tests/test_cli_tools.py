@@ -138,15 +138,15 @@ def test_fk_out_and_signal_from_bvh_agree(tmp_path, capsys):
     # positions differ by one constant translation. 2e-4: the file's 6 decimals of degrees
     # and centimetres through the retargeting's float64 fit.
     export.write_bvh(tmp_path / "m.bvh", local, offsets, trans, fps=60.0)
-    assert signal.main(["--from", str(tmp_path / "m.bvh"), "--out", str(tmp_path / "b.npy")]) == 0
+    assert signal.main(["--input", str(tmp_path / "m.bvh"), "--out", str(tmp_path / "b.npy")]) == 0
     b = np.load(tmp_path / "b.npy")
     np.testing.assert_allclose(b[:, :36], z_up[:, :36], atol=2e-4)  # rotations, their deltas
     np.testing.assert_allclose(b[:, 45:], z_up[:, 45:], atol=2e-4)  # position deltas
     shift = (b[:, 36:45] - z_up[:, 36:45]).reshape(-1, 3)
     assert np.ptp(shift, axis=0).max() < 2e-4
     capsys.readouterr()
-    assert signal.main(["--from", str(tmp_path / "m.bvh"), "--out", str(tmp_path / "b.txt")]) == 2
-    assert signal.main(["--from", str(tmp_path / "m.bvh"), "--out", str(tmp_path / "c.npy"),
+    assert signal.main(["--input", str(tmp_path / "m.bvh"), "--out", str(tmp_path / "b.txt")]) == 2
+    assert signal.main(["--input", str(tmp_path / "m.bvh"), "--out", str(tmp_path / "c.npy"),
                         "--joints", "head,nope,right_wrist"]) == 2
     err = capsys.readouterr().err
     assert "must end with .npy" in err and "'nope'" in err and "not a joint of the file" in err
@@ -155,7 +155,7 @@ def test_fk_out_and_signal_from_bvh_agree(tmp_path, capsys):
 def test_signal_resamples_a_30_fps_bvh_to_60(tmp_path):
     local, offsets, trans, _, _ = _motion(frames=61)
     export.write_bvh(tmp_path / "m30.bvh", local[::2], offsets, trans[::2], fps=30.0)
-    assert signal.main(["--from", str(tmp_path / "m30.bvh"), "--out", str(tmp_path / "s.npy"),
+    assert signal.main(["--input", str(tmp_path / "m30.bvh"), "--out", str(tmp_path / "s.npy"),
                         "--quiet"]) == 0
     out = np.load(tmp_path / "s.npy")
     assert out.shape == (60, 54)  # 31 frames at 30 fps = 61 at 60 fps, minus frame 0
@@ -180,7 +180,7 @@ def fk_signal(local, offsets, trans):
 def test_signal_from_an_amass_file(tmp_path):
     pose_aa, trans = fk.procedural_motion(30, 1)
     export.write_amass_npz(tmp_path / "a.npz", pose_aa, trans, fps=60.0)
-    assert signal.main(["--from", str(tmp_path / "a.npz"), "--out", str(tmp_path / "a.npy"),
+    assert signal.main(["--input", str(tmp_path / "a.npz"), "--out", str(tmp_path / "a.npy"),
                         "--quiet"]) == 0
     assert np.load(tmp_path / "a.npy").shape == (29, 54)
 
@@ -237,7 +237,7 @@ def test_osc_one_message_a_frame_over_loopback(tmp_path):
     thread.start()
     try:
         out = tmp_path / "poses.jsonl"
-        assert stream.main(["--random-tiny", "--synthetic", "0", "--synthetic-seconds", "0.3",
+        assert stream.main(["--random-tiny", "--synthetic", "--synthetic-seconds", "0.3",
                             "--max-frames", "6", "--steps", "2", "--out", str(out), "--quiet",
                             "--osc", f"127.0.0.1:{port}"]) == 0
         deadline = time.monotonic() + 10.0
@@ -392,7 +392,7 @@ def test_lsl_one_sample_a_frame(tmp_path):
     thread = threading.Thread(target=receive, daemon=True)
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(LslSender, "__init__", init_then_wait)
-        assert stream.main(["--random-tiny", "--synthetic", "0", "--synthetic-seconds", "0.3",
+        assert stream.main(["--random-tiny", "--synthetic", "--synthetic-seconds", "0.3",
                             "--max-frames", "4", "--steps", "2", "--out", str(out), "--quiet",
                             "--lsl", name, "--rotations", "aa"]) == 0
     thread.join(timeout=30)

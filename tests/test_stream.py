@@ -270,8 +270,8 @@ def test_udp_refuses_non_loopback_hosts(capsys):
 
 def test_synthetic_replay_with_a_gif(tmp_path, capsys):
     gif = tmp_path / "s.gif"
-    rc, out, err = _run_main(["--synthetic", "1", "--synthetic-seconds", "0.5", "--convention",
-                              "generic", "--up", "+z", "--forward", "+x", "--gif", str(gif),
+    rc, out, err = _run_main(["--synthetic", "--synthetic-seed", "1", "--synthetic-seconds",
+                              "0.5", "--convention", "generic", "--up", "z", "--forward", "x", "--gif", str(gif),
                               "--gif-frames", "4", "--max-frames", "12"], capsys)
     assert rc == 0, err
     assert len(out.splitlines()) == 12 and gif.stat().st_size > 0
@@ -282,7 +282,7 @@ def test_mode_sets_the_preset_and_streams(capsys):
     stream.apply_mode(args)  # the preset replaces the step settings given beside it
     assert (args.steps, args.warm_start, args.warm_start_frac, args.compute_dtype) == (
         10, True, 0.1, "bfloat16")  # fmt: skip
-    rc, out, err = _run_main(["--synthetic", "2", "--synthetic-seconds", "0.3", "--mode", "fast",
+    rc, out, err = _run_main(["--synthetic", "--synthetic-seed", "2", "--synthetic-seconds", "0.3", "--mode", "fast",
                               "--max-frames", "5"], capsys)  # fmt: skip
     assert rc == 0, err
     assert len(out.splitlines()) == 5 and "steps 10, warm start 0.1 (mode fast)" in err

@@ -9,6 +9,8 @@ The vocabulary:
     --data DIR          a prepared data directory (`bodiff prepare --out`)
     --gif PATH          an animation (.gif, or .mp4 with ffmpeg)
     --gif-frames N      animation frames at most
+    --up AXIS           an up axis: auto, x, y, z, -x, -y or -z
+    --input FILE        the file a command reads
     --steps / --sampler / --stride / --seed   the sampling settings (sampler names: SAMPLERS)
 """
 
@@ -174,6 +176,18 @@ def smooth_sigma_for(choice: str, model) -> float:
     if not (sigma >= 0 and sigma < float("inf")):
         raise UserError(f"--smooth must be 'auto' or a number of frames >= 0, got {choice!r}")
     return sigma
+
+
+UP_AXES = ("auto", "x", "y", "z", "-x", "-y", "-z")
+
+
+def add_up_option(parser, what: str, *, auto: bool = True) -> None:
+    """--up auto|x|y|z|-x|-y|-z: `what` the axis is (auto: detected, said on stderr)."""
+    choices = UP_AXES if auto else UP_AXES[1:]
+    parser.add_argument("--up", choices=choices, default="auto" if auto else None,
+                        metavar="AXIS",
+                        help=f"{what}: {', '.join(choices)}"
+                             + (" (default auto: detected and said)" if auto else ""))
 
 
 def progress_options() -> argparse.ArgumentParser:

@@ -78,21 +78,26 @@ def build_parser() -> argparse.ArgumentParser:
                    help="GIF length in frames at 25 fps (default %(default)s)")
     p.add_argument("--reuse", action="store_true",
                    help="reuse models trained by an earlier demo in --out")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0,
+                   help="seed of training and sampling (default %(default)s)")
+    p.add_argument("--quiet", action="store_true",
+                   help="no progress messages: the results table and the files written only")
     p.add_argument("--tiny-test", action="store_true",
                    help="toy sizes everywhere (the test suite's end-to-end check)")
     return p
 
 
 class _Clock:
-    def __init__(self):
+    def __init__(self, quiet: bool = False):
         self.t0 = time.monotonic()
+        self.quiet = quiet
 
     def elapsed(self) -> float:
         return time.monotonic() - self.t0
 
     def log(self, msg: str) -> None:
-        print(f"[demo {self.elapsed():6.1f} s] {msg}", flush=True)
+        if not self.quiet:
+            print(f"[demo {self.elapsed():6.1f} s] {msg}", flush=True)
 
 
 def _check_workdir(workdir: Path, expected_name: str) -> None:
@@ -137,7 +142,7 @@ def _main(argv: list[str] | None = None) -> int:
             require_matplotlib()
         except UserError as err:
             raise UserError(f"{err} (or bodiff demo --no-gif)") from None
-    clock = _Clock()
+    clock = _Clock(args.quiet)
     clock.log("starting: JAX and the project load (a few seconds)")
     import jax
 
@@ -190,7 +195,7 @@ def _main(argv: list[str] | None = None) -> int:
                   + ("" if tiny else "(the bar counts toward the steps the budget fits, "
                      "estimated after the first steps)"))
         params, cfg, info = runs.train_or_load(cfg, workdir, retrain=not args.reuse,
-                                                 label=label)
+                                                 label=label, progress=not args.quiet)
         info["params"] = n_params
         trained[key] = (label, params, cfg, info)
         clock.log(f"{label}: {info['steps']} steps" + (

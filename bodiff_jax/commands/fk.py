@@ -62,6 +62,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--frame", choices=("training", "smpl"), default="training",
                    help="world of --out: training (Z-up, as the models are trained) or smpl "
                         "(Y-up, the motion's own)")
+    p.add_argument("--quiet", action="store_true", help="no summary (only the file written)")
     return p
 
 
@@ -101,17 +102,18 @@ def _main(argv: list[str] | None = None) -> int:
 
     y = pos[..., 1]
     span = np.linalg.norm(pos[:, sk.LEFT_WRIST] - pos[:, sk.RIGHT_WRIST], axis=-1)
-    print(f"motion: {args.frames} frames at {args.fps:g} fps, seed {args.seed} (default skeleton)")
-    print(f"  local rotations  {tuple(local.shape)}")
-    print(f"  global rotations {tuple(rot.shape)}")
-    print(f"  joint positions  {tuple(pos.shape)}")
-    print(f"  sparse signal    {sparse.shape}  (frame 0 dropped)")
-    print(
+    show = (lambda *a, **k: None) if args.quiet else print
+    show(f"motion: {args.frames} frames at {args.fps:g} fps, seed {args.seed} (default skeleton)")
+    show(f"  local rotations  {tuple(local.shape)}")
+    show(f"  global rotations {tuple(rot.shape)}")
+    show(f"  joint positions  {tuple(pos.shape)}")
+    show(f"  sparse signal    {sparse.shape}  (frame 0 dropped)")
+    show(
         f"rest pose: head {rest[sk.HEAD, 1] - rest[[10, 11], 1].min():.3f} m above the feet, "
         f"wrist span {np.linalg.norm(rest[sk.LEFT_WRIST] - rest[sk.RIGHT_WRIST]):.3f} m"
     )
     head_above_feet = y[:, sk.HEAD] - y[:, [10, 11]].min(axis=-1)
-    print(
+    show(
         f"motion: head {head_above_feet.min():.3f}..{head_above_feet.max():.3f} m above the "
         f"lower foot, wrist span {span.min():.3f}..{span.max():.3f} m, root travels "
         f"{np.linalg.norm(trans[-1] - trans[0]):.3f} m"
@@ -122,9 +124,9 @@ def _main(argv: list[str] | None = None) -> int:
         ("positions  (m)                  ", slice(36, 45)),
         ("p_t - p_t-1 (m)                 ", slice(45, 54)),
     ]
-    print("first sparse frame (frame 1):")
+    show("first sparse frame (frame 1):")
     for name, cols in blocks:
-        print(
+        show(
             f"  [{cols.start:2d}:{cols.stop:2d}] {name} "
             + " ".join(f"{v:+.4f}" for v in sparse[0, cols])
         )

@@ -59,8 +59,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="BVH: a JSON object role -> joint name for joints the name rules miss")
     p.add_argument("--scale", type=float, default=None, metavar="M",
                    help="BVH: metres a file unit (default: from the skeleton's size)")
-    p.add_argument("--up", default="auto", metavar="AXIS",
-                   help="BVH: the files' up axis: auto (default), x, y, z, -x, -y or -z")
+    C.add_up_option(p, "BVH: the files' up axis")
     p.add_argument(
         "--splits",
         metavar="protocol1|DIR",

@@ -45,15 +45,13 @@ def build_parser():
     io = p.add_argument_group("input and output")
     io.add_argument("--input", required=True, metavar="FILE",
                     help="AMASS .npz, or a (T, 54) sparse signal .npy / .npz")
-    io.add_argument("--up", choices=("auto", "z", "y"), default="auto",
-                    help="up axis of a (T, 54) signal: auto (detected and said; Y-up is "
-                         "turned to Z-up), z (as is), y (turned to Z-up)")
+    C.add_up_option(io, "up axis of a (T, 54) signal, turned to the Z-up training world")
     io.add_argument("--out", default=None, metavar="NPZ",
                     help="predictions (.npz; default <input stem>_pred.npz here)")
     io.add_argument("--bvh", default=None, metavar="FILE", help="also write a BVH")
-    io.add_argument("--bvh-axes", choices=("auto", "z-up", "y-up"), default="auto",
-                    help="world up axis of the motion; z-up (AMASS) is rotated to BVH's Y-up "
-                         "(auto: from the data)")
+    io.add_argument("--bvh-up", choices=("auto", "z", "y"), default="auto", metavar="AXIS",
+                    help="up axis of the motion written to --bvh: auto (from the data), z "
+                         "(AMASS; rotated to BVH's Y-up) or y")
     io.add_argument("--amass-npz", default=None, metavar="FILE",
                     help="also write an AMASS-layout .npz")
     io.add_argument("--body-model", default="default", metavar="PATH",
@@ -187,7 +185,7 @@ def _main(argv: list[str] | None = None) -> int:
         from bodiff_jax.io import export
         from bodiff_jax.geometry.geometry_np import detect_up_axis
 
-        up = {"z-up": 2, "y-up": 1}.get(args.bvh_axes,
+        up = {"z": 2, "y": 1}.get(args.bvh_up,
                                         detect_up_axis(placed["positions"])[0])
         export.write_bvh(args.bvh, placed["local_rotmats"], offsets, placed["trans"],
                          fps=60.0, z_up_to_y_up=(up == 2))

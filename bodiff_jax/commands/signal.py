@@ -1,9 +1,9 @@
 """`bodiff signal`: the (T, 54) sparse signal that `bodiff sample --input` takes, from an AMASS
 .npz or a BVH file, in the training frame (the Z-up AMASS world, 60 fps).
 
-    bodiff signal --from walk_poses.npz --out walk_sparse.npy
-    bodiff signal --from take.bvh --out take_sparse.npy
-    bodiff signal --from take.bvh --joint-map my_rig.json --up y --out s.npy
+    bodiff signal --input walk_poses.npz --out walk_sparse.npy
+    bodiff signal --input take.bvh --out take_sparse.npy
+    bodiff signal --input take.bvh --joint-map my_rig.json --up y --out s.npy
     bodiff sample --checkpoint model.pt --input take_sparse.npy --out take_pred.npz
 
 AMASS: the `poses` / `trans` of the file at 60 fps (120 fps taken every second frame, other
@@ -86,13 +86,19 @@ def to_training_frame(sparse: np.ndarray, up: str = "auto", *, where: str = "inp
                       say=lambda msg: None) -> np.ndarray:
     """A (T, 54) signal in the Z-up training world. up: "auto" (detected, see
     `signal_up_axis`: a Y-up signal is turned to Z-up, an X-up one refused), "z" (taken as it
-    is) or "y" (turned). Says what it assumed."""
+    is), or another of C.UP_AXES (turned so that axis is +Z). Says what it assumed."""
     if up == "z":
         say(f"{where}: taken as Z-up (--up z)")
         return sparse
     if up == "y":
         say(f"{where}: Y-up (--up y), turned to the Z-up training world")
         return rotate_signal(sparse, Y_UP_TO_Z_UP)
+    if up != "auto":
+        from bodiff_jax.data.bvh import up_rotation
+        from bodiff_jax.vr.conventions import parse_axis
+
+        say(f"{where}: {up}-up (--up {up}), turned to the Z-up training world")
+        return rotate_signal(sparse, up_rotation(parse_axis(up))[0])
     axis, ev = signal_up_axis(sparse)
     facts = (f"head at {ev['head_height_z']:.2f} m along Z / {ev['head_height_y']:.2f} m along "
              f"Y, head-up vector Z {ev['head_up_z']:+.2f} / Y {ev['head_up_y']:+.2f}")
@@ -174,7 +180,7 @@ def signal_from_amass(path, body_model="default") -> np.ndarray:
 def build_parser():
     first, examples, notes = C.split_doc(__doc__)
     p = C.make_parser("bodiff signal", first, examples, notes=notes)
-    p.add_argument("--from", dest="source", required=True, metavar="FILE",
+    p.add_argument("--input", required=True, metavar="FILE",
                    help="an AMASS .npz (poses, trans) or a .bvh")
     p.add_argument("--out", required=True, metavar="FILE.npy", help="the (T, 54) signal")
     p.add_argument("--body-model", default="default", metavar="PATH",
@@ -187,9 +193,7 @@ def build_parser():
                         "elbow, wrist, hip, knee, ankle, foot)")
     p.add_argument("--scale", type=float, default=None, metavar="M",
                    help="BVH: metres a file unit (default: from the skeleton's size)")
-    p.add_argument("--up", default="auto", metavar="AXIS",
-                   help="BVH: the file's up axis, auto (default: where the head stands above "
-                        "the feet), x, y, z, -x, -y or -z")
+    C.add_up_option(p, "BVH: the file's up axis")
     p.add_argument("--max-frames", type=int, default=None, metavar="N",
                    help="keep the first N signal frames")
     p.add_argument("--quiet", action="store_true", help="no messages")
@@ -204,9 +208,9 @@ def main(argv: list[str] | None = None) -> int:
 def _main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     say = C.messenger("bodiff signal", args.quiet)
-    src, out = Path(args.source), Path(args.out)
+    src, out = Path(args.input), Path(args.out)
     if not src.is_file():
-        raise UserError(f"--from {src}: no such file")
+        raise UserError(f"--input {src}: no such file")
     if out.suffix.lower() != ".npy":
         raise UserError(f"--out {out}: must end with .npy")
     C.check_writable(out, "--out")
@@ -220,7 +224,7 @@ def _main(argv: list[str] | None = None) -> int:
     elif suffix == ".npz":
         sparse = signal_from_amass(src, args.body_model)
     else:
-        raise UserError(f"--from {src}: expected an AMASS .npz or a .bvh")
+        raise UserError(f"--input {src}: expected an AMASS .npz or a .bvh")
     if args.max_frames is not None:
         sparse = sparse[: args.max_frames]
     axis, ev = signal_up_axis(sparse)

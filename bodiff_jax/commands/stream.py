@@ -1,6 +1,6 @@
 """`bodiff stream`: online full-body poses from VR tracker frames (HMD + two controllers).
 
-    bodiff stream --random-tiny --synthetic 0                      # demo: no headset, no weights
+    bodiff stream --random-tiny --synthetic                        # demo: no headset, no weights
     bodiff stream --checkpoint runs/tiny < frames.jsonl            # JSON lines on stdin
     bodiff stream --checkpoint runs/tiny --udp 127.0.0.1:9000      # one JSON per datagram
     bodiff stream --checkpoint runs/tiny --input session.csv --realtime --gif session.gif
@@ -108,9 +108,11 @@ def _parser() -> argparse.ArgumentParser:
     isrc = i.add_mutually_exclusive_group()
     isrc.add_argument("--input", metavar="FILE", help="replay a recorded session (.jsonl/.csv)")
     isrc.add_argument("--udp", metavar="HOST:PORT", help="listen for JSON datagrams")
-    isrc.add_argument("--synthetic", type=int, metavar="SEED",
+    isrc.add_argument("--synthetic", action="store_true",
                       help="a synthetic motion rendered into --convention as input (with "
                       "--calibrate: after that long of the calibration pose)")
+    i.add_argument("--synthetic-seed", type=int, default=0, metavar="N",
+                   help="seed of the --synthetic motion")
     i.add_argument("--synthetic-seconds", type=float, default=4.0,
                    help="length of the --synthetic motion")
     i.add_argument("--realtime", action="store_true",
@@ -135,8 +137,9 @@ def _parser() -> argparse.ArgumentParser:
     i.add_argument("--input-format", default="auto", choices=FORMATS, help="record format")
     i.add_argument("--convention", default="openxr", choices=vr.CONVENTIONS,
                    help="device axes and quaternion conventions")
-    i.add_argument("--up", help="generic convention: the up axis (+x, -y, +z, ...)")
-    i.add_argument("--forward", help="generic convention: the forward axis")
+    C.add_up_option(i, "generic convention: the devices' up axis", auto=False)
+    i.add_argument("--forward", choices=C.UP_AXES[1:], metavar="AXIS",
+                   help="generic convention: the devices' forward axis: x, y, z, -x, -y, -z")
     i.add_argument("--quat-order", choices=vr.QUAT_ORDERS,
                    help="order of quaternion lists (default: xyzw for openxr/unity, else wxyz)")
     i.add_argument("--time-unit", default="s", choices=tuple(records.TIME_UNITS),
@@ -280,8 +283,8 @@ def _main(argv: list[str] | None = None) -> int:
     if args.steps < 1:
         parser.error(f"--steps must be >= 1, got {args.steps}")
     if args.convention == "generic" and (args.up is None or args.forward is None):
-        parser.error("--convention generic needs --up and --forward (e.g. --up +z --forward +x)")
-    if args.realtime and not (args.input or args.synthetic is not None):
+        parser.error("--convention generic needs --up and --forward (e.g. --up z --forward x)")
+    if args.realtime and not (args.input or args.synthetic):
         parser.error("--realtime applies to --input or --synthetic")
     C.positive("--gif-frames", args.gif_frames)
     C.positive("--max-frames", args.max_frames)
@@ -356,9 +359,9 @@ def _open_lines(args, adapter, udp, say, stack):
             return lines, fmt, None
         threaded = sources.ThreadedLines(lines, idle=args.idle, on_message=say)
         return threaded, fmt, threaded.pending
-    if args.synthetic is not None:
+    if args.synthetic:
         lines = synthetic_session_lines(
-            adapter, seed=args.synthetic, seconds=args.synthetic_seconds,
+            adapter, seed=args.synthetic_seed, seconds=args.synthetic_seconds,
             calibration_seconds=args.calibrate, calibration_pose=args.calibration_pose)
         return ((ln, f"synthetic:{n + 1}") for n, ln in enumerate(lines)), "jsonl", None
     if udp is not None:
@@ -400,7 +403,7 @@ def _resampler_kind(msg: str) -> str:
 
 
 def _run(args, adapter, streamer, udp, messages, say, stack) -> int:
-    offline = bool(args.input) or args.synthetic is not None
+    offline = bool(args.input) or args.synthetic
     lookahead = args.lookahead if args.lookahead is not None else (args.max_gap if offline else 0.0)
     rparser = records.RecordParser(quat_order=adapter.convention.quat_order, messages=messages,
                                    time_unit=args.time_unit, input_fps=args.input_fps)

@@ -55,8 +55,8 @@ def _base_parser(add_help: bool) -> argparse.ArgumentParser:
         "automatically from the checkpoints in --workdir.", examples, notes=notes,
         add_help=add_help)
     parser.add_argument("--config", default="tiny",
-                        help="config name in bodiff_jax/configs (tiny, official, ...) or a "
-                             "config.json path")
+                        help="config name in bodiff_jax/configs (tiny, official, "
+                             "demo_bodiffusion, demo_avatarposer, unet) or a config.json path")
     parser.add_argument("--workdir", help="output directory (checkpoints, logs); required to "
                                           "train")
     parser.add_argument("--budget-s", type=float, default=None, metavar="S",

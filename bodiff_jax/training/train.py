@@ -590,6 +590,8 @@ def _train_and_evaluate(config: ExperimentConfig, workdir: Path, *, loss_fn, ini
         return out
 
     logger = train_log.MetricsLogger(workdir, enabled=lead, resume_step=step)
+    if lead:
+        print(f"[train] {logger.tensorboard}", flush=True)
     from tqdm.auto import tqdm
 
     budget = tc.time_budget_s

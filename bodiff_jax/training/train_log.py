@@ -35,12 +35,14 @@ def truncate_metrics(path: Path, step: int) -> int:
 
 class MetricsLogger:
     """metrics.jsonl + TensorBoard (process 0 only). resume_step: records after it (written by
-    a run killed before its next checkpoint) are dropped from metrics.jsonl first."""
+    a run killed before its next checkpoint) are dropped from metrics.jsonl first.
+    `tensorboard` says whether TensorBoard events are written, and why not."""
 
     def __init__(self, workdir: Path, enabled: bool, resume_step: int = 0):
         self.enabled = enabled
         self._jsonl = None
         self._tb = None
+        self.tensorboard = "TensorBoard: off (not process 0)"
         if not enabled:
             return
         truncate_metrics(workdir / "metrics.jsonl", resume_step)
@@ -50,8 +52,12 @@ class MetricsLogger:
 
             # events after the resumed step (a killed run's) are purged as well
             self._tb = SummaryWriter(logdir=str(workdir / "tb"), purge_step=resume_step + 1)
+            self.tensorboard = (f"TensorBoard: on (events in {workdir / 'tb'}; view with "
+                                f"`tensorboard --logdir {workdir / 'tb'}`)")
         except ImportError:  # TensorBoard is optional
             self._tb = None
+            self.tensorboard = ("TensorBoard: off (tensorboardX is not installed: pip install "
+                                "'bodiff-jax[tensorboard]'); metrics go to metrics.jsonl")
 
     def write(self, step: int, metrics: dict[str, float]) -> None:
         if not self.enabled:
