@@ -17,6 +17,7 @@ import jax
 import numpy as np
 
 from bodiff_jax.training import train
+from bodiff_jax.training import steps
 from bodiff_jax.configs import recipes
 from bodiff_jax.machine import describe
 from bodiff_jax.models import DiTConfig, dit
@@ -30,10 +31,10 @@ def main() -> int:
                                     batch_size=batch)
     print(f"machine: {describe()}")
     print(f"DiT depth {depth} width {width}, batch {batch}")
-    mesh = train.make_mesh(jax.devices()[:1])
+    mesh = steps.make_mesh(jax.devices()[:1])
     rep = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
     rng = np.random.default_rng(0)
-    batch_arrays = train.shard_batch(
+    batch_arrays = steps.shard_batch(
         {"x0": rng.uniform(-1, 1, (batch, 41, 22, 6)).astype(np.float32),
          "sparse": rng.normal(0, 1, (batch, 41, 54)).astype(np.float32)}, mesh)
     sched = jax.device_put(np.asarray([1000, 100], np.int32), rep)
@@ -46,8 +47,8 @@ def main() -> int:
         dit.run_blocks = fn  # traced on the first call below
         k = train._step_key(cfg)
         opt, step_fn, _ = train._build_step_fns(train.make_loss_fn(k), k.train, mesh)
-        state = jax.device_put(train.init_train_state(jax.random.key(0),
-                                                      train.make_init_fn(cfg), opt), rep)
+        state = jax.device_put(steps.init_train_state(jax.random.key(0),
+                                                      steps.make_init_fn(cfg), opt), rep)
         t0 = time.perf_counter()
         state, m = step_fn(state, key, batch_arrays, sched)
         jax.block_until_ready(m)

@@ -58,7 +58,7 @@ def bench_compute(name: str, cfg, frames: int, settings) -> None:
     import jax
 
     from bodiff_jax import models
-    from bodiff_jax.inference.sequence import Streamer
+    from bodiff_jax.inference.streamer import Streamer
 
     params = models.init_params(jax.random.key(0), cfg)
     sparse = _sparse_frames(frames + 2)

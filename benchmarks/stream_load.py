@@ -83,7 +83,7 @@ def make_streamer(size: str, fit: bool):
     from bodiff_jax import models
     from bodiff_jax.inference import tracker_fit
     from bodiff_jax.configs import recipes
-    from bodiff_jax.inference.sequence import Streamer
+    from bodiff_jax.inference.streamer import Streamer
     from bodiff_jax.vr.pipeline import warm_up
 
     cfg = recipes.bodiffusion_model(size="paper" if size == "official" else "cpu")

@@ -37,14 +37,14 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from bodiff_jax.inference.sequence import STREAMER_MODES
+from bodiff_jax.inference.streamer import STREAMER_MODES
 from bodiff_jax.machine import describe, load_average
 
 # name -> (steps, warm_start, warm_start_frac, compute_dtype)
 MODES = {
     "paper 50": (50, False, 1.0, "float32"),
     "10 cold": (10, False, 1.0, "float32"),
-    **{  # the documented presets (inference.STREAMER_MODES)
+    **{  # the documented presets (inference.streamer.STREAMER_MODES)
         name: (m["steps"], m["warm_start"], m.get("warm_start_frac", 1.0), m["compute_dtype"])
         for name, m in STREAMER_MODES.items()
         if name != "paper"
@@ -56,7 +56,7 @@ BUDGET_MS = 1000.0 / 60.0
 def make_streamer(params, config, mode: str, diffusion_config=None):
     import jax
 
-    from bodiff_jax.inference.sequence import Streamer
+    from bodiff_jax.inference.streamer import Streamer
 
     if mode in STREAMER_MODES:  # the documented presets, exactly as users get them
         return Streamer.for_mode(params, config, mode, key=jax.random.key(1),

@@ -50,6 +50,7 @@ class JaxRunner:
     def __init__(self, model_config, batch: int, device, predict: str = "eps",
                  compute_dtype: str = "float32"):
         from bodiff_jax.training import train
+        from bodiff_jax.training import steps
         from bodiff_jax.config import DataConfig, ExperimentConfig, TrainConfig
         from bodiff_jax.diffusion.schedule import DiffusionConfig
 
@@ -58,15 +59,15 @@ class JaxRunner:
                                     data=DataConfig(window=model_config.window),
                                     train=TrainConfig(batch_size=batch,
                                                       compute_dtype=compute_dtype))
-        mesh = train.make_mesh([device])
+        mesh = steps.make_mesh([device])
         optimizer, self.step_fn, _ = train._cached_step_fns(train._step_key(self.cfg), mesh)
         rep = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
-        init = train.init_train_state(jax.random.key(0), train.make_init_fn(self.cfg),
+        init = steps.init_train_state(jax.random.key(0), steps.make_init_fn(self.cfg),
                                       optimizer)
         self.state = jax.device_put(init, rep)
         self.key = jax.random.key(1)
         x0, sparse = make_batch(batch, model_config.window)
-        self.batch = train.shard_batch({"x0": x0, "sparse": sparse}, mesh)
+        self.batch = steps.shard_batch({"x0": x0, "sparse": sparse}, mesh)
         t0 = time.perf_counter()
         self.run(1)
         self.compile_s = time.perf_counter() - t0

@@ -33,6 +33,7 @@ import jax
 import numpy as np
 
 from bodiff_jax.training import train
+from bodiff_jax.training import steps
 from bodiff_jax.configs import recipes
 from bodiff_jax.machine import describe, load_average
 from bodiff_jax.models import DiTConfig, dit
@@ -68,15 +69,15 @@ class Step:
         for name, fn in WRITTEN.items():
             setattr(dit, name, PLAIN[name] if name in swapped else fn)
         try:
-            mesh = train.make_mesh(jax.devices()[:1])
+            mesh = steps.make_mesh(jax.devices()[:1])
             rep = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
             x0, sparse = make_batch(cfg.train.batch_size, cfg.model.window)
-            self.batch = train.shard_batch({"x0": x0, "sparse": sparse}, mesh)
+            self.batch = steps.shard_batch({"x0": x0, "sparse": sparse}, mesh)
             self.schedule = jax.device_put(np.asarray([1000, 100], np.int32), rep)
             train._cached_step_fns.cache_clear()  # a fresh step, traced with this variant
             opt, self.step_fn, _ = train._cached_step_fns(train._step_key(cfg), mesh)
             self.state = jax.device_put(
-                train.init_train_state(jax.random.key(0), train.make_init_fn(cfg), opt), rep)
+                steps.init_train_state(jax.random.key(0), steps.make_init_fn(cfg), opt), rep)
             self.key = jax.random.key(1)
             t0 = time.perf_counter()
             self.run(1)  # traced and compiled here, with the swapped functions

@@ -23,7 +23,7 @@ import numpy as np
 from bodiff_jax.evaluation import evaluate as E
 from bodiff_jax.io import fileio
 from bodiff_jax import machine, runs
-from bodiff_jax.inference.sequence import STREAMER_MODES, Streamer
+from bodiff_jax.inference.streamer import STREAMER_MODES, Streamer
 
 COLUMNS = ("mpjpe_cm", "mpjre_deg", "jitter_km_s3", "gt_jitter_km_s3", "hand_pe_cm")
 

@@ -23,6 +23,7 @@ from test_train import SPLITS, TESTS_DIR, assert_trees_equal, tiny_config
 
 from bodiff_jax.training import checkpoint as ckpt
 from bodiff_jax.training import train
+from bodiff_jax.training import steps
 from bodiff_jax.models import DiTConfig
 
 REPO = TESTS_DIR.parent
@@ -30,8 +31,8 @@ REPO = TESTS_DIR.parent
 
 def make_state(config, seed: int = 0):
     """An eager TrainState for `config` (params perturbed so EMA != params) and its abstract."""
-    opt = train.make_optimizer(config.train)
-    state = train.init_train_state(jax.random.key(seed), train.make_init_fn(config), opt)
+    opt = steps.make_optimizer(config.train)
+    state = steps.init_train_state(jax.random.key(seed), steps.make_init_fn(config), opt)
     state = state._replace(params=jax.tree.map(lambda p: p + 1.0, state.params))
     return state, jax.eval_shape(lambda: state)
 

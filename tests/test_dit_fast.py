@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from bodiff_jax.inference import sequence as inference
+from bodiff_jax.inference.streamer import Streamer
 from bodiff_jax.models import DiTConfig, denoise, dit_fast, init_params
 
 SMALL = dataclasses.replace(DiTConfig.tiny(), width=32, depth=2, heads=2)
@@ -143,7 +144,7 @@ def test_streamer_fast_equals_reference_path():
     sparse = np.random.default_rng(6).standard_normal((2, 54)).astype(np.float32)
 
     def run(fast):
-        st = inference.Streamer(params, ONE_BLOCK, steps=4, key=jax.random.key(0), fast=fast)
+        st = Streamer(params, ONE_BLOCK, steps=4, key=jax.random.key(0), fast=fast)
         return np.stack([np.asarray(st.push(f)) for f in sparse])
 
     # (Warm-start pushes bind the network the same way, through another step count.)

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from bodiff_jax.inference import sequence as inference
+from bodiff_jax.inference import streamer as streaming
 from bodiff_jax import models
 from bodiff_jax.diffusion import schedule as S
 
@@ -103,10 +104,10 @@ def test_one_chunk_equals_several():
     chex.assert_trees_all_close(one, many, rtol=0, atol=1e-5)
 
 
-def _count_traces(monkeypatch, name: str, body, static, n: int) -> None:
-    """Replace inference.<name> by the same jit of `body`, failing on its (n+1)-th trace."""
+def _count_traces(monkeypatch, name: str, body, static, n: int, module=inference) -> None:
+    """Replace module.<name> by the same jit of `body`, failing on its (n+1)-th trace."""
     chex.clear_trace_counter()
-    monkeypatch.setattr(inference, name,
+    monkeypatch.setattr(module, name,
                         jax.jit(chex.assert_max_traces(body, n=n), static_argnames=static))
 
 
@@ -139,10 +140,10 @@ def test_end_fusion_runs_through_the_api():
 @pytest.mark.parametrize("warm", [False, True])
 def test_streamer_returns_each_frames_pose(warm, monkeypatch):
     # one compile for the cold push, one more for the warm pushes
-    _count_traces(monkeypatch, "_stream_core", inference._stream_body, inference.STREAM_STATIC,
-                  2 if warm else 1)
+    _count_traces(monkeypatch, "_stream_core", streaming._stream_body, streaming.STREAM_STATIC,
+                  2 if warm else 1, module=streaming)
     x0 = clean(45, seed=6)
-    streamer = inference.Streamer(
+    streamer = streaming.Streamer(
         {"x0": jnp.asarray(x0)},
         FakeConfig(),
         steps=10,
@@ -160,14 +161,14 @@ def test_streamer_returns_each_frames_pose(warm, monkeypatch):
         streamer.push(np.zeros(53))
 
 
-@pytest.mark.parametrize("mode", sorted(inference.STREAMER_MODES))
+@pytest.mark.parametrize("mode", sorted(streaming.STREAMER_MODES))
 def test_streamer_presets_run_the_documented_number_of_network_calls(mode):
     x0 = clean(45, seed=7)
-    streamer = inference.Streamer.for_mode(
+    streamer = streaming.Streamer.for_mode(
         {"x0": jnp.asarray(x0)}, FakeConfig(), mode, key=jax.random.key(0),
         sampler="ddim", apply_fn=true_noise_apply,
     )  # fmt: skip
-    preset = inference.STREAMER_MODES[mode]
+    preset = streaming.STREAMER_MODES[mode]
     assert streamer._sched.timestep_map.shape == (preset["steps"],)
     if preset["warm_start"]:  # "fast": one network call a push after the first
         assert streamer._warm_opts.num_reverse == 1
@@ -185,7 +186,7 @@ def test_streamer_presets_run_the_documented_number_of_network_calls(mode):
 
 def test_streamer_for_an_unknown_mode_names_the_modes():
     with pytest.raises(ValueError, match="fast-bf16"):
-        inference.Streamer.for_mode(FAKE, FakeConfig(), "turbo", key=jax.random.key(0))
+        streaming.Streamer.for_mode(FAKE, FakeConfig(), "turbo", key=jax.random.key(0))
 
 
 def test_bad_inputs_raise():

@@ -107,7 +107,7 @@ def test_streamed_poses_equal_a_direct_streamer_run(tiny, motion):
     """Streamer is causal (each pose = the last frame of its own window), so it is not
     sample_sequence at stride 1 (which averages all overlapping windows); the stream's poses
     are compared with a Streamer fed tracking.sparse_signal of the ground truth directly."""
-    from bodiff_jax.inference.sequence import Streamer
+    from bodiff_jax.inference.streamer import Streamer
 
     params, cfg = tiny
     make = lambda: Streamer(params, cfg, steps=STEPS, key=jax.random.key(7))
@@ -169,7 +169,7 @@ def test_command_subprocess_matches_the_in_process_core(tiny, motion, tmp_path):
     assert [g["frame"] for g in got] == list(range(1, 10))
     assert got[0]["status"] == {"head": "ok", "left": "ok", "right": "ok"}
     params, cfg = tiny
-    from bodiff_jax.inference.sequence import Streamer
+    from bodiff_jax.inference.streamer import Streamer
 
     pipe = StreamPipeline(Streamer(params, cfg, steps=STEPS, key=jax.random.key(0)), ad)
     recs = _stream_lines(lines, pipe, lookahead=0.5)

@@ -23,7 +23,7 @@ import pytest
 
 from bodiff_jax import config as config_lib
 from bodiff_jax import models
-from bodiff_jax.training import train, train_clock
+from bodiff_jax.training import steps, train, train_clock
 from bodiff_jax.config import DataConfig, ExperimentConfig, TrainConfig
 from bodiff_jax.models import DiTConfig
 
@@ -196,20 +196,20 @@ def test_time_budget_stops_with_a_checkpoint(tmp_path):
 
 def test_lr_schedules_warmup_cosine_and_device_scaling():
     tc = TrainConfig(lr=1e-3, warmup_steps=10, lr_schedule="cosine", num_steps=110)
-    sched = train.make_lr_schedule(tc, num_devices=1)
+    sched = steps.make_lr_schedule(tc, num_devices=1)
     np.testing.assert_allclose(float(sched(0)), 0.0)
     np.testing.assert_allclose(float(sched(5)), 5e-4, rtol=1e-6)  # float32 schedule math
     np.testing.assert_allclose(float(sched(10)), 1e-3, rtol=1e-6)
     np.testing.assert_allclose(float(sched(60)), 5e-4, rtol=1e-5)  # half way down the cosine
     assert float(sched(110)) < 1e-9
     official = TrainConfig()
-    np.testing.assert_allclose(float(train.make_lr_schedule(official, 8)(123)), 8e-5,
+    np.testing.assert_allclose(float(steps.make_lr_schedule(official, 8)(123)), 8e-5,
                                rtol=1e-6)  # lr 1e-5 times 8 devices
 
 
 def test_grad_clip_bounds_the_update():
     tc = TrainConfig(lr=1.0, grad_clip=0.5, lr_scale_by_devices=False, adam_b1=0.0)
-    opt = train.make_optimizer(tc)
+    opt = steps.make_optimizer(tc)
     params = {"w": jnp.zeros(3)}
     state = opt.init(params)
     _, state = opt.update({"w": jnp.array([30.0, 40.0, 0.0])}, state, params)
@@ -281,6 +281,7 @@ MULTI_DEVICE_SCRIPT = textwrap.dedent("""
     sys.path.insert(0, {tests!r})
     import jax, numpy as np
     from bodiff_jax.training import train
+    from bodiff_jax.training import steps
     from test_train import MemorySplit, tiny_config
     from bodiff_jax.data.windows import WindowSampler
     assert jax.device_count() == 2, jax.devices()
@@ -289,12 +290,12 @@ MULTI_DEVICE_SCRIPT = textwrap.dedent("""
     key = jax.random.key(0)
     results = {{}}
     for n in (1, 2):  # the step functions train_and_evaluate uses, on 1 and on 2 devices
-        mesh = train.make_mesh(jax.devices()[:n])
+        mesh = steps.make_mesh(jax.devices()[:n])
         opt, step_fn, _ = train._cached_step_fns(train._step_key(cfg), mesh)
         rep = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
         state = jax.device_put(
-            train.init_train_state(key, train.make_init_fn(cfg), opt), rep)
-        batch = train.shard_batch({{"x0": x0, "sparse": sparse}}, mesh)
+            steps.init_train_state(key, steps.make_init_fn(cfg), opt), rep)
+        batch = steps.shard_batch({{"x0": x0, "sparse": sparse}}, mesh)
         assert len(batch["x0"].sharding.device_set) == n
         state, metrics = step_fn(state, key, batch)
         results[n] = (jax.device_get(metrics), jax.device_get(state.params))
@@ -411,7 +412,7 @@ def test_schedule_length_is_an_argument_of_the_compiled_step():
     # lr_at with traced lengths equals the optax schedule of the same length
     import optax
 
-    f = jax.jit(lambda s, n, w: train.lr_at(tc, s, n, w))
+    f = jax.jit(lambda s, n, w: steps.lr_at(tc, s, n, w))
     for total, warm in ((110, 10), (40, 4)):
         ref = optax.warmup_cosine_decay_schedule(0.0, 1e-3, warm, total, 0.0)
         for s in (0, 3, warm, (warm + total) // 2, total - 1, total + 5):
@@ -436,10 +437,10 @@ def test_bfloat16_compute_keeps_float32_master_weights():
     out = {}
     for dtype in ("float32", "bfloat16"):
         cfg = tiny_config(warmup_steps=0, compute_dtype=dtype)
-        mesh = train.make_mesh(jax.devices()[:1])
+        mesh = steps.make_mesh(jax.devices()[:1])
         opt, step_fn, _ = train._cached_step_fns(train._step_key(cfg), mesh)
-        state = train.init_train_state(key, train.make_init_fn(cfg), opt)
-        batch = train.shard_batch({"x0": x0, "sparse": sparse}, mesh)
+        state = steps.init_train_state(key, steps.make_init_fn(cfg), opt)
+        batch = steps.shard_batch({"x0": x0, "sparse": sparse}, mesh)
         new, metrics = step_fn(state, key, batch)
         dtypes = {a.dtype for a in jax.tree.leaves((new.params, new.opt_state, new.ema_params))
                   if jnp.issubdtype(a.dtype, jnp.floating)}
@@ -482,7 +483,7 @@ def test_auto_compute_dtype_is_bfloat16_only_where_the_hardware_has_it(monkeypat
     built = []
     monkeypatch.setattr(train, "_build_step_fns",
                         lambda loss_fn, tc, mesh: built.append(tc.compute_dtype))
-    mesh = train.make_mesh(jax.devices()[:1])
+    mesh = steps.make_mesh(jax.devices()[:1])
     for flags in (amx, avx2):
         monkeypatch.setattr(train.machine, "cpu_flags", lambda flags=flags: flags)
         train._cached_step_fns.cache_clear()

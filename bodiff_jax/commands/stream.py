@@ -91,7 +91,7 @@ def _parser() -> argparse.ArgumentParser:
     m.add_argument("--random-tiny", action="store_true",
                    help="a tiny DiT with random weights (demo and tests; poses are noise)")
     m.add_argument("--mode", choices=("paper", "fast", "fast-bf16"), default=None,
-                   help="a Streamer preset (inference.STREAMER_MODES); it sets --steps, "
+                   help="a Streamer preset (inference.streamer.STREAMER_MODES); it sets --steps, "
                         "--warm-start, --warm-start-frac and --compute-dtype. fast: one network "
                         "call a frame (60 fps for the official model on 2 CPU cores)")
     m.add_argument("--compute-dtype", default="float32", choices=("float32", "bfloat16"),
@@ -246,7 +246,7 @@ def load_model(args):
 def make_streamer(args, params, model_config, diffusion_config):
     import jax
 
-    from bodiff_jax.inference.sequence import Streamer
+    from bodiff_jax.inference.streamer import Streamer
 
     return Streamer(params, model_config, steps=args.steps, sampler=args.sampler, eta=args.eta,
                     warm_start=args.warm_start, warm_start_frac=args.warm_start_frac,
@@ -255,10 +255,10 @@ def make_streamer(args, params, model_config, diffusion_config):
 
 
 def apply_mode(args) -> None:
-    """--mode: replace the step settings by the preset's (inference.STREAMER_MODES)."""
+    """--mode: replace the step settings by the preset's (inference.streamer.STREAMER_MODES)."""
     if args.mode is None:
         return
-    from bodiff_jax.inference.sequence import STREAMER_MODES
+    from bodiff_jax.inference.streamer import STREAMER_MODES
 
     preset = STREAMER_MODES[args.mode]
     args.steps = preset["steps"]

@@ -3,7 +3,7 @@
 `footsteps` walks the gait phase frame by frame and plans where each foot lands: a stance
 foot is pinned to the ground where it was put down (so it cannot slide), a swing foot flies
 on a min-jerk arc to the spot the pelvis will be over at its next mid-stance; the envelope
-filters here shape the pelvis height that `synth_pose.pose_body` then sets. World frame here:
+filters here shape the pelvis height that `pose.pose_body` then sets. World frame here:
 SMPL's, Y up.
 """
 
@@ -27,7 +27,7 @@ def heading_axes(psi):
 
 
 def _minjerk(x: float) -> float:
-    """Scalar `synth_plan.minjerk` (the frame loop is plain Python floats)."""
+    """Scalar `plan.minjerk` (the frame loop is plain Python floats)."""
     x = min(max(x, 0.0), 1.0)
     return x * x * x * (10.0 + x * (-15.0 + 6.0 * x))
 

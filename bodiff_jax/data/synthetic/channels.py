@@ -1,5 +1,5 @@
 """Control channels of the synthetic motion generator (private): a plan of activity segments
-(`synth_plan`) -> per-frame channels. Locomotion velocity and yaw rate are blended by a smooth
+(`plan`) -> per-frame channels. Locomotion velocity and yaw rate are blended by a smooth
 partition of unity over the segments; event profiles (crouch depth, sitting, lunges, jumps,
 torso lean, gaze, hand targets) are zero at their segment's edges and simply add up.
 """

@@ -66,12 +66,7 @@ import numpy as np
 
 from bodiff_jax.io import fileio
 from bodiff_jax.geometry import geometry_np as gnp
-from bodiff_jax.data.synthetic import (
-    body as synth_body,
-    channels as synth_channels,
-    plan as synth_plan,
-    pose as synth_pose,
-)
+from bodiff_jax.data.synthetic import body, channels, plan, pose
 from bodiff_jax.data.synthetic.plan import ACTIVITIES
 from bodiff_jax.geometry.skeleton import SMPL_PARENTS, default_rest_offsets
 
@@ -186,20 +181,20 @@ class SyntheticConfig:
         return w
 
 
-_RIG: synth_pose.Rig | None = None
+_RIG: pose.Rig | None = None
 
 
-def _rig() -> synth_pose.Rig:
+def _rig() -> pose.Rig:
     global _RIG
     if _RIG is None:
-        _RIG = synth_pose.Rig(default_rest_offsets(), SMPL_PARENTS)
+        _RIG = pose.Rig(default_rest_offsets(), SMPL_PARENTS)
     return _RIG
 
 
 def _controls(ch, psi0, p0, dt, style):
     """Derived gait channels and the support path; ch is updated in place."""
     speed = np.hypot(ch["v_fwd"], ch["v_side"])
-    g = synth_plan.smoothstep((speed - 1.9) / 0.4)  # 0 walk .. 1 run
+    g = plan.smoothstep((speed - 1.9) / 0.4)  # 0 walk .. 1 run
     ch["speed"], ch["g"] = speed, g
     ch["m"] = np.clip(speed / 0.25, 0.0, 1.0)
     step_hz = style.tempo * (
@@ -213,7 +208,7 @@ def _controls(ch, psi0, p0, dt, style):
     ch["heel_max"] = style.heel_off * (0.6 + 0.4 * np.minimum(speed / 1.5, 1.0)) + 0.1 * g
     ch["width"] = style.width * (1.0 - 0.4 * g) * (1.0 + 0.5 * lateral)
     psi = psi0 + np.concatenate([[0.0], np.cumsum(ch["yaw_rate"][:-1])]) * dt
-    fwd, left = synth_body.heading_axes(psi)
+    fwd, left = body.heading_axes(psi)
     vel = ch["v_fwd"][:, None] * fwd + ch["v_side"][:, None] * left
     path = np.concatenate([np.zeros((1, 3)), np.cumsum(vel[:-1], 0) * dt])
     # feet land a little short of the symmetric spot (against the direction of travel): the
@@ -249,29 +244,29 @@ def _generate(seed, config, *, style_overrides: dict | None = None) -> dict:
     dt = 1.0 / config.fps
     n = max(2, round(rng.uniform(config.min_seconds, config.max_seconds) * config.fps))
     t = np.arange(n) * dt
-    style = synth_plan.sample_style(rng)
+    style = plan.sample_style(rng)
     if style_overrides:
         style = dataclasses.replace(style, **style_overrides)
-    segs = synth_plan.sample_plan(rng, n * dt, config.weights(), config)
+    segs = plan.sample_plan(rng, n * dt, config.weights(), config)
     psi0 = rng.uniform(-np.pi, np.pi)
     p0 = np.array([rng.uniform(-1, 1), 0.0, rng.uniform(-1, 1)])
     r = _rig()
     for _attempt in range(3):
-        ch = synth_channels.build_channels(np.random.default_rng(ss_chan), segs, t, style, config)
+        ch = channels.build_channels(np.random.default_rng(ss_chan), segs, t, style, config)
         path, psi = _controls(ch, psi0, p0, dt, style)
-        feet = synth_body.footsteps(
+        feet = body.footsteps(
             ch, path, psi, style, r.rest_balls, dt, np.random.default_rng(ss_gait)
         )
         if feet is None:
             for s in segs:  # a jump would take off mid-step: keep its crouch, drop the flight
-                if s.act == synth_plan.ACT["jump"]:
-                    s.params = synth_plan.disable_jump(s.params)
+                if s.act == plan.ACT["jump"]:
+                    s.params = plan.disable_jump(s.params)
             continue
-        if synth_body.apply_foot_events(feet, ch["foot_events"], psi, dt):
+        if body.apply_foot_events(feet, ch["foot_events"], psi, dt):
             break
         for s in segs:  # a lunge / kneel step with a foot still moving: sink without it
             if "lunge" in s.params:
-                s.params = synth_plan.disable_lunge(s.params)
+                s.params = plan.disable_lunge(s.params)
     else:  # pragma: no cover - a plan without jumps and steps always has feasible steps
         raise RuntimeError(f"synthetic seed {seed}: no feasible footstep plan")
     loc, pelvis = _pose_clear_of_floor(ch, feet, path, psi, style, r, dt, ss_body)
@@ -308,7 +303,7 @@ def _pose_clear_of_floor(ch, feet, path, psi, style, r, dt, ss_body, passes: int
     ch["h_lift"] = np.zeros(n)
     radius = max(2, round(0.1 / dt))
     for _ in range(passes):
-        loc, pelvis = synth_pose.pose_body(
+        loc, pelvis = pose.pose_body(
             ch, feet, path, psi, style, r, dt, np.random.default_rng(ss_body)
         )
         if not ch["drop"].max() > 0.3:  # only deep poses bring a knee near the floor
@@ -317,7 +312,7 @@ def _pose_clear_of_floor(ch, feet, path, psi, style, r, dt, ss_body, passes: int
         deficit = np.maximum(KNEE_FLOOR - pos[:, [4, 5], 1].min(1), 0.0)  # (N,) metres
         if deficit.max() < 1e-4:
             break
-        ch["h_lift"] += synth_body.upper_envelope(1.1 * deficit, radius)
+        ch["h_lift"] += body.upper_envelope(1.1 * deficit, radius)
     return loc, pelvis
 
 

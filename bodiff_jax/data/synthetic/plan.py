@@ -2,7 +2,7 @@
 
 A sequence is a chain of activity segments (idle, walk, run, ...) joined by smooth blends;
 each segment carries its parameters (speeds, paths, event timings), from which
-`synth_channels` builds the per-frame control channels. A per-sequence `Style` varies tempo,
+`channels` builds the per-frame control channels. A per-sequence `Style` varies tempo,
 posture, arm swing and gait details. The easing curves and smooth noise all three modules use
 are here too. Everything is drawn
 from one `numpy.random.Generator`, so a sequence is a pure function of its seed.

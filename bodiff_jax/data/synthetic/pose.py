@@ -1,6 +1,6 @@
 """Whole-body posing of the synthetic motion generator (private).
 
-`pose_body` sets the pelvis height as high as the planted feet (`synth_body.footsteps`) allow,
+`pose_body` sets the pelvis height as high as the planted feet (`body.footsteps`) allow,
 and solves the legs and arms by closed-form two-bone IK (knees and elbows are 1-DOF hinges,
 so they bend one way only), with the spine, neck and head from the posture channels. World
 frame here: SMPL's, Y up.

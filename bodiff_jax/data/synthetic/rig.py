@@ -1,4 +1,4 @@
-"""NumPy rigging helpers for the synthetic motion generator (private to `synthetic.py`).
+"""NumPy rigging helpers for the synthetic motion generator (private to the generator, `motion_set`).
 
 Orthonormal frames and closed-form two-bone inverse kinematics over any number of leading
 axes, in float64 NumPy (generation runs on the host; JAX is not needed here); rotations and
