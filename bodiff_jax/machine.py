@@ -166,11 +166,10 @@ def retain_freed_memory(libc=None) -> bool:
     """Make glibc's malloc keep freed memory for re-use (Linux; a no-op elsewhere, or when
     the environment sets BODIFF_MALLOC_DEFAULTS=1). True when applied.
 
-    XLA on CPU allocates a training step's temporaries afresh each step. Under glibc's defaults
-    (an arena per thread, large blocks mmapped, freed memory trimmed) every step then touches
-    fresh pages: the demo's gradient program took 18,000 minor page faults (71 MiB) a call;
-    one arena, no mmap and no trimming brought it to ~900 and the call from 90 to 68-78 ms
-    (benchmarks/README.md, session 7). It must run before JAX starts its threads (before the
+    XLA on CPU allocates a training step's temporaries afresh each step; under glibc's
+    defaults (an arena per thread, large blocks mmapped, freed memory trimmed) every step then
+    touches fresh pages. This sets one arena, no mmap and no trimming (the measured gain:
+    docs/design_notes.md). It must run before JAX starts its threads (before the
     first computation): threads keep the arena they were given. The cost: the process keeps
     its peak heap instead of returning it to the OS. `bodiff` calls it at start-up."""
     if os.environ.get(RETAIN_MEMORY_ENV, "") == "1" or platform.system() != "Linux":

@@ -31,21 +31,9 @@ __all__ = [
 TINY_TEST_STEPS = 2  # optimizer steps a model in --tiny-test mode
 CPU_DIT_WIDTH = 160
 # The recipe's training-window augmentation (experiment_config(augment=True)); off by default.
-# Measured (docs/synthetic_data.md, 150 s a model, sit_stand held out, AMD EPYC idle): it
-# helps BoDiffusion (test MPJPE 5.04 -> 4.73 cm, held-out 5.17 -> 4.78) and hurts AvatarPoser
-# (5.45 -> 6.00; the host-side work also cost it 12% of its steps), one run each: not yet a
-# default for the demo, where both models get the same recipe. Why these values:
-# - yaw: the task has no preferred heading (the sparse signal is in the world frame, and a
-#   user may face any way), so every heading about the vertical is as likely as another;
-# - mirror 0.5: left and right are equally likely (the SMPL skeleton is left/right symmetric
-#   to within a few millimetres), so half the windows are mirrored;
-# - stretch 0.8-1.25 (log-uniform, symmetric about 1): people do the same motion up to a
-#   quarter faster or slower; much wider would make gaits and gestures no one makes;
-# - tracker noise 5 mm, 1 deg: of the order of the jitter of consumer VR headsets and
-#   controllers (millimetres, about a degree), small beside the 5 cm errors of the models;
-# - dropouts in 0.1 of the windows, 3-12 frames (50-200 ms at 60 fps): brief losses of a
-#   controller (a hand leaving an inside-out headset's view), which the model should bridge
-#   rather than follow; rare enough that most windows stay clean.
+# Yaw about the vertical, mirroring half the windows, time stretch 0.8-1.25 (log-uniform),
+# tracker noise 5 mm / 1 deg, dropouts of 3-12 frames in a tenth of the windows; why these
+# values and why off: docs/design_notes.md.
 RECIPE_AUGMENT = AugmentConfig(yaw=True, mirror_prob=0.5, stretch=(0.8, 1.25),
                                pos_noise_m=0.005, rot_noise_deg=1.0, dropout_prob=0.1,
                                dropout_frames=(3, 12))
@@ -53,14 +41,10 @@ RECIPE_AUGMENT = AugmentConfig(yaw=True, mirror_prob=0.5, stretch=(0.8, 1.25),
 
 def bodiffusion_model(*, size: str = "cpu", window: int = 41, tiny_test: bool = False):
     """DiT denoiser config: tiny-test 32 x 1, cpu 160 x 2 (4 heads, 855k parameters), paper
-    the official 12 x 384.
+    the official 12 x 384; window W frames.
 
-    The CPU size is not DiTConfig.tiny() (width 64): each frame is one token, so the residual
-    stream must carry the frame's 22 x 6 = 132 noise values to predict them; at width 64 the
-    eps MSE floors near 1 - 64/132 = 0.52 at every t and sampling never improves (measured).
-    Width 160 trains to an MSE of 0.03 in 800 steps.
     The CPU and tiny-test sizes have no learned variance (learn_sigma=False, 6 output channels):
-    see diffusion_config.
+    see diffusion_config. Why width 160: docs/design_notes.md.
     """
     if tiny_test:
         return DiTConfig(width=32, depth=1, heads=2, window=window, learn_sigma=False)
@@ -101,29 +85,12 @@ def avatarposer_model(variant: str = "single_frame", *, size: str = "cpu", windo
 
 
 def diffusion_config(*, size: str = "cpu", predict: str | None = None):
-    """The diffusion process: official (eps prediction, learned variance) at the paper size.
-
-    CPU size: x0 prediction with a FIXED variance (MSE only, no vb term). Measured on the
-    synthetic set (demo DiT 160 x 2, 600 steps of batch 64, 8 test clips of 240 frames, official
-    50-step sampler; 2-core AMD EPYC):
-    - x0 + learned variance (the previous recipe): MPJPE 7.74 cm, MPJRE 4.98 deg, H-PE 12.6 cm,
-      jitter 0.18 km/s^3; x0 MSE 0.0111 at t = 0 against 0.0067 at t = 100: the vb term's KL
-      at small t (posterior variance ~1e-4) amplifies the x0 error by coef1^2 / var and its
-      gradient through the learned-variance channels swamps the shared trunk there, so the
-      sampler's last network call (t = 0) was the model's worst; more training made it worse;
-    - x0, fixed variance: 4.91 cm, 3.22 deg, H-PE 8.28 cm, jitter 0.23; x0 MSE flat in t
-      (0.0052 at every t), 2x lower than above at t >= 20 and at t = 0;
-    - v prediction, fixed variance: 13.29 cm, 8.23 deg, jitter 1.35 (exact at small t, but
-      its large-t estimates (MSE 0.014 at t = 999) lead the chain astray at this budget);
-    - eps (official): 47-69 cm at this budget (its x0 estimate at t = 999 amplifies the eps
-      error by 1 / sqrt(abar) ~ 156).
-    The official 50-step sampler adds no noise, so the learned variance is never used by the
-    default sampler anyway. With x0 prediction the samplers end on the x0 estimate of the
-    last step before t = 0 (StepOptions.final_estimate).
-    Window fusion at the CPU size: "taper" (Hann-weighted per-step average). The demo's DiT on
-    the real test split (20 clips of 240 frames, 50 steps, raw samples): jitter 0.676 ->
-    0.579 km/s^3 (ground truth 0.509), MPJPE 9.18 -> 9.20 cm, MPJRE 6.07 -> 6.07 deg; stride
-    10 instead of 20 changes nothing more. The paper size keeps the official "step".
+    """The diffusion process: official (eps prediction, learned variance, "step" window
+    fusion) at the paper size; at the CPU size x0 prediction with a FIXED variance (MSE only,
+    no vb term) and the "taper" window fusion (Hann-weighted per-step average). predict
+    overrides the target. With x0 prediction the samplers end on the x0 estimate of the last
+    step before t = 0 (StepOptions.final_estimate). The measurements behind each choice:
+    docs/design_notes.md.
     """
     if size == "paper":
         return DiffusionConfig(predict=predict or "eps")
@@ -146,18 +113,10 @@ def experiment_config(model, *, name: str, data_root: str | os.PathLike | None,
     time budget. augment: augment the training windows, True = RECIPE_AUGMENT, or an
     AugmentConfig (default off: the windows as prepared).
 
-    What the levers gave at the CPU size (2-core AMD EPYC, synthetic test split, 40 clips):
-    the prediction target and the variance: see diffusion_config (x0 with a fixed variance
-    wins); training time (docs/learning_curves.md): BoDiffusion MPJPE 5.66 / 4.69 / 4.31 /
-    4.09 / 4.09 cm after 1 / 2.5 / 5 / 10 / 17.5 min, ahead of AvatarPoser at every mark, a
-    plateau after 10 min at 2 x 160; post-processing at sampling time (not part of this
-    config): the 1-frame Gaussian filter (bodiff_jax.inference.smoothing: jitter 0.22 -> 0.09 km/s^3,
-    MPJPE unchanged) and the tracker fit (H-PE 8 -> 0.02 cm, MPJPE 4.9 -> 3.8). Not measured
-    at this size: min-SNR weighting, auxiliary FK losses, width / depth / heads, lr / batch /
-    EMA sweeps.
     Precision: the CPU size trains with compute_dtype "auto" (bfloat16 GEMM operands for the
     DiT where the CPU has AVX512-BF16 / AMX-BF16 or on a GPU, float32 elsewhere); the paper
-    size stays float32, as the published model was trained.
+    size stays float32, as the published model was trained. What each lever gave at the CPU
+    size: docs/design_notes.md.
     """
     if augment is True:
         augment = RECIPE_AUGMENT

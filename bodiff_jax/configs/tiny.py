@@ -2,24 +2,16 @@
 
 DiT 2 x 128 (4 heads, 0.58 M parameters), batch 64, W = 41, AdamW lr 1e-3 with 200 warmup
 steps and cosine decay, gradient clip 1.0, EMA 0.999 (with EMA warm-up), up to 20k steps or
-10 minutes, whichever comes first. The width is 128, not DiTConfig.tiny()'s 64: a frame token
-must carry the 132 noise values (22 joints x 6) it predicts, and below ~132 the MSE stalls.
+10 minutes, whichever comes first; x0 prediction with a fixed variance
+(DiffusionConfig(predict="x0", learn_sigma=False)). The official config keeps eps so that
+official weights load. Why width 128 and x0: docs/design_notes.md.
 
     bodiff train --config tiny --workdir runs/tiny
     bodiff train --config tiny --workdir runs/tiny_short --train.time-budget-s 120
 
-Prediction target: x0 with a fixed variance (DiffusionConfig(predict="x0", learn_sigma=False);
-the learned-variance vb term made the t = 0 prediction the worst, see
-bodiff_jax.configs.recipes.diffusion_config), not the official eps. With eps, the
-x0 estimate at large t amplifies the eps error by 1 / sqrt(abar_t) (~156 at t = 999), and a
-few minutes of CPU training leave samples unusable: measured on the synthetic set, eps
-prediction gave a sampled MPJPE (10 DDIM steps, one validation clip) of 69 cm after 846
-steps at width 128 and 47 cm after 301 steps at width 256, while x0 prediction gave 5.3 cm
-after 701 steps (150 s). The official config keeps eps so that official weights load.
-
-Measured (2-core AMD EPYC shared with other jobs): first step with compilation 10-40 s,
-then 1.3-4.7 steps/s depending on the load; validation loss 0.009 after 150 s.
-The synthetic set is generated and prepared on first use (cached under ~/.cache/bodiff_jax).
+Expected on 2 CPU cores: the first step with compilation in 10-40 s, a validation loss near
+0.01 after 150 s. The synthetic set is generated and prepared on first use (cached under
+~/.cache/bodiff_jax).
 """
 
 from bodiff_jax.config import DataConfig, ExperimentConfig, TrainConfig

@@ -420,13 +420,7 @@ def _blocks_scanned(stack: dict, h: jax.Array, mods: jax.Array, heads: int) -> j
 
 
 # The block stack is differentiated as a scan from this depth on (`run_blocks`); below it the
-# plain unrolled loop. Measured with benchmarks/block_stack.py (one training step of the CPU
-# recipe, batch 64, A/B in one process, AMD EPYC idle, jax 0.10.2), ms a step unrolled vs
-# scanned: width 160 at depth 2 / 4 / 6 / 8: 128.6 / 214.7 / 305.6 / 372.9 vs 148.0 / 247.3 /
-# 353.7 / 405.6; the official 12 x 384: 1994.5 vs 2037.4. The scan was adopted from CPU-time
-# ratios measured at a load of ~14 (gradient / forward 6.2x -> 4.3x at depth 12); idle it
-# gains nothing at any depth measured, so it is kept only for stacks deeper than the official
-# model, where the quadratic add chain it removes keeps growing.
+# plain unrolled loop (as fast or faster at every depth measured: docs/design_notes.md).
 SCAN_MIN_DEPTH = 16
 
 
