@@ -41,6 +41,7 @@ def _usage() -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """`bodiff <command> [options]`: the exit status (0, 1 internal, 2 user error, 130)."""
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help", "help"):
         print(_usage())

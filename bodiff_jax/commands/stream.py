@@ -199,6 +199,7 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def build_adapter(args) -> vr.DeviceAdapter:
+    """The DeviceAdapter of the parsed options (convention, axes, offsets, calibration)."""
     conv = vr.convention(args.convention, up=args.up, forward=args.forward,
                          quat_order=args.quat_order)
     d2j = vr.DeviceToJoint().replace_offsets(head=args.hmd_offset, left=args.left_offset,
@@ -244,6 +245,8 @@ def load_model(args):
 
 
 def make_streamer(args, params, model_config, diffusion_config):
+    """The Streamer of the parsed options (random tiny weights or --checkpoint), with
+    the tracker fit when on."""
     import jax
 
     from bodiff_jax.inference.streamer import Streamer

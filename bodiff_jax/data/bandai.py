@@ -57,6 +57,7 @@ _REPO_DIRS = {1: "dataset/Bandai-Namco-Research-Motiondataset-1/data",
 
 
 def bundle_path() -> Path:
+    """The path of the bundled real-motion set inside the installed package."""
     return Path(str(resources.files("bodiff_jax.data") / "real" / BUNDLE))
 
 
@@ -204,6 +205,8 @@ def _interleave(chosen: list[dict]) -> list[dict]:
 
 
 def read_bundle(path: str | os.PathLike | None = None) -> dict[str, np.ndarray]:
+    """The bundled set's arrays by name (FileNotFoundError with the rebuild command when
+    it is missing)."""
     path = Path(path) if path is not None else bundle_path()
     if not path.is_file():
         raise FileNotFoundError(f"{path}: the bundled real-motion set is missing (rebuild it: "
@@ -213,6 +216,7 @@ def read_bundle(path: str | os.PathLike | None = None) -> dict[str, np.ndarray]:
 
 
 def default_real_root() -> Path:
+    """The cache folder the bundled real set is unpacked and prepared into."""
     return default_synthetic_root().parent / f"real_bandai_v{SET_VERSION}"
 
 
@@ -253,6 +257,7 @@ def ensure_real_set(root: str | os.PathLike | None = None, *, progress: bool = T
 
 
 def real_splits(root: Path) -> dict[str, list[str]]:
+    """Split name -> the sequence names listed under root/splits (train, test, heldout)."""
     return {s: read_split_file(root / "splits" / f"{s}_split.txt")
             for s in ("train", "test", "heldout") if (root / "splits" / f"{s}_split.txt").is_file()}
 

@@ -153,9 +153,11 @@ class WindowSampler:
 
     # ----------------------------------------------------------------- state
     def state(self) -> dict[str, int]:
+        """The sampler's checkpointable state: {'seed', 'batch_index'}."""
         return {"seed": self.seed, "batch_index": self.batch_index}
 
     def restore(self, state: Mapping[str, Any]) -> None:
+        """Continues from a `state()` (ValueError if it was made with another seed)."""
         seed = int(np.asarray(state["seed"]))
         if seed != self.seed:
             raise ValueError(f"state is for seed {seed}, this sampler has seed {self.seed}")
@@ -224,6 +226,8 @@ class WindowSampler:
         return tuple(np.asarray(out[f], dtype=np.float32) for f in self.fields)
 
     def next(self) -> tuple[np.ndarray, ...]:
+        """The next batch, one (B, W, ...) float32 array a field (x0 (B, W, 22, 6), sparse
+        (B, W, 54), ...); advances batch_index."""
         out = self.batch(self.batch_index)
         self.batch_index += 1
         return out
@@ -248,6 +252,8 @@ class Prefetcher:
         self._futures: dict[int, Any] = {}
 
     def next(self) -> tuple[np.ndarray, ...]:
+        """The sampler's next batch, made ahead in the background thread (same order and
+        values as WindowSampler.next)."""
         k = self.sampler.batch_index
         for j in range(k, k + self.depth + 1):
             if j not in self._futures:
@@ -259,4 +265,5 @@ class Prefetcher:
         return out
 
     def close(self) -> None:
+        """Stops the background thread (pending batches are dropped)."""
         self._pool.shutdown(wait=True, cancel_futures=True)

@@ -166,6 +166,9 @@ def _conv(cin: int, cout: int, k: int, *, rngs: nnx.Rngs, zero: bool = False,
 
 
 class ResBlock(nnx.Module):
+    """GroupNorm-SiLU-conv twice with the time embedding added (or FiLM scale/shift):
+    (B, H, W, cin), the time embedding (B or 1, E) -> (B, H, W, cout)."""
+
     def __init__(self, cin: int, cout: int, config: UNetConfig, *, rngs: nnx.Rngs):
         g, eps = config.norm_groups, config.norm_eps
         self.scale_shift = config.scale_shift
@@ -212,6 +215,8 @@ class AttentionBlock(nnx.Module):
 
 
 class Downsample(nnx.Module):
+    """A stride-2 3x3 conv: (B, H, W, C) -> (B, H/2, W/2, C)."""
+
     def __init__(self, ch: int, *, rngs: nnx.Rngs):
         self.conv = _conv(ch, ch, 3, rngs=rngs, stride=2)
 
@@ -220,6 +225,8 @@ class Downsample(nnx.Module):
 
 
 class Upsample(nnx.Module):
+    """Nearest-neighbour x2 then a 3x3 conv: (B, H, W, C) -> (B, 2H, 2W, C)."""
+
     def __init__(self, ch: int, *, rngs: nnx.Rngs):
         self.conv = _conv(ch, ch, 3, rngs=rngs)
 

@@ -81,6 +81,7 @@ _MAX_PARAM_MAGNITUDE = 1e20
 
 
 class Restored(NamedTuple):
+    """A restored training checkpoint: state, the data iterator's state, config, step, path."""
     state: Any  # the caller's state type (TrainState), arrays placed as the abstract state says
     data_state: dict | None  # the data iterator's state at `step`
     config: config_lib.ExperimentConfig  # the config stored in the checkpoint
@@ -101,6 +102,8 @@ def _report(msg: str) -> None:
 
 
 def encode_json_tree(obj):
+    """A JSON-able copy of a tree of dicts / lists / NumPy arrays and scalars (arrays as
+    {'__ndarray__', 'dtype', 'shape'}); decode_json_tree inverts it."""
     if isinstance(obj, np.ndarray):
         return {"__ndarray__": obj.tolist(), "dtype": str(obj.dtype), "shape": list(obj.shape)}
     if isinstance(obj, np.generic):
@@ -113,6 +116,7 @@ def encode_json_tree(obj):
 
 
 def decode_json_tree(obj):
+    """The tree encode_json_tree encoded, arrays rebuilt with their dtype and shape."""
     if isinstance(obj, dict):
         if "__ndarray__" in obj:
             return np.asarray(obj["__ndarray__"], dtype=obj["dtype"]).reshape(obj["shape"])
@@ -162,6 +166,7 @@ def _step_files(step_dir: Path) -> list[Path]:
 
 
 def write_manifest(step_dir: Path) -> None:
+    """Writes step_dir's manifest: the size and SHA-256 of every file of the step."""
     files = {str(p.relative_to(step_dir)): {"size": p.stat().st_size, "sha256": _file_digest(p)}
              for p in _step_files(step_dir)}
     fileio.write_json(step_dir / MANIFEST, {"files": files})
@@ -222,6 +227,7 @@ def _read_json(step_dir: Path, item: str):
 
 
 def read_config(step_dir: Path) -> config_lib.ExperimentConfig:
+    """The ExperimentConfig stored in a step directory (CorruptCheckpointError if unreadable)."""
     d = _read_json(step_dir, "config")
     try:
         return config_lib.from_dict(d)
@@ -396,6 +402,7 @@ class CheckpointStore:
         return None
 
     def close(self) -> None:
+        """Waits for pending saves and releases the Orbax manager."""
         self._manager.close()
 
 
@@ -450,6 +457,8 @@ def find_checkpoint_dir(path: str | os.PathLike) -> Path:
 
 
 class InferenceCheckpoint(NamedTuple):
+    """What inference needs of a checkpoint: ema_params, params, config, the step_dir
+    actually loaded (after any fallback past damaged steps) and its step (-1 if unnamed)."""
     ema_params: Any
     params: Any
     config: config_lib.ExperimentConfig

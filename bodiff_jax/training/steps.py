@@ -56,6 +56,7 @@ PyTree = Any
 
 
 class TrainState(NamedTuple):
+    """The training state: params, opt_state, ema_params (the same tree as params) and step."""
     params: PyTree  # model parameters, float32 leaves
     opt_state: PyTree  # optax state of make_optimizer
     ema_params: PyTree  # exponential moving average of params (decay train.ema_decay)
@@ -116,6 +117,8 @@ def make_optimizer(tc: TrainConfig, num_devices: int = 1, *,
 
 def init_train_state(key: jax.Array, init_fn: Callable[[jax.Array], PyTree],
                      optimizer: optax.GradientTransformation) -> TrainState:
+    """A fresh TrainState: params = init_fn(key), the optimizer's initial state, the EMA
+    equal to params, step 0."""
     params = init_fn(key)
     return TrainState(params=params, opt_state=optimizer.init(params),
                       ema_params=jax.tree.map(jnp.copy, params),
@@ -180,6 +183,8 @@ def make_train_step(loss_fn: LossFn, optimizer: optax.GradientTransformation, *,
 
 
 def make_eval_step(loss_fn: LossFn):
+    """eval_step(params, key, batch) -> {'loss': (), other metrics of loss_fn averaged to ()}
+    (no gradient; jit it with the caller's shardings)."""
     def eval_step(params, key, batch):
         loss, aux = loss_fn(params, key, batch)
         return {"loss": loss, **{k: jnp.mean(v) for k, v in aux.items() if k != "loss"}}

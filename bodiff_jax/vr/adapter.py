@@ -101,6 +101,7 @@ class DeviceAdapter:
         self._floor = np.array([0.0, 0.0, c.floor])
 
     def with_calibration(self, calibration: Calibration) -> DeviceAdapter:
+        """The same adapter with `calibration` applied."""
         return DeviceAdapter(self.convention, device_to_joint=self.device_to_joint,
                              calibration=calibration)
 

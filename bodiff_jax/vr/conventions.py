@@ -80,9 +80,11 @@ class Convention:
 
     @property
     def matrix(self) -> np.ndarray:
+        """(3, 3) basis A: the source's coordinates -> OpenXR's."""
         return np.asarray(self.basis, np.float64)
 
     def to_dict(self) -> dict:
+        """A JSON-able description of the convention."""
         return {"name": self.name, "basis": [list(r) for r in self.basis],
                 "quat_order": self.quat_order, "joint_frames": self.joint_frames}
 

@@ -46,16 +46,19 @@ class LatencyMeter:
         self.window = window
 
     def add(self, **ms: float) -> None:
+        """Adds one frame's timings, name=milliseconds."""
         for k, v in ms.items():
             self.recent.setdefault(k, collections.deque(maxlen=self.window)).append(v)
             self.overall.setdefault(k, _Overall()).add(float(v))
 
     @staticmethod
     def stats(values) -> tuple[float, float]:
+        """(mean, p95) of a sequence of milliseconds; (nan, nan) when empty."""
         a = np.asarray(values, np.float64)
         return (float(a.mean()), float(np.percentile(a, 95))) if a.size else (math.nan, math.nan)
 
     def line(self, frame: int) -> str:
+        """One line of the running mean / p95 of each timing."""
         parts = []
         for k, dq in self.recent.items():
             mean, p95 = self.stats(dq)

@@ -99,12 +99,14 @@ class StreamPipeline:
             self.signal.push(rot, pos)
 
     def push(self, frame: DeviceFrame) -> list[PoseRecord]:
+        """One DeviceFrame -> the PoseRecords it completes (none while calibrating; then one)."""
         if self.calibrating:
             return self._calibration_step(frame)
         rec = self._process(frame)
         return [] if rec is None else [rec]
 
     def finish(self) -> list[PoseRecord]:
+        """The end of the input: the records still due (none if it ended while calibrating)."""
         if self.calibrating:
             self._msg(f"input ended while calibrating ({len(self._calib_buffer)} frames): no "
                       "calibration, nothing streamed")

@@ -67,11 +67,13 @@ class RecordConverter:
         self.rotations, self.positions_frame, self._adapter = rotations, positions_frame, adapter_fn
 
     def rot(self, rec: PoseRecord) -> np.ndarray:
+        """The record's local rotations in the sink's layout: (22, 6) 6D or (22, 3) axis-angle."""
         if self.rotations == "6d":
             return rec.local6d
         return matrix_to_axis_angle(sixd_to_matrix(np.asarray(rec.local6d, np.float64)))
 
     def positions(self, rec: PoseRecord) -> np.ndarray:
+        """The record's (22, 3) joint positions in the sink's frame (training or device)."""
         if self.positions_frame == "training":
             return rec.positions
         return self._adapter().positions_to_device(rec.positions)
@@ -84,6 +86,7 @@ class JsonlWriter:
         self.stream, self.conv, self.digits = stream, conv, digits
 
     def write(self, rec: PoseRecord) -> None:
+        """Writes one record as a JSON line."""
         d = self.digits
         key = "rot6d" if self.conv.rotations == "6d" else "rot_aa"
         out = {
@@ -100,6 +103,7 @@ class JsonlWriter:
         self.stream.flush()
 
     def close(self) -> None:
+        """Flushes (and closes the file it opened)."""
         self.stream.flush()
 
 
@@ -132,6 +136,7 @@ class NpyStreamWriter:
         return NPY_STREAM_MAGIC + struct.pack("<I", len(body)) + body
 
     def write(self, rec: PoseRecord) -> None:
+        """Appends one record (the header first, at the first record)."""
         if self.t0 is None:
             self.t0 = float(rec.t)
             self.stream.write(self._header(self.t0))
@@ -143,6 +148,7 @@ class NpyStreamWriter:
         self.stream.flush()
 
     def close(self) -> None:
+        """Flushes (and closes the file it opened)."""
         self.stream.flush()
 
 
@@ -201,10 +207,12 @@ class OscSender:
                 + [float(rec.compute_ms)] + rot.tolist() + pos.tolist())
 
     def send(self, rec: PoseRecord, conv: RecordConverter) -> None:
+        """Sends one record as an OSC message."""
         self._client.send_message(self.address, self.arguments(rec, conv))
         self.sent += 1
 
     def close(self) -> None:
+        """Releases the socket."""
         sock = getattr(self._client, "_sock", None)
         if sock is not None:
             sock.close()
@@ -232,10 +240,12 @@ class LslSender:
         self.sent = 0
 
     def send(self, rec: PoseRecord, conv: RecordConverter) -> None:
+        """Pushes one record as an LSL sample (float32 channels, the OSC layout)."""
         self._outlet.push_sample([float(v) for v in OscSender.arguments(rec, conv)])
         self.sent += 1
 
     def close(self) -> None:
+        """Releases the outlet."""
         self._outlet = None
 
 

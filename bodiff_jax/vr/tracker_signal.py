@@ -28,9 +28,12 @@ class TrackerSignal:
         self.reset()
 
     def reset(self) -> None:
+        """Forgets the previous frame (the next push starts a new signal)."""
         self._prev: tuple[np.ndarray, np.ndarray] | None = None
 
     def push(self, rot, pos) -> np.ndarray | None:
+        """rot (3, 3, 3) world rotations and pos (3, 3) positions of head, left and right
+        wrist -> the (54,) sparse frame, or None for the first frame (no velocity yet)."""
         rot = np.asarray(rot, np.float64)
         pos = np.asarray(pos, np.float64)
         if rot.shape != (3, 3, 3) or pos.shape != (3, 3):

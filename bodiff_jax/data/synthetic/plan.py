@@ -65,6 +65,7 @@ def minjerk_rate(x):
 
 
 def smoothstep(x):
+    """3x^2 - 2x^3 of x clipped to [0, 1], elementwise (any shape)."""
     x = np.clip(x, 0.0, 1.0)
     return x * x * (3.0 - 2.0 * x)
 
@@ -140,6 +141,7 @@ class Style:
 
 
 def sample_style(rng: np.random.Generator) -> Style:
+    """A per-sequence Style (tempo, amplitudes, posture, arm swing) drawn from rng."""
     u = rng.uniform
     return Style(
         tempo=u(0.9, 1.1), arm_amp=u(0.12, 0.4), arm_phase=u(-0.15, 0.15),
