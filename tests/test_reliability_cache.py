@@ -1,4 +1,4 @@
-"""A read-only cache (issue 15, finding 10): the FID extractor is used uncached with a message,
+"""A read-only cache: the FID extractor is used uncached with a message,
 and `train` / `evaluate` without --data give one-line errors (rc 2), never tracebacks."""
 
 from __future__ import annotations

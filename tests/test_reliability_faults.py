@@ -1,4 +1,4 @@
-"""Fault injection (issue 15): `prepare` and `train` are killed with SIGKILL at random points,
+"""Fault injection: `prepare` and `train` are killed with SIGKILL at random points,
 several times each, then finished; nothing may be lost or duplicated: the prepared arrays are
 byte-identical to an uninterrupted run, training resumes to bitwise-equal parameters (CPU) and
 metrics.jsonl holds every step once."""

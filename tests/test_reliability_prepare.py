@@ -1,4 +1,4 @@
-"""Reliability of `bodiff prepare` (issue 15): it deletes only what it wrote, cache names never
+"""Reliability of `bodiff prepare`: it deletes only what it wrote, cache names never
 collide, a crafted or unreadable file is one skip (not a fatal error, not a permanent skip when
 the cause is transient), two runs on one --out exclude each other, and messages say what is
 wrong with a path."""

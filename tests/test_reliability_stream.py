@@ -1,4 +1,4 @@
-"""Reliability of stream input (issue 15): every record is bounded (line / datagram size, JSON
+"""Reliability of stream input: every record is bounded (line / datagram size, JSON
 nesting depth, number magnitude), every buffer is bounded, and bytes that are not UTF-8 skip
 one record with a counted message on every source (stdin, a recording, UDP)."""
 

@@ -1,4 +1,4 @@
-"""Reliability of checkpoints and training (issue 15): a step is loaded only when verified, a
+"""Reliability of checkpoints and training: a step is loaded only when verified, a
 diverging resume stops without rotating verified steps out, metrics.jsonl holds each step once,
 no silent restart at step 0, a mismatched resume is refused before config.json is written, one
 run per workdir, and inference names the step it loaded."""
