@@ -1,13 +1,10 @@
 """Temporal smoothing of predicted rotations: a Gaussian filter over frames in 6D space.
 
 A diffusion model trained for minutes leaves frame-to-frame noise in its samples that the
-jitter metric (the third difference of joint positions, times fps^3) amplifies: measured on
-the demo's BoDiffusion (549 steps; 12 test clips of 240 frames, 60 fps), the raw samples had
-jitter 0.22 km/s^3 against the ground truth's 0.16, and the pelvis alone 3.9x the ground
-truth's. A centred Gaussian of sigma = 1 frame (16.7 ms, a cut-off near 10 Hz) took it to 0.09
-with MPJPE and MPJRE unchanged to 0.01 (7.33 cm, 3.64 deg); sigma 2 gave 0.05, stride 10
-instead of 20 (more window overlap) nothing (0.23). See docs/ARCHITECTURE.md for where it sits:
-after sampling, before the tracker fit (so the fitted wrists stay on the controllers).
+jitter metric (the third difference of joint positions, times fps^3) amplifies; a centred
+Gaussian of sigma = 1 frame removes most of it with MPJPE and MPJRE unchanged (the
+measurement: docs/design_notes.md). It runs after sampling, before the tracker fit (so the
+fitted wrists stay on the controllers; docs/ARCHITECTURE.md).
 
 The filter averages the 6D vectors of neighbouring frames (edges padded with the first / last
 frame) and maps the result back onto rotations with the 6D Gram-Schmidt (the first two
@@ -29,7 +26,7 @@ from bodiff_jax.geometry import rotations
 
 __all__ = ["DEFAULT_SIGMA", "gaussian_kernel", "smooth_rotations"]
 
-DEFAULT_SIGMA = 1.0  # frames: the default where smoothing is on (measured above)
+DEFAULT_SIGMA = 1.0  # frames: the default where smoothing is on (docs/design_notes.md)
 
 
 def gaussian_kernel(sigma: float) -> np.ndarray:
