@@ -1,6 +1,6 @@
 """What training-window augmentation costs a training step: the demo's BoDiffusion (DiT 2 x 160,
 batch 64) on the bundled synthetic set, without augmentation, with the recipe's augmentation
-made in the loop's background thread (train.Prefetcher, what training does), and with it made
+made in the loop's background thread (data.windows.Prefetcher, what training does), and with it made
 in the loop itself (no prefetch), each for --steps steps.
 
     python benchmarks/train_augment.py [--steps 60] [--batch-size 64]
