@@ -23,12 +23,12 @@ import time
 
 import jax
 
-from bodiff_jax import evaluate as E
+from bodiff_jax.evaluation import evaluate as E
 from bodiff_jax import models
 from bodiff_jax.configs import recipes
 from bodiff_jax.data.splits import open_split
 from bodiff_jax.machine import describe, retain_freed_memory
-from bodiff_jax.metrics import METRIC_KEYS
+from bodiff_jax.evaluation.metrics import METRIC_KEYS
 
 
 def _model(checkpoint):

@@ -22,12 +22,12 @@ import time
 
 import jax
 
-from bodiff_jax import batch_inference as bi
-from bodiff_jax import evaluate as E
+from bodiff_jax.inference import batch as bi
+from bodiff_jax.evaluation import evaluate as E
 from bodiff_jax.data.splits import open_split
-from bodiff_jax.inference import default_stride
+from bodiff_jax.inference.sequence import default_stride
 from bodiff_jax.machine import describe, retain_freed_memory
-from bodiff_jax.sampling_steps import TOLERANCE_CM
+from bodiff_jax.evaluation.sampling_steps import TOLERANCE_CM
 
 
 def main(argv=None) -> int:

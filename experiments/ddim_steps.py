@@ -26,10 +26,10 @@ from __future__ import annotations
 import sys
 import time
 
-from bodiff_jax import evaluate as E
+from bodiff_jax.evaluation import evaluate as E
 from bodiff_jax import machine, models, runs
 from bodiff_jax.configs import recipes
-from bodiff_jax.metrics import TABLE1_COLUMNS, metrics_markdown
+from bodiff_jax.evaluation.metrics import TABLE1_COLUMNS, metrics_markdown
 from experiments import common
 
 NAME = "ddim_steps"
@@ -152,7 +152,7 @@ def main(argv: list[str] | None = None) -> int:
 def _pareto_plot(info: dict, path) -> bool:
     """pareto.png: MPJPE against frames/s, one line a sampler through its step counts."""
     try:
-        from bodiff_jax.viz import require_matplotlib
+        from bodiff_jax.io.viz import require_matplotlib
 
         require_matplotlib()
     except Exception:  # noqa: BLE001  the plot is a bonus: keep the table
@@ -160,7 +160,7 @@ def _pareto_plot(info: dict, path) -> bool:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    from bodiff_jax import fileio
+    from bodiff_jax.io import fileio
 
     fig = Figure(figsize=(6, 4.2), dpi=100)
     FigureCanvasAgg(fig)

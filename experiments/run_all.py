@@ -30,8 +30,9 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from bodiff_jax import fileio, machine, runs
-from bodiff_jax.published import PUBLISHED_TABLE1, PUBLISHED_TABLE2
+from bodiff_jax import machine, runs
+from bodiff_jax.io import fileio
+from bodiff_jax.evaluation.published import PUBLISHED_TABLE1, PUBLISHED_TABLE2
 from experiments.common import DEFAULT_RUNS
 
 DOC = Path("docs") / "experiments.md"

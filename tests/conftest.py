@@ -10,8 +10,8 @@ import pytest
 from hypothesis import HealthCheck, settings
 from seeding import SEED
 
-from bodiff_jax.body_model import load_body_model
-from bodiff_jax.data import synthetic
+from bodiff_jax.geometry.body_model import load_body_model
+from bodiff_jax.data.synthetic import motion_set as synthetic
 from bodiff_jax.data.prepare import prepare_sequence
 
 # Hypothesis: the "ci" profile (the default) draws the same examples on every run and keeps

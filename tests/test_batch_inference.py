@@ -12,9 +12,12 @@ import jax
 import numpy as np
 import pytest
 
-from bodiff_jax import batch_inference as bi
-from bodiff_jax import inference, models, smoothing, tracker_fit
-from bodiff_jax.body_model import load_body_model
+from bodiff_jax.inference import batch as bi
+from bodiff_jax import models
+from bodiff_jax.inference import sequence as inference
+from bodiff_jax.inference import smoothing
+from bodiff_jax.inference import tracker_fit
+from bodiff_jax.geometry.body_model import load_body_model
 from bodiff_jax.configs import recipes
 from bodiff_jax.data import synthetic
 from bodiff_jax.data.prepare import prepare_sequence
@@ -92,9 +95,10 @@ import json, sys
 import jax, numpy as np
 sys.path.insert(0, {tests!r})
 from test_batch_inference import LENGTHS, DC
-from bodiff_jax import batch_inference as bi, models
+from bodiff_jax import models
+from bodiff_jax.inference import batch as bi
 from bodiff_jax.configs import recipes
-from bodiff_jax.body_model import load_body_model
+from bodiff_jax.geometry.body_model import load_body_model
 from bodiff_jax.data import synthetic
 from bodiff_jax.data.prepare import prepare_sequence
 

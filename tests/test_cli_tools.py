@@ -20,7 +20,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from bodiff_jax import export, skeleton, viz
+from bodiff_jax.io import export, viz
+from bodiff_jax.geometry import skeleton
 from bodiff_jax.commands import bench, demo, fk, prepare, sample, signal, stream, train
 from bodiff_jax.commands import evaluate as evaluate_cmd
 from bodiff_jax.diffusion.sampler import SAMPLERS
@@ -58,28 +59,13 @@ def test_sampler_choices_come_from_one_constant(name):
     assert tuple(sampler.choices) == SAMPLERS
 
 
-def test_old_spellings_are_hidden_aliases(capsys):
-    p = sample.build_parser()
-    base = ["--checkpoint", "x", "--input", "y"]
-    assert p.parse_args(base + ["--raw-params"]).no_ema is True
-    assert "--raw-params is deprecated, use --no-ema" in capsys.readouterr().err
-    assert p.parse_args(base + ["--no-progress"]).quiet is True
-    assert p.parse_args(base).gif_frames == 300 and not p.parse_args(base).no_ema
-    s = stream._parser().parse_args(["--random-tiny", "--gif-max-frames", "7"])
-    assert s.gif_frames == 7
-    assert evaluate_cmd.build_parser().parse_args(
-        ["--checkpoint", "x", "--data.root", "d"]).data == "d"
-    assert prepare._parser().parse_args(["--no-progress"]).quiet is True
-    helps = p.format_help() + stream._parser().format_help()
-    for old in ("--raw-params", "--no-progress", "--gif-max-frames"):
-        assert old not in helps
-
-
-def test_train_flags_are_hyphenated_with_the_field_names_accepted():
+def test_train_flags_are_hyphenated():
     cfg, _ = train.resolve_config(["--config", "tiny", "--train.time-budget-s", "5",
-                                   "--train.num_steps", "7", "--data", "/d", "--quiet"])
+                                   "--train.num-steps", "7", "--data", "/d", "--quiet"])
     assert cfg.train.time_budget_s == 5.0 and cfg.train.num_steps == 7
     assert cfg.data.root == "/d" and cfg.train.progress_bar is False
+    with pytest.raises(SystemExit):
+        train.resolve_config(["--config", "tiny", "--train.num_steps", "7"])
     text = subprocess.run([sys.executable, "-m", "bodiff_jax", "train", "--help"], check=True,
                           capture_output=True, text=True, timeout=120, cwd=ROOT).stdout
     assert "--train.time-budget-s V" in text and "--train.time_budget_s V" not in text
@@ -111,8 +97,8 @@ def test_bench_outside_a_checkout_says_where_the_scripts_are(tmp_path, monkeypat
 
 
 def _motion(frames=50, seed=3):
-    from bodiff_jax.kinematics import forward_kinematics
-    from bodiff_jax.rotations import axis_angle_to_matrix
+    from bodiff_jax.geometry.kinematics import forward_kinematics
+    from bodiff_jax.geometry.rotations import axis_angle_to_matrix
 
     pose_aa, trans = fk.procedural_motion(frames, seed)
     local = np.asarray(axis_angle_to_matrix(jnp.asarray(pose_aa, jnp.float32)), np.float64)
@@ -123,7 +109,7 @@ def _motion(frames=50, seed=3):
 
 
 def test_rotate_signal_is_the_signal_of_the_rotated_motion():
-    from bodiff_jax.tracking import sparse_signal
+    from bodiff_jax.geometry.tracking import sparse_signal
 
     _, _, _, rot, pos = _motion()
     r = signal.Y_UP_TO_Z_UP
@@ -152,15 +138,15 @@ def test_fk_out_and_signal_from_bvh_agree(tmp_path, capsys):
     # positions differ by one constant translation. 2e-4: the file's 6 decimals of degrees
     # and centimetres through the retargeting's float64 fit.
     export.write_bvh(tmp_path / "m.bvh", local, offsets, trans, fps=60.0)
-    assert signal.main(["--from", str(tmp_path / "m.bvh"), "--out", str(tmp_path / "b.npy")]) == 0
+    assert signal.main(["--input", str(tmp_path / "m.bvh"), "--out", str(tmp_path / "b.npy")]) == 0
     b = np.load(tmp_path / "b.npy")
     np.testing.assert_allclose(b[:, :36], z_up[:, :36], atol=2e-4)  # rotations, their deltas
     np.testing.assert_allclose(b[:, 45:], z_up[:, 45:], atol=2e-4)  # position deltas
     shift = (b[:, 36:45] - z_up[:, 36:45]).reshape(-1, 3)
     assert np.ptp(shift, axis=0).max() < 2e-4
     capsys.readouterr()
-    assert signal.main(["--from", str(tmp_path / "m.bvh"), "--out", str(tmp_path / "b.txt")]) == 2
-    assert signal.main(["--from", str(tmp_path / "m.bvh"), "--out", str(tmp_path / "c.npy"),
+    assert signal.main(["--input", str(tmp_path / "m.bvh"), "--out", str(tmp_path / "b.txt")]) == 2
+    assert signal.main(["--input", str(tmp_path / "m.bvh"), "--out", str(tmp_path / "c.npy"),
                         "--joints", "head,nope,right_wrist"]) == 2
     err = capsys.readouterr().err
     assert "must end with .npy" in err and "'nope'" in err and "not a joint of the file" in err
@@ -169,7 +155,7 @@ def test_fk_out_and_signal_from_bvh_agree(tmp_path, capsys):
 def test_signal_resamples_a_30_fps_bvh_to_60(tmp_path):
     local, offsets, trans, _, _ = _motion(frames=61)
     export.write_bvh(tmp_path / "m30.bvh", local[::2], offsets, trans[::2], fps=30.0)
-    assert signal.main(["--from", str(tmp_path / "m30.bvh"), "--out", str(tmp_path / "s.npy"),
+    assert signal.main(["--input", str(tmp_path / "m30.bvh"), "--out", str(tmp_path / "s.npy"),
                         "--quiet"]) == 0
     out = np.load(tmp_path / "s.npy")
     assert out.shape == (60, 54)  # 31 frames at 30 fps = 61 at 60 fps, minus frame 0
@@ -183,7 +169,7 @@ def test_signal_resamples_a_30_fps_bvh_to_60(tmp_path):
     # joint's local rotation, linear translation) before retargeting, so the reference is
     # exactly that applied to the written 30 fps motion, then the Y-up -> Z-up turn
     from bodiff_jax.data.amass import to_60fps
-    from bodiff_jax.geometry_np import axis_angle_to_matrix, matrix_to_axis_angle
+    from bodiff_jax.geometry.geometry_np import axis_angle_to_matrix, matrix_to_axis_angle
 
     aa = matrix_to_axis_angle(local[::2]).reshape(31, -1)
     poses60, trans60 = to_60fps(aa, trans[::2], 30.0)
@@ -199,8 +185,8 @@ def test_signal_resamples_a_30_fps_bvh_to_60(tmp_path):
 
 
 def fk_signal(local, offsets, trans):
-    from bodiff_jax.kinematics import forward_kinematics
-    from bodiff_jax.tracking import sparse_signal
+    from bodiff_jax.geometry.kinematics import forward_kinematics
+    from bodiff_jax.geometry.tracking import sparse_signal
 
     rot, pos = forward_kinematics(jnp.asarray(local), jnp.asarray(offsets),
                                   root_translation=jnp.asarray(trans))
@@ -210,7 +196,7 @@ def fk_signal(local, offsets, trans):
 def test_signal_from_an_amass_file(tmp_path):
     pose_aa, trans = fk.procedural_motion(30, 1)
     export.write_amass_npz(tmp_path / "a.npz", pose_aa, trans, fps=60.0)
-    assert signal.main(["--from", str(tmp_path / "a.npz"), "--out", str(tmp_path / "a.npy"),
+    assert signal.main(["--input", str(tmp_path / "a.npz"), "--out", str(tmp_path / "a.npy"),
                         "--quiet"]) == 0
     assert np.load(tmp_path / "a.npy").shape == (29, 54)
 
@@ -240,8 +226,8 @@ def test_gif_frame_times_are_exact(tmp_path):
 
 
 def test_matplotlib_is_optional(monkeypatch):
-    code = ("import sys; import bodiff_jax.viz, bodiff_jax.commands.stream, "
-            "bodiff_jax.inference; assert 'matplotlib' not in sys.modules, 'imported'")
+    code = ("import sys; import bodiff_jax.io.viz, bodiff_jax.commands.stream, "
+            "bodiff_jax.inference.sequence; assert 'matplotlib' not in sys.modules, 'imported'")
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120, cwd=ROOT)
     monkeypatch.setitem(sys.modules, "matplotlib", None)
     with pytest.raises(UserError, match=r"bodiff-jax\[viz\]"):
@@ -274,7 +260,7 @@ def test_osc_one_message_a_frame_over_loopback(tmp_path):
     thread.start()
     try:
         out = tmp_path / "poses.jsonl"
-        assert stream.main(["--random-tiny", "--synthetic", "0", "--synthetic-seconds", "0.3",
+        assert stream.main(["--random-tiny", "--synthetic", "--synthetic-seconds", "0.3",
                             "--max-frames", "6", "--steps", "2", "--out", str(out), "--quiet",
                             "--osc", f"127.0.0.1:{port}"]) == 0
         all_six.wait(timeout=30)  # an upper bound on a hang, not a timing assumption
@@ -316,7 +302,7 @@ class _State(NamedTuple):
 
 
 def _save_step(workdir: Path, cfg, step=3) -> Path:
-    from bodiff_jax.checkpoint import CheckpointStore
+    from bodiff_jax.training.checkpoint import CheckpointStore
 
     state = _State({"w": jnp.ones(3)}, {"m": jnp.zeros(3)}, {"w": jnp.ones(3)},
                    jnp.asarray(step))
@@ -329,7 +315,7 @@ def _save_step(workdir: Path, cfg, step=3) -> Path:
 
 def test_checkpoint_metadata_and_resume_preflight(tmp_path, capsys):
     from bodiff_jax import __version__
-    from bodiff_jax.checkpoint import verify_step_dir
+    from bodiff_jax.training.checkpoint import verify_step_dir
     from bodiff_jax.configs import get_config
     from bodiff_jax.provenance import git_commit
 
@@ -427,7 +413,7 @@ def test_lsl_one_sample_a_frame(tmp_path):
     thread = threading.Thread(target=receive, daemon=True)
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(LslSender, "__init__", init_then_wait)
-        assert stream.main(["--random-tiny", "--synthetic", "0", "--synthetic-seconds", "0.3",
+        assert stream.main(["--random-tiny", "--synthetic", "--synthetic-seconds", "0.3",
                             "--max-frames", "4", "--steps", "2", "--out", str(out), "--quiet",
                             "--lsl", name, "--rotations", "aa"]) == 0
     finished.set()

@@ -10,7 +10,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from bodiff_jax import inference
+from bodiff_jax.inference import sequence as inference
+from bodiff_jax.inference.streamer import Streamer
 from bodiff_jax.models import DiTConfig, denoise, dit_fast, init_params
 
 SMALL = dataclasses.replace(DiTConfig.tiny(), width=32, depth=2, heads=2)
@@ -24,7 +25,18 @@ VARIANTS = {
 }
 
 _ref = jax.jit(denoise, static_argnums=1)
-_fast = jax.jit(dit_fast.denoise_fast, static_argnums=1, static_argnames=("dtype", "scan_blocks"))
+
+
+def _denoise_fast(params, config, x_t, t, sparse, *, dtype=jnp.float32, scan_blocks=False):
+    """`models.denoise` on the optimized path, its pieces composed as the samplers do."""
+    prepared = dit_fast.prepare_inference(params, config, dtype=dtype)
+    mods = dit_fast.time_modulations(prepared, config, jnp.asarray(t))
+    cond = dit_fast.condition_term(prepared, config, jnp.asarray(sparse))
+    return dit_fast.denoise_prepared(prepared, config, jnp.asarray(x_t), mods, cond,
+                                     scan_blocks=scan_blocks)
+
+
+_fast = jax.jit(_denoise_fast, static_argnums=1, static_argnames=("dtype", "scan_blocks"))
 
 
 def _random_params(config, seed=0):
@@ -132,7 +144,7 @@ def test_streamer_fast_equals_reference_path():
     sparse = np.random.default_rng(6).standard_normal((2, 54)).astype(np.float32)
 
     def run(fast):
-        st = inference.Streamer(params, ONE_BLOCK, steps=4, key=jax.random.key(0), fast=fast)
+        st = Streamer(params, ONE_BLOCK, steps=4, key=jax.random.key(0), fast=fast)
         return np.stack([np.asarray(st.push(f)) for f in sparse])
 
     # (Warm-start pushes bind the network the same way, through another step count.)

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from bodiff_jax.diffusion.schedule import DiffusionConfig, make_schedule, sampling_schedule
-from bodiff_jax.inference import sample_with_apply
+from bodiff_jax.inference.sequence import sample_with_apply
 
 DC = DiffusionConfig(predict="x0", learn_sigma=False)
 W, J, C = 9, 2, 6

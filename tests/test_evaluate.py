@@ -13,15 +13,17 @@ import jax
 import numpy as np
 import pytest
 
-from bodiff_jax import evaluate as E
-from bodiff_jax import fid, kinematics, skeleton, smoothing
-from bodiff_jax.data import synthetic
+from bodiff_jax.evaluation import evaluate as E
+from bodiff_jax.evaluation import fid
+from bodiff_jax.geometry import kinematics, skeleton
+from bodiff_jax.inference import smoothing
+from bodiff_jax.data.synthetic import motion_set as synthetic
 from bodiff_jax.data.prepare import prepare_dataset
 from bodiff_jax.data.splits import open_split
-from bodiff_jax.eval_report import EvalResult, write_results
-from bodiff_jax.inference import default_stride, predict_sequence
-from bodiff_jax.metrics import METRIC_KEYS
-from bodiff_jax.placement import place_prediction
+from bodiff_jax.evaluation.eval_report import EvalResult, write_results
+from bodiff_jax.inference.sequence import default_stride, predict_sequence
+from bodiff_jax.evaluation.metrics import METRIC_KEYS
+from bodiff_jax.inference.placement import place_prediction
 
 TINY = E.EvalOptions(steps=2, max_sequences=1, max_frames=60, fid=False)
 
@@ -256,7 +258,7 @@ def test_batched_evaluation_matches_the_per_sequence_path(checkpoint, data):
 
 
 def test_fewest_steps_within_the_tolerance_of_fifty():
-    from bodiff_jax.sampling_steps import fewest_steps
+    from bodiff_jax.evaluation.sampling_steps import fewest_steps
 
     curve = {5: {"mpjpe_cm": 4.48}, 10: {"mpjpe_cm": 4.53}, 20: {"mpjpe_cm": 4.59},
              50: {"mpjpe_cm": 4.68}}
@@ -269,8 +271,8 @@ def test_fewest_steps_within_the_tolerance_of_fifty():
 
 
 def test_measured_default_steps_are_recorded_and_used(checkpoint, data, tmp_path):
-    from bodiff_jax import checkpoint as ckpt_lib
-    from bodiff_jax import sampling_steps as S
+    from bodiff_jax.training import checkpoint as ckpt_lib
+    from bodiff_jax.evaluation import sampling_steps as S
     from bodiff_jax.commands import evaluate as cmd
 
     opts = E.EvalOptions(max_sequences=1, max_frames=60, fid=False)

@@ -8,7 +8,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from bodiff_jax import losses as L
+from bodiff_jax.training import losses as L
 from bodiff_jax.diffusion import gaussian as G
 from bodiff_jax.diffusion import schedule as S
 
@@ -215,7 +215,7 @@ def test_velocity_term_is_the_mse_of_frame_differences():
     """x0 prediction with velocity_weight: loss = mse + w * mean((dx0_hat - dx0)^2) over the
     window's frame differences, by hand in NumPy; 0 for eps prediction (not defined there)."""
     from bodiff_jax.diffusion.schedule import DiffusionConfig, make_schedule
-    from bodiff_jax.losses import training_losses
+    from bodiff_jax.training.losses import training_losses
 
     rng = np.random.default_rng(3)
     b, w, j, c = 2, 5, 3, 6

@@ -21,7 +21,12 @@ import pytest
 from scipy import ndimage
 from scipy.spatial.transform import Rotation, Slerp
 
-from bodiff_jax import export, geometry_np, losses, models, skeleton, smoothing
+from bodiff_jax import models
+from bodiff_jax.io import export
+from bodiff_jax.geometry import geometry_np
+from bodiff_jax.training import losses
+from bodiff_jax.geometry import skeleton
+from bodiff_jax.inference import smoothing
 from bodiff_jax.diffusion import sampler as SM
 from bodiff_jax.diffusion import schedule as S
 from bodiff_jax.models import AvatarPoserConfig

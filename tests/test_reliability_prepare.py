@@ -1,4 +1,4 @@
-"""Reliability of `bodiff prepare` (issue 15): it deletes only what it wrote, cache names never
+"""Reliability of `bodiff prepare`: it deletes only what it wrote, cache names never
 collide, a crafted or unreadable file is one skip (not a fatal error, not a permanent skip when
 the cause is transient), two runs on one --out exclude each other, and messages say what is
 wrong with a path."""
@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bodiff_jax import fileio
+from bodiff_jax.io import fileio
 from bodiff_jax.commands import prepare as prepare_cmd
 from bodiff_jax.data import prepare, prepare_store
 from bodiff_jax.data import splits as splits_lib
@@ -88,7 +88,7 @@ def test_cli_refuses_the_root_as_out_with_rc_2(tmp_path, capsys):
     (root / "splits" / "test_split.txt").write_text("")
     before = _snapshot(root)
     rc = prepare_cmd.main(["--amass-root", str(root), "--body-model", "default",
-                           "--out", str(root), "--no-progress"])
+                           "--out", str(root), "--quiet"])
     err = capsys.readouterr().err
     assert rc == 2 and "AMASS root" in err and "Traceback" not in err
     assert _snapshot(root) == before

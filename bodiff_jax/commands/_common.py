@@ -1,15 +1,16 @@
 """What the `bodiff` commands share: the help formatter, the parent parsers of the common
-options (one vocabulary), the deprecated spellings kept as hidden aliases, the checkpoint
-resolver and the preflight checks.
+options (one vocabulary), the checkpoint resolver and the preflight checks.
 
-The vocabulary (old spellings still accepted for one release, with a note on stderr):
+The vocabulary:
 
     --checkpoint PATH   a training workdir, a step folder, or official weights (.pt / .npz)
-    --no-ema            the raw parameters instead of the EMA ones        (was --raw-params)
-    --quiet             no progress output                                (was --no-progress)
-    --data DIR          a prepared data directory (`bodiff prepare --out`) (was --data.root)
+    --no-ema            the raw parameters instead of the EMA ones
+    --quiet             no progress output
+    --data DIR          a prepared data directory (`bodiff prepare --out`)
     --gif PATH          an animation (.gif, or .mp4 with ffmpeg)
-    --gif-frames N      animation frames at most                          (was --gif-max-frames)
+    --gif-frames N      animation frames at most
+    --up AXIS           an up axis: auto, x, y, z, -x, -y or -z
+    --input FILE        the file a command reads
     --steps / --sampler / --stride / --seed   the sampling settings (sampler names: SAMPLERS)
 """
 
@@ -22,7 +23,7 @@ import textwrap
 from pathlib import Path
 from typing import Any, NamedTuple
 
-from bodiff_jax import smoothing
+from bodiff_jax.inference import smoothing
 
 # The sampler names, from the one place that defines them.
 from bodiff_jax.diffusion.sampler import SAMPLERS
@@ -109,46 +110,17 @@ def split_doc(doc: str) -> tuple[str, str, str]:
 
 
 # ---------------------------------------------------------------------------------------------
-# Deprecated spellings
-
-
-class _Deprecated(argparse.Action):
-    """A hidden old spelling: stores like its replacement and says so on stderr."""
-
-    def __init__(self, option_strings, dest, *, new: str, const=None, nargs=None, **kw):
-        self.new = new
-        super().__init__(option_strings, dest, nargs=nargs, const=const, **kw)
-
-    def __call__(self, parser, namespace, values, option_string=None):
-        print(f"{parser.prog}: note: {option_string} is deprecated, use {self.new}",
-              file=sys.stderr)
-        setattr(namespace, self.dest, self.const if self.nargs == 0 else values)
-
-
-def add_alias(parser, old: str, new: str, dest: str, *, flag: bool = False,
-              const: Any = True, type=None) -> None:
-    """Accept `old` as a hidden synonym of `new` (both store into `dest`)."""
-    if flag:
-        parser.add_argument(old, dest=dest, action=_Deprecated, new=new, nargs=0, const=const,
-                            default=argparse.SUPPRESS, help=argparse.SUPPRESS)
-    else:
-        parser.add_argument(old, dest=dest, action=_Deprecated, new=new, type=type,
-                            default=argparse.SUPPRESS, help=argparse.SUPPRESS)
-
-
-# ---------------------------------------------------------------------------------------------
 # Parent parsers
 
 
 def checkpoint_options(*, required: bool = True, title: str = "model"
                        ) -> argparse.ArgumentParser:
-    """--checkpoint PATH and --no-ema (old: --raw-params)."""
+    """--checkpoint PATH and --no-ema."""
     p = argparse.ArgumentParser(add_help=False)
     g = p.add_argument_group(title)
     g.add_argument("--checkpoint", required=required, metavar="PATH", help=CHECKPOINT_HELP)
     g.add_argument("--no-ema", action="store_true",
                    help="use the raw parameters instead of the EMA ones (training checkpoints)")
-    add_alias(p, "--raw-params", "--no-ema", "no_ema", flag=True)
     return p
 
 
@@ -172,13 +144,13 @@ def sampling_options(*, steps: int | None = 50, stride: bool = True) -> argparse
     g.add_argument("--seed", type=int, default=0, help="sampling seed")
     g.add_argument("--fit-trackers", choices=("auto", "on", "off"), default="auto",
                    help="after sampling, put the wrists on the tracked controllers and the head "
-                        "and wrists at the tracked orientations (bodiff_jax.tracker_fit); auto: "
+                        "and wrists at the tracked orientations (bodiff_jax.inference.tracker_fit); auto: "
                         "on for diffusion models trained here, off for official weights (the "
                         "official test script's output) and regressors")
     if stride:  # offline only: the filter is centred (non-causal)
         g.add_argument("--smooth", default="auto", metavar="SIGMA",
                        help="before the tracker fit, a Gaussian filter over frames of width "
-                            "SIGMA frames (0 = off; bodiff_jax.smoothing); auto: 1 for "
+                            "SIGMA frames (0 = off; bodiff_jax.inference.smoothing); auto: 1 for "
                             "diffusion models trained here, 0 otherwise (default: %(default)s)")
     return p
 
@@ -188,7 +160,7 @@ def default_steps(steps: int | None, model) -> int:
     training checkpoint by `sampling_steps.measure_default_steps`, else the official 50."""
     if steps is not None:
         return steps
-    from bodiff_jax.sampling_steps import default_steps_for
+    from bodiff_jax.evaluation.sampling_steps import default_steps_for
 
     return default_steps_for(model.source, model.kind)
 
@@ -202,7 +174,7 @@ def fit_trackers_for(choice: str, model) -> bool:
     return model.kind != "official" and models.is_denoiser(model.config.model)
 
 
-DEFAULT_SMOOTH_SIGMA = smoothing.DEFAULT_SIGMA  # frames (measured in bodiff_jax.smoothing)
+DEFAULT_SMOOTH_SIGMA = smoothing.DEFAULT_SIGMA  # frames (measured in bodiff_jax.inference.smoothing)
 
 
 def smooth_sigma_for(choice: str, model) -> float:
@@ -220,16 +192,27 @@ def smooth_sigma_for(choice: str, model) -> float:
     return sigma
 
 
+UP_AXES = ("auto", "x", "y", "z", "-x", "-y", "-z")
+
+
+def add_up_option(parser, what: str, *, auto: bool = True) -> None:
+    """--up auto|x|y|z|-x|-y|-z: `what` the axis is (auto: detected, said on stderr)."""
+    choices = UP_AXES if auto else UP_AXES[1:]
+    parser.add_argument("--up", choices=choices, default="auto" if auto else None,
+                        metavar="AXIS",
+                        help=f"{what}: {', '.join(choices)}"
+                             + (" (default auto: detected and said)" if auto else ""))
+
+
 def progress_options() -> argparse.ArgumentParser:
-    """--quiet (old: --no-progress)."""
+    """--quiet."""
     p = argparse.ArgumentParser(add_help=False)
     p.add_argument("--quiet", action="store_true", help="no progress output")
-    add_alias(p, "--no-progress", "--quiet", "quiet", flag=True)
     return p
 
 
 def gif_options(*, frames: int) -> argparse.ArgumentParser:
-    """--gif PATH, --gif-frames N (old: --gif-max-frames)."""
+    """--gif PATH, --gif-frames N."""
     p = argparse.ArgumentParser(add_help=False)
     g = p.add_argument_group("animation")
     g.add_argument("--gif", default=None, metavar="PATH",
@@ -237,16 +220,14 @@ def gif_options(*, frames: int) -> argparse.ArgumentParser:
                         "viz extra's imageio-ffmpeg)")
     g.add_argument("--gif-frames", type=int, default=frames, metavar="N",
                    help="animation frames at most (at 25 fps)")
-    add_alias(p, "--gif-max-frames", "--gif-frames", "gif_frames", type=int)
     return p
 
 
 def data_options(*, help_default: str) -> argparse.ArgumentParser:
-    """--data DIR (old: --data.root)."""
+    """--data DIR."""
     p = argparse.ArgumentParser(add_help=False)
     p.add_argument("--data", default=None, metavar="DIR",
                    help=f"prepared data directory (`bodiff prepare --out`); {help_default}")
-    add_alias(p, "--data.root", "--data", "data")
     return p
 
 
@@ -279,17 +260,12 @@ class Model(NamedTuple):
         return str(self.source)
 
 
-def is_weights_file(path: str | os.PathLike) -> bool:
-    p = Path(path)
-    return p.is_file() and p.suffix.lower() in WEIGHT_SUFFIXES
-
-
 def resolve_model(path: str | os.PathLike, *, use_ema: bool = True,
                   say=lambda msg: None) -> Model:
     """Loads `--checkpoint PATH` whatever it is: official weights (a `.pt` / `.pth` state dict,
     needs torch; or an `.npz` of it), a training workdir, its checkpoints/ folder or one step
     folder. Every failure the user can fix raises UserError naming the path."""
-    from bodiff_jax import checkpoint as ckpt_lib
+    from bodiff_jax.training import checkpoint as ckpt_lib
 
     path = Path(path).expanduser()
     if not path.exists():
@@ -298,7 +274,7 @@ def resolve_model(path: str | os.PathLike, *, use_ema: bool = True,
         if path.suffix.lower() not in WEIGHT_SUFFIXES:
             raise UserError(f"--checkpoint {path}: a file, but not weights (.pt, .pth or .npz); "
                             "a training checkpoint is a folder")
-        from bodiff_jax import convert
+        from bodiff_jax.io import convert
 
         try:
             params, experiment = convert.load_official_experiment(path)
@@ -307,7 +283,7 @@ def resolve_model(path: str | os.PathLike, *, use_ema: bool = True,
         if not use_ema:
             say("--no-ema ignored: an official weights file holds one set of parameters")
         return Model(params, experiment, path, "official")
-    from bodiff_jax import evaluate as E
+    from bodiff_jax.evaluation import evaluate as E
 
     try:
         step_dir = ckpt_lib.find_checkpoint_dir(path)
@@ -332,7 +308,7 @@ def check_animation_path(path: str | os.PathLike | None, flag: str = "--gif") ->
     ext = os.path.splitext(os.fspath(path))[1].lower()
     if ext not in (".gif", ".mp4"):
         raise UserError(f"{flag} {path}: must end with .gif or .mp4")
-    from bodiff_jax.viz import ffmpeg_path, require_matplotlib
+    from bodiff_jax.io.viz import ffmpeg_path, require_matplotlib
 
     require_matplotlib()
     if ext == ".mp4" and ffmpeg_path() is None:

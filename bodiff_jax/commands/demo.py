@@ -78,21 +78,26 @@ def build_parser() -> argparse.ArgumentParser:
                    help="GIF length in frames at 25 fps (default %(default)s)")
     p.add_argument("--reuse", action="store_true",
                    help="reuse models trained by an earlier demo in --out")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0,
+                   help="seed of training and sampling (default %(default)s)")
+    p.add_argument("--quiet", action="store_true",
+                   help="no progress messages: the results table and the files written only")
     p.add_argument("--tiny-test", action="store_true",
                    help="toy sizes everywhere (the test suite's end-to-end check)")
     return p
 
 
 class _Clock:
-    def __init__(self):
+    def __init__(self, quiet: bool = False):
         self.t0 = time.monotonic()
+        self.quiet = quiet
 
     def elapsed(self) -> float:
         return time.monotonic() - self.t0
 
     def log(self, msg: str) -> None:
-        print(f"[demo {self.elapsed():6.1f} s] {msg}", flush=True)
+        if not self.quiet:
+            print(f"[demo {self.elapsed():6.1f} s] {msg}", flush=True)
 
 
 def _check_workdir(workdir: Path, expected_name: str) -> None:
@@ -131,23 +136,24 @@ def _main(argv: list[str] | None = None) -> int:
         raise UserError(f"--eval-sequences must be >= 0, got {args.eval_sequences}")
     C.check_writable_dir(args.out, "--out")
     if not args.no_gif:
-        from bodiff_jax.viz import require_matplotlib
+        from bodiff_jax.io.viz import require_matplotlib
 
         try:
             require_matplotlib()
         except UserError as err:
             raise UserError(f"{err} (or bodiff demo --no-gif)") from None
-    clock = _Clock()
+    clock = _Clock(args.quiet)
     clock.log("starting: JAX and the project load (a few seconds)")
     import jax
 
-    from bodiff_jax import evaluate as E
-    from bodiff_jax import fileio, models, runs
-    from bodiff_jax import metrics as metrics_lib
+    from bodiff_jax.evaluation import evaluate as E
+    from bodiff_jax.io import fileio
+    from bodiff_jax import models, runs
+    from bodiff_jax.evaluation import metrics as metrics_lib
     from bodiff_jax.configs import recipes
     from bodiff_jax.data.splits import open_split
-    from bodiff_jax.eval_report import write_results
-    from bodiff_jax.published import PUBLISHED_NOTE, PUBLISHED_TABLE1
+    from bodiff_jax.evaluation.eval_report import write_results
+    from bodiff_jax.evaluation.published import PUBLISHED_NOTE, PUBLISHED_TABLE1
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -189,7 +195,7 @@ def _main(argv: list[str] | None = None) -> int:
                   + ("" if tiny else "(the bar counts toward the steps the budget fits, "
                      "estimated after the first steps)"))
         params, cfg, info = runs.train_or_load(cfg, workdir, retrain=not args.reuse,
-                                                 label=label)
+                                                 label=label, progress=not args.quiet)
         info["params"] = n_params
         trained[key] = (label, params, cfg, info)
         clock.log(f"{label}: {info['steps']} steps" + (
@@ -306,8 +312,8 @@ def _key_of(method: str) -> str:
 def _pictures(out: Path, test, results, name: str, options, args, tiny: bool) -> dict:
     import numpy as np
 
-    from bodiff_jax import metrics as metrics_lib
-    from bodiff_jax import viz
+    from bodiff_jax.evaluation import metrics as metrics_lib
+    from bodiff_jax.io import viz
 
     seq = test.sequence(0)
     stop = options.max_frames or len(seq["positions"])

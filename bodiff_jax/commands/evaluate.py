@@ -77,8 +77,8 @@ def _main(argv: list[str] | None = None) -> int:
         out = str(Path.cwd() / f"eval_{model.source.stem}_{args.split}")
     C.check_writable_dir(out, "--out")
 
-    from bodiff_jax import evaluate as E
-    from bodiff_jax.metrics import TABLE1_COLUMNS, metrics_markdown
+    from bodiff_jax.evaluation import evaluate as E
+    from bodiff_jax.evaluation.metrics import TABLE1_COLUMNS, metrics_markdown
 
     if args.measure_steps:
         return _measure_steps(args, model, E)
@@ -107,8 +107,8 @@ def _main(argv: list[str] | None = None) -> int:
 
 
 def _measure_steps(args, model, E) -> int:
-    from bodiff_jax import sampling_steps as S
-    from bodiff_jax.metrics import metrics_markdown
+    from bodiff_jax.evaluation import sampling_steps as S
+    from bodiff_jax.evaluation.metrics import metrics_markdown
 
     if model.kind == "official":
         raise UserError("--measure-steps: official weights keep the official 50 steps; the "

@@ -59,8 +59,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="BVH: a JSON object role -> joint name for joints the name rules miss")
     p.add_argument("--scale", type=float, default=None, metavar="M",
                    help="BVH: metres a file unit (default: from the skeleton's size)")
-    p.add_argument("--up", default="auto", metavar="AXIS",
-                   help="BVH: the files' up axis: auto (default), x, y, z, -x, -y or -z")
+    C.add_up_option(p, "BVH: the files' up axis")
     p.add_argument(
         "--splits",
         metavar="protocol1|DIR",
@@ -111,7 +110,7 @@ def _run(args) -> int:
                                       up=args.up, joint_map=joint_map, progress=kwargs["progress"],
                                       min_frames=kwargs.get("min_frames"))
     elif args.synthetic:
-        from bodiff_jax.data import synthetic
+        from bodiff_jax.data.synthetic import motion_set as synthetic
 
         root = synthetic.ensure_default_set(progress=kwargs["progress"])
         out = args.out or str(prepare.default_prepared_dir(root))

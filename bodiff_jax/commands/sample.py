@@ -54,15 +54,13 @@ def build_parser():
     io.add_argument("--input", required=True, metavar="FILE|DIR",
                     help="AMASS .npz, or a (T, 54) sparse signal .npy / .npz, or a folder of "
                          "them")
-    io.add_argument("--up", choices=("auto", "z", "y"), default="auto",
-                    help="up axis of a (T, 54) signal: auto (detected and said; Y-up is "
-                         "turned to Z-up), z (as is), y (turned to Z-up)")
+    C.add_up_option(io, "up axis of a (T, 54) signal, turned to the Z-up training world")
     io.add_argument("--out", default=None, metavar="NPZ",
                     help="predictions (.npz; default <input stem>_pred.npz here)")
     io.add_argument("--bvh", default=None, metavar="FILE", help="also write a BVH")
-    io.add_argument("--bvh-axes", choices=("auto", "z-up", "y-up"), default="auto",
-                    help="world up axis of the motion; z-up (AMASS) is rotated to BVH's Y-up "
-                         "(auto: from the data)")
+    io.add_argument("--bvh-up", choices=("auto", "z", "y"), default="auto", metavar="AXIS",
+                    help="up axis of the motion written to --bvh: auto (from the data), z "
+                         "(AMASS; rotated to BVH's Y-up) or y")
     io.add_argument("--amass-npz", default=None, metavar="FILE",
                     help="also write an AMASS-layout .npz")
     io.add_argument("--body-model", default="default", metavar="PATH",
@@ -76,7 +74,7 @@ def build_parser():
 
 def read_input(path: str | Path, body_model) -> dict:
     """{"sparse": (T, 54) float32, optionally "gt" (prepared sequence dict)} from a file."""
-    from bodiff_jax import fileio
+    from bodiff_jax.io import fileio
     from bodiff_jax.data.amass import load_amass_sequence
     from bodiff_jax.data.prepare import prepare_sequence
 
@@ -115,7 +113,7 @@ def read_input(path: str | Path, body_model) -> dict:
 
 
 def _check_sparse(arr, path, key: str | None = None) -> np.ndarray:
-    from bodiff_jax.tracking import check_sparse
+    from bodiff_jax.geometry.tracking import check_sparse
 
     return check_sparse(arr, where=f"{path}" + (f"[{key!r}]" if key else ""))
 
@@ -149,10 +147,11 @@ def _main(argv: list[str] | None = None) -> int:
 
     import jax
 
-    from bodiff_jax import fileio, models
-    from bodiff_jax.body_model import load_body_model
-    from bodiff_jax.inference import predict_sequence
-    from bodiff_jax.placement import place_prediction
+    from bodiff_jax.io import fileio
+    from bodiff_jax import models
+    from bodiff_jax.geometry.body_model import load_body_model
+    from bodiff_jax.inference.sequence import predict_sequence
+    from bodiff_jax.inference.placement import place_prediction
 
     try:
         body_model = load_body_model(args.body_model)
@@ -188,28 +187,28 @@ def _main(argv: list[str] | None = None) -> int:
                     "method": np.asarray(method), "checkpoint": np.asarray(str(model.source))})
     print(f"wrote {out}")
     if gt is not None and len(sparse) >= 4:
-        from bodiff_jax.metrics import metrics_markdown, motion_metrics
+        from bodiff_jax.evaluation.metrics import metrics_markdown, motion_metrics
 
         m = motion_metrics(placed["positions"], placed["pose_aa"], gt["positions"],
                            gt["pose_aa"])
         print(metrics_markdown({method: m}, ("mpjpe_cm", "mpjre_deg", "mpjve_cm_s",
                                              "jitter_km_s3", "hand_pe_cm")), end="")
     if args.bvh:
-        from bodiff_jax import export
-        from bodiff_jax.geometry_np import detect_up_axis
+        from bodiff_jax.io import export
+        from bodiff_jax.geometry.geometry_np import detect_up_axis
 
-        up = {"z-up": 2, "y-up": 1}.get(args.bvh_axes,
+        up = {"z": 2, "y": 1}.get(args.bvh_up,
                                         detect_up_axis(placed["positions"])[0])
         export.write_bvh(args.bvh, placed["local_rotmats"], offsets, placed["trans"],
                          fps=60.0, z_up_to_y_up=(up == 2))
         print(f"wrote {args.bvh}")
     if args.amass_npz:
-        from bodiff_jax import export
+        from bodiff_jax.io import export
 
         export.write_amass_npz(args.amass_npz, placed["pose_aa"], placed["trans"], fps=60.0)
         print(f"wrote {args.amass_npz}")
     if args.gif:
-        from bodiff_jax import viz
+        from bodiff_jax.io import viz
 
         seqs = [placed["positions"]] + ([np.asarray(gt["positions"])] if gt is not None else [])
         labels = [method] + (["ground truth"] if gt is not None else [])
@@ -234,10 +233,11 @@ def _sample_folder(args, say) -> int:
 
     import jax
 
-    from bodiff_jax import fileio, models
-    from bodiff_jax.batch_inference import predict_sequences
-    from bodiff_jax.body_model import load_body_model
-    from bodiff_jax.placement import place_prediction
+    from bodiff_jax import models
+    from bodiff_jax.io import fileio
+    from bodiff_jax.inference.batch import predict_sequences
+    from bodiff_jax.geometry.body_model import load_body_model
+    from bodiff_jax.inference.placement import place_prediction
 
     try:
         body_model = load_body_model(args.body_model)

@@ -1,6 +1,6 @@
 """`bodiff stream`: online full-body poses from VR tracker frames (HMD + two controllers).
 
-    bodiff stream --random-tiny --synthetic 0                      # demo: no headset, no weights
+    bodiff stream --random-tiny --synthetic                        # demo: no headset, no weights
     bodiff stream --checkpoint runs/tiny < frames.jsonl            # JSON lines on stdin
     bodiff stream --checkpoint runs/tiny --udp 127.0.0.1:9000      # one JSON per datagram
     bodiff stream --checkpoint runs/tiny --input session.csv --realtime --gif session.gif
@@ -39,13 +39,14 @@ import dataclasses
 import math
 import os
 import sys
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from bodiff_jax import tracker_fit, vr
+from bodiff_jax.inference import tracker_fit
+from bodiff_jax import vr
 from bodiff_jax.commands import _common as C
 from bodiff_jax.errors import UserError
 from bodiff_jax.vr import records, sinks, sources
@@ -53,19 +54,14 @@ from bodiff_jax.vr.latency import LatencyMeter
 from bodiff_jax.vr.pipeline import (
     StreamPipeline,
     StreamStats,
-    run_frames,
     stream_batches,
-    stream_records,  # noqa: F401  (importable from here)
     warm_up,
 )
 from bodiff_jax.vr.session import FORMATS
-from bodiff_jax.vr.sinks import read_npy_stream
-from bodiff_jax.vr.sources import UdpSource, parse_host_port
+from bodiff_jax.vr.sources import UdpSource
 from bodiff_jax.vr.synthetic import synthetic_session_lines
 
-# Defined here before they moved to bodiff_jax.vr; still importable from here.
-__all__ = ["StreamPipeline", "UdpSource", "main", "parse_host_port", "read_npy_stream",
-           "run_frames"]
+__all__ = ["main"]
 
 
 def _log(msg: str) -> None:
@@ -95,7 +91,7 @@ def _parser() -> argparse.ArgumentParser:
     m.add_argument("--random-tiny", action="store_true",
                    help="a tiny DiT with random weights (demo and tests; poses are noise)")
     m.add_argument("--mode", choices=("paper", "fast", "fast-bf16"), default=None,
-                   help="a Streamer preset (inference.STREAMER_MODES); it sets --steps, "
+                   help="a Streamer preset (inference.streamer.STREAMER_MODES); it sets --steps, "
                         "--warm-start, --warm-start-frac and --compute-dtype. fast: one network "
                         "call a frame (60 fps for the official model on 2 CPU cores)")
     m.add_argument("--compute-dtype", default="float32", choices=("float32", "bfloat16"),
@@ -112,9 +108,11 @@ def _parser() -> argparse.ArgumentParser:
     isrc = i.add_mutually_exclusive_group()
     isrc.add_argument("--input", metavar="FILE", help="replay a recorded session (.jsonl/.csv)")
     isrc.add_argument("--udp", metavar="HOST:PORT", help="listen for JSON datagrams")
-    isrc.add_argument("--synthetic", type=int, metavar="SEED",
+    isrc.add_argument("--synthetic", action="store_true",
                       help="a synthetic motion rendered into --convention as input (with "
                       "--calibrate: after that long of the calibration pose)")
+    i.add_argument("--synthetic-seed", type=int, default=0, metavar="N",
+                   help="seed of the --synthetic motion")
     i.add_argument("--synthetic-seconds", type=float, default=4.0,
                    help="length of the --synthetic motion")
     i.add_argument("--realtime", action="store_true",
@@ -139,8 +137,9 @@ def _parser() -> argparse.ArgumentParser:
     i.add_argument("--input-format", default="auto", choices=FORMATS, help="record format")
     i.add_argument("--convention", default="openxr", choices=vr.CONVENTIONS,
                    help="device axes and quaternion conventions")
-    i.add_argument("--up", help="generic convention: the up axis (+x, -y, +z, ...)")
-    i.add_argument("--forward", help="generic convention: the forward axis")
+    C.add_up_option(i, "generic convention: the devices' up axis", auto=False)
+    i.add_argument("--forward", choices=C.UP_AXES[1:], metavar="AXIS",
+                   help="generic convention: the devices' forward axis: x, y, z, -x, -y, -z")
     i.add_argument("--quat-order", choices=vr.QUAT_ORDERS,
                    help="order of quaternion lists (default: xyzw for openxr/unity, else wxyz)")
     i.add_argument("--time-unit", default="s", choices=tuple(records.TIME_UNITS),
@@ -196,11 +195,11 @@ def _parser() -> argparse.ArgumentParser:
     o.add_argument("--latency-every", type=int, default=60,
                    help="print the running latency every N frames (0: only the summary)")
     o.add_argument("--quiet", action="store_true", help="no messages but errors and the summary")
-    C.add_alias(o, "--no-progress", "--quiet", "quiet", flag=True)
     return p
 
 
 def build_adapter(args) -> vr.DeviceAdapter:
+    """The DeviceAdapter of the parsed options (convention, axes, offsets, calibration)."""
     conv = vr.convention(args.convention, up=args.up, forward=args.forward,
                          quat_order=args.quat_order)
     d2j = vr.DeviceToJoint().replace_offsets(head=args.hmd_offset, left=args.left_offset,
@@ -246,9 +245,11 @@ def load_model(args):
 
 
 def make_streamer(args, params, model_config, diffusion_config):
+    """The Streamer of the parsed options (random tiny weights or --checkpoint), with
+    the tracker fit when on."""
     import jax
 
-    from bodiff_jax.inference import Streamer
+    from bodiff_jax.inference.streamer import Streamer
 
     return Streamer(params, model_config, steps=args.steps, sampler=args.sampler, eta=args.eta,
                     warm_start=args.warm_start, warm_start_frac=args.warm_start_frac,
@@ -257,10 +258,10 @@ def make_streamer(args, params, model_config, diffusion_config):
 
 
 def apply_mode(args) -> None:
-    """--mode: replace the step settings by the preset's (inference.STREAMER_MODES)."""
+    """--mode: replace the step settings by the preset's (inference.streamer.STREAMER_MODES)."""
     if args.mode is None:
         return
-    from bodiff_jax.inference import STREAMER_MODES
+    from bodiff_jax.inference.streamer import STREAMER_MODES
 
     preset = STREAMER_MODES[args.mode]
     args.steps = preset["steps"]
@@ -285,8 +286,8 @@ def _main(argv: list[str] | None = None) -> int:
     if args.steps < 1:
         parser.error(f"--steps must be >= 1, got {args.steps}")
     if args.convention == "generic" and (args.up is None or args.forward is None):
-        parser.error("--convention generic needs --up and --forward (e.g. --up +z --forward +x)")
-    if args.realtime and not (args.input or args.synthetic is not None):
+        parser.error("--convention generic needs --up and --forward (e.g. --up z --forward x)")
+    if args.realtime and not (args.input or args.synthetic):
         parser.error("--realtime applies to --input or --synthetic")
     C.positive("--gif-frames", args.gif_frames)
     C.positive("--max-frames", args.max_frames)
@@ -361,9 +362,9 @@ def _open_lines(args, adapter, udp, say, stack):
             return lines, fmt, None
         threaded = sources.ThreadedLines(lines, idle=args.idle, on_message=say)
         return threaded, fmt, threaded.pending
-    if args.synthetic is not None:
+    if args.synthetic:
         lines = synthetic_session_lines(
-            adapter, seed=args.synthetic, seconds=args.synthetic_seconds,
+            adapter, seed=args.synthetic_seed, seconds=args.synthetic_seconds,
             calibration_seconds=args.calibrate, calibration_pose=args.calibration_pose)
         return ((ln, f"synthetic:{n + 1}") for n, ln in enumerate(lines)), "jsonl", None
     if udp is not None:
@@ -405,7 +406,7 @@ def _resampler_kind(msg: str) -> str:
 
 
 def _run(args, adapter, streamer, udp, messages, say, stack) -> int:
-    offline = bool(args.input) or args.synthetic is not None
+    offline = bool(args.input) or args.synthetic
     lookahead = args.lookahead if args.lookahead is not None else (args.max_gap if offline else 0.0)
     rparser = records.RecordParser(quat_order=adapter.convention.quat_order, messages=messages,
                                    time_unit=args.time_unit, input_fps=args.input_fps)
@@ -476,7 +477,7 @@ def _run(args, adapter, streamer, udp, messages, say, stack) -> int:
          f"{counts.missing} input records missing (timestamp gaps){kernel}; "
          f"input: {messages.summary()}")
     if args.gif and gif_positions:
-        from bodiff_jax.viz import animate_skeletons
+        from bodiff_jax.io.viz import animate_skeletons
 
         path = animate_skeletons([np.stack(gif_positions)], ["streamed"], args.gif,
                                  fps=25.0, source_fps=args.fps,

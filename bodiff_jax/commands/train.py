@@ -13,7 +13,7 @@
 
 Every field of the config's dataclasses is an option `--<section>.<field>` (sections: name,
 model, diffusion, data, train) with hyphens (`--train.time-budget-s`; the field's own name
-`--train.time_budget_s` is accepted too), parsed with the field's type: ints, floats, booleans
+`--train.time-budget-s` is accepted too), parsed with the field's type: ints, floats, booleans
 (true/false), `none` for optional fields, choices for Literal fields, comma lists for tuples.
 Nested sections take one more dot (`--data.augment.mirror-prob 0.5`,
 `--data.augment.stretch 0.8,1.25`). `--data DIR` is `--data.root DIR`, `--quiet` is
@@ -55,20 +55,20 @@ def _base_parser(add_help: bool) -> argparse.ArgumentParser:
         "automatically from the checkpoints in --workdir.", examples, notes=notes,
         add_help=add_help)
     parser.add_argument("--config", default="tiny",
-                        help="config name in bodiff_jax/configs (tiny, official, ...) or a "
-                             "config.json path")
+                        help="config name in bodiff_jax/configs (tiny, official, "
+                             "demo_bodiffusion, demo_avatarposer, unet) or a config.json path")
     parser.add_argument("--workdir", help="output directory (checkpoints, logs); required to "
                                           "train")
     parser.add_argument("--budget-s", type=float, default=None, metavar="S",
                         help="seconds of training (the clock starts after the first step has "
                              "compiled; the lr schedule is laid over the steps that fit): "
-                             "the same as --train.time_budget_s S")
+                             "the same as --train.time-budget-s S")
     parser.add_argument("--print-config", action="store_true",
                         help="print the resolved config as JSON and exit")
     parser.add_argument("--restart", action="store_true",
                         help="start again at step 0 when every checkpoint step in --workdir is "
                              "damaged (refused otherwise)")
-    from bodiff_jax import distributed as D
+    from bodiff_jax.training import distributed as D
 
     group = parser.add_argument_group(
         "several processes (default: JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES / "
@@ -91,10 +91,10 @@ def _base_parser(add_help: bool) -> argparse.ArgumentParser:
 
 def distributed_settings(args: argparse.Namespace, environ=None):
     """The DistributedSettings of parsed `bodiff train` options and `environ` (default
-    os.environ): bodiff_jax.distributed.resolve. Raises UserError naming the option."""
+    os.environ): bodiff_jax.training.distributed.resolve. Raises UserError naming the option."""
     import os
 
-    from bodiff_jax import distributed as D
+    from bodiff_jax.training import distributed as D
 
     options = D.DistributedOptions(
         coordinator=args.coordinator, num_processes=args.num_processes,
@@ -138,9 +138,6 @@ def _add_field_options(parser: argparse.ArgumentParser, cfg) -> dict[str, object
             flag = f"--{section}.{name.replace('_', '-')}"
             group.add_argument(flag, dest=dest, default=None,
                                metavar="V", help=f"{_type_name(tp)} (now {value!r})")
-            if "_" in name:  # the field's own spelling, accepted silently
-                group.add_argument(f"--{section}.{name}", dest=dest, default=argparse.SUPPRESS,
-                                   help=argparse.SUPPRESS)
     short = parser.add_argument_group("short forms")
     if "ovr__data__root" in types:
         short.add_argument("--data", dest="ovr__data__root", default=argparse.SUPPRESS,
@@ -181,7 +178,7 @@ def check_resumable(cfg, workdir: str | Path) -> Path | None:
     none) must have been trained with the same model, diffusion and data window as `cfg`;
     raises UserError naming every difference otherwise. A damaged step is left to training
     (which skips it)."""
-    from bodiff_jax import checkpoint as ckpt_lib
+    from bodiff_jax.training import checkpoint as ckpt_lib
 
     ckpts = Path(workdir) / "checkpoints"
     if not ckpts.is_dir():
@@ -208,7 +205,7 @@ def main(argv: list[str] | None = None) -> int:
     """`bodiff train`: exit status 0, or 2 with one line on stderr for a user error. In a
     multi-process run that lost another process: one line and exit status 1 at once (the
     distributed runtime's shutdown would otherwise wait for the lost process, then abort)."""
-    from bodiff_jax import distributed as D
+    from bodiff_jax.training import distributed as D
     from bodiff_jax.commands import _common
 
     try:
@@ -240,9 +237,9 @@ def _main(argv: list[str]) -> int:
     if resumed is not None and settings.process_id == 0:
         print(f"[train] resuming {args.workdir} from {resumed.name} (config checked)",
               file=sys.stderr, flush=True)
-    from bodiff_jax import checkpoint as ckpt_lib
-    from bodiff_jax import distributed as D
-    from bodiff_jax.train import train_and_evaluate
+    from bodiff_jax.training import checkpoint as ckpt_lib
+    from bodiff_jax.training import distributed as D
+    from bodiff_jax.training.train import train_and_evaluate
 
     if settings.distributed:
         if settings.process_id == 0:

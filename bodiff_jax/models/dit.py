@@ -40,7 +40,7 @@ Parameter layout differs from the official state dict in one place, for speed: t
 modulation weights of all blocks live in one array `adaln.kernel` (D, depth, 6, D) so that the
 modulations of every block come from a single matmul on the timestep embedding; chunk order
 along the 6-axis is DiT's (shift_msa, scale_msa, gate_msa, shift_mlp, scale_mlp, gate_mlp).
-`bodiff_jax.convert` maps official names to this layout and back. The positional embedding is
+`bodiff_jax.io.convert` maps official names to this layout and back. The positional embedding is
 not a parameter: "zero" (official: a frozen zero buffer) adds nothing, "sincos" adds a fixed
 table, so the official model has exactly 21,942,270 parameters.
 """
@@ -422,13 +422,7 @@ def _blocks_scanned(stack: dict, h: jax.Array, mods: jax.Array, heads: int) -> j
 
 
 # The block stack is differentiated as a scan from this depth on (`run_blocks`); below it the
-# plain unrolled loop. Measured with benchmarks/block_stack.py (one training step of the CPU
-# recipe, batch 64, A/B in one process, AMD EPYC idle, jax 0.10.2), ms a step unrolled vs
-# scanned: width 160 at depth 2 / 4 / 6 / 8: 128.6 / 214.7 / 305.6 / 372.9 vs 148.0 / 247.3 /
-# 353.7 / 405.6; the official 12 x 384: 1994.5 vs 2037.4. The scan was adopted from CPU-time
-# ratios measured at a load of ~14 (gradient / forward 6.2x -> 4.3x at depth 12); idle it
-# gains nothing at any depth measured, so it is kept only for stacks deeper than the official
-# model, where the quadratic add chain it removes keeps growing.
+# plain unrolled loop (as fast or faster at every depth measured: docs/design_notes.md).
 SCAN_MIN_DEPTH = 16
 
 
