@@ -319,7 +319,8 @@ def _pictures(out: Path, test, results, name: str, options, args, tiny: bool) ->
     stop = options.max_frames or len(seq["positions"])
     gt = np.asarray(seq["positions"][:stop])
     panels = [gt] + [r.predictions[name]["positions"] for r in results]
-    labels = ["Ground truth"] + [r.method for r in results]
+    labels = ["Ground truth"] + [r.method.split(" (+")[0] + " + post" if " (+" in r.method
+                                 else r.method for r in results]
     gif = viz.animate_skeletons(panels, labels, out / "demo.gif", fps=viz.DEFAULT_FPS,
                                 max_frames=5 if tiny else args.gif_frames,
                                 dpi=50 if tiny else 70,

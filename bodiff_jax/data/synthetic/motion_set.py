@@ -389,7 +389,7 @@ def code_digest() -> str:
 
 def _manifest(num_train, num_test, seed, config, heldout=None, num_heldout=0) -> dict:
     out = {
-        "generator": "bodiff_jax.data.synthetic.motion_set",
+        "generator": "bodiff_jax.data.synthetic",
         "generator_version": GENERATOR_VERSION,
         "code_digest": code_digest(),
         "num_train": int(num_train),
@@ -539,7 +539,7 @@ def _replaceable(root: Path) -> bool:
     if not any(root.iterdir()):
         return True
     manifest = read_manifest(root)
-    return isinstance(manifest, dict) and manifest.get("generator") == "bodiff_jax.data.synthetic.motion_set"
+    return isinstance(manifest, dict) and manifest.get("generator") == "bodiff_jax.data.synthetic"
 
 
 def default_synthetic_root(heldout: str | None = None) -> Path:
