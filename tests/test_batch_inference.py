@@ -19,7 +19,7 @@ from bodiff_jax.inference import smoothing
 from bodiff_jax.inference import tracker_fit
 from bodiff_jax.geometry.body_model import load_body_model
 from bodiff_jax.configs import recipes
-from bodiff_jax.data import synthetic
+from bodiff_jax.data.synthetic import motion_set as synthetic
 from bodiff_jax.data.prepare import prepare_sequence
 from bodiff_jax.diffusion.schedule import DiffusionConfig
 
@@ -99,7 +99,7 @@ from bodiff_jax import models
 from bodiff_jax.inference import batch as bi
 from bodiff_jax.configs import recipes
 from bodiff_jax.geometry.body_model import load_body_model
-from bodiff_jax.data import synthetic
+from bodiff_jax.data.synthetic import motion_set as synthetic
 from bodiff_jax.data.prepare import prepare_sequence
 
 config = synthetic.SyntheticConfig(min_seconds=3.0, max_seconds=3.0)
