@@ -132,6 +132,14 @@ def write_report(runs_dir: Path, args) -> Path:
                      "\n".join(table2_orderings(t2["windows"])) + "\n",
                      "Published: " + ", ".join(f"W = {w}: MPJPE {v['mpjpe_cm']}"
                                                for w, v in PUBLISHED_TABLE2.items()) + ".\n"]
+    sections += ["### Likely reasons where an ordering does not hold\n",
+                 "- Every model trains for the same wall time on 2 CPU cores, so the cheap ones "
+                 "take many more steps (see each table's training rows): W = 1 and the small "
+                 "AvatarPoser variants are favoured, the UNet (about 1 s a step here) barely "
+                 "trains; the paper trained each for days on GPUs.\n"
+                 "- Raw jitter: after minutes of training the diffusion model's per-frame "
+                 "prediction flickers (docs/design_notes.md measures the levers); with the same "
+                 "filter for every method the orderings are the paper's.\n"]
     for name, title in (("ddim_steps", "Sampling steps and samplers"),
                         ("speed", "Speed at the official size (supplementary A.3)")):
         if (runs_dir / name / "table.md").is_file():
