@@ -35,15 +35,6 @@ from bodiff_jax.errors import UserError
 TRAINING_FPS = 60.0
 # Y-up -> Z-up (x, y, z) -> (x, -z, y): a rotation (det +1) about +X by +90 degrees.
 Y_UP_TO_Z_UP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
-_AXIS_NAMES = "XYZ"
-BVH_JOINT_NAMES = {  # lower-cased candidates, first match wins
-    "head": ("head",),
-    "left": ("left_wrist", "leftwrist", "lefthand", "l_wrist", "lwrist", "left_hand",
-             "lhand", "l_hand", "mixamorig:lefthand"),
-    "right": ("right_wrist", "rightwrist", "righthand", "r_wrist", "rwrist", "right_hand",
-              "rhand", "r_hand", "mixamorig:righthand"),
-}
-
 
 # ---------------------------------------------------------------------------------------------
 # The up axis of a sparse signal

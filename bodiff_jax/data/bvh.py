@@ -103,7 +103,8 @@ def parse_bvh(path: str | os.PathLike, text: str | None = None) -> BvhFile:
             raise BvhError(path, f"cannot read ({err.strerror or err})") from err
     head, sep, body = text.partition("MOTION")
     if not sep:
-        raise BvhError(path, "no MOTION section (not a BVH file, or truncated)")
+        raise BvhError(path, "no MOTION section before the end of file (not a BVH file, or "
+                             "truncated)")
     tokens = head.replace("{", " { ").replace("}", " } ").split()
     if not tokens or tokens[0] != "HIERARCHY":
         raise BvhError(path, "does not start with HIERARCHY (not a BVH file)")

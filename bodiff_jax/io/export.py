@@ -32,6 +32,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from bodiff_jax.data.bvh import euler_matrices, local_motion, parse_bvh
 from bodiff_jax.io import fileio
 from bodiff_jax.geometry.geometry_np import rot_axis
 from bodiff_jax.geometry.skeleton import JOINT_NAMES, SMPL_PARENTS
@@ -53,11 +54,7 @@ def _check_order(order: str) -> str:
 def euler_to_matrix(angles: np.ndarray, order: str = "ZXY") -> np.ndarray:
     """(..., 3) radians, angle k about axis order[k] -> R = R_order[0] R_order[1] R_order[2]."""
     order = _check_order(order)
-    angles = np.asarray(angles, np.float64)
-    r = rot_axis(_AXES[order[0]], angles[..., 0])
-    for k in (1, 2):
-        r = r @ rot_axis(_AXES[order[k]], angles[..., k])
-    return r
+    return euler_matrices(np.degrees(np.asarray(angles, np.float64)), order)
 
 
 def matrix_to_euler(rotmats: np.ndarray, order: str = "ZXY") -> np.ndarray:
@@ -225,110 +222,28 @@ class BvhMotion(NamedTuple):
 def read_bvh(
     path: str | os.PathLike, *, scale: float = 0.01, joint_names: Sequence[str] | None = None
 ) -> BvhMotion:
-    """Parse a BVH file (any Euler order per joint, position channels on the root).
+    """Parse a BVH file as it is written (`bodiff_jax.data.bvh.parse_bvh`: any Euler order
+    per joint, position channels on any joint; a non-root joint's channels move it only per
+    `local_motion`, its row of ``offsets`` stays the OFFSET).
 
     Lengths are multiplied by ``scale`` (0.01: centimetres -> metres). With ``joint_names``,
     joints are reordered to that order (every name must be present; parents remapped).
     ``forward_kinematics(m.local_rotmats, m.offsets, m.parents, m.root_translation)`` rebuilds
     the joint positions.
     """
-    path = os.fspath(path)
-    with open(path, encoding="ascii", errors="replace") as f:
-        tokens = f.read().split()
-    pos = 0
-
-    def take() -> str:
-        nonlocal pos
-        if pos >= len(tokens):
-            raise ValueError(f"{path}: unexpected end of file")
-        pos += 1
-        return tokens[pos - 1]
-
-    def expect(word: str) -> None:
-        got = take()
-        if got != word:
-            raise ValueError(f"{path}: expected {word!r}, found {got!r} (token {pos})")
-
-    names: list[str] = []
-    parents: list[int] = []
-    offsets: list[list[float]] = []
-    channels: list[list[str]] = []
-    expect("HIERARCHY")
-    stack: list[int] = []
-    word = take()
-    if word != "ROOT":
-        raise ValueError(f"{path}: expected ROOT, found {word!r}")
-    while True:
-        if word in ("ROOT", "JOINT"):
-            names.append(take())
-            parents.append(stack[-1] if stack else -1)
-            expect("{")
-            expect("OFFSET")
-            offsets.append([float(take()) for _ in range(3)])
-            expect("CHANNELS")
-            n = int(take())
-            channels.append([take() for _ in range(n)])
-            stack.append(len(names) - 1)
-        elif word == "End":
-            expect("Site")
-            expect("{")
-            expect("OFFSET")
-            for _ in range(3):
-                take()
-            expect("}")
-        elif word == "}":
-            stack.pop()
-        elif word == "MOTION":
-            break
-        else:
-            raise ValueError(f"{path}: unexpected token {word!r} in HIERARCHY")
-        if word == "}" and not stack:
-            word = take()
-            if word != "MOTION":
-                raise ValueError(f"{path}: only one ROOT is supported, found {word!r}")
-            break
-        word = take()
-    expect("Frames:")
-    num_frames = int(take())
-    expect("Frame")
-    expect("Time:")
-    frame_time = float(take())
-    total = sum(len(c) for c in channels)
-    data = np.asarray(tokens[pos : pos + num_frames * total], np.float64)
-    if data.size != num_frames * total:
-        raise ValueError(f"{path}: MOTION has {data.size} values, expected {num_frames} x {total}")
-    data = data.reshape(num_frames, total)
-
-    num = len(names)
-    rotmats = np.broadcast_to(np.eye(3), (num_frames, num, 3, 3)).copy()
-    root_translation = np.zeros((num_frames, 3))
-    col = 0
-    for j, chans in enumerate(channels):
-        rot_axes = ""
-        rot_cols = []
-        for c, ch in enumerate(chans):
-            axis, kind = ch[0].upper(), ch[1:].lower()
-            if kind == "position":
-                if j != 0:
-                    raise ValueError(f"{path}: position channels on non-root joint {names[j]}")
-                root_translation[:, _AXES[axis]] = data[:, col + c]
-            elif kind == "rotation":
-                rot_axes += axis
-                rot_cols.append(col + c)
-            else:
-                raise ValueError(f"{path}: unknown channel {ch!r} of joint {names[j]}")
-        if rot_axes:
-            if len(rot_axes) != 3:
-                raise ValueError(f"{path}: joint {names[j]} has rotation channels {rot_axes}")
-            rotmats[:, j] = euler_to_matrix(np.radians(data[:, rot_cols]), rot_axes)
-        col += len(chans)
-
+    bvh = parse_bvh(path)
+    rotmats, local_trans = local_motion(bvh)
+    names = list(bvh.names)
+    parents = list(bvh.parents)
+    offsets = bvh.offsets
+    # the root's position channels: what local_motion placed minus its OFFSET (0 if none)
+    root_translation = local_trans[:, 0] - offsets[0]
     offs = np.asarray(offsets, np.float64) * scale
     root_translation = root_translation * scale
     parents_t = tuple(parents)
     if joint_names is not None:
         missing = [n for n in joint_names if n not in names]
-        if missing or len(joint_names) != num:
+        if missing or len(joint_names) != len(names):
             raise ValueError(f"{path}: joints {missing} not in the file (has {names})")
         perm = [names.index(n) for n in joint_names]
         inv = {old: new for new, old in enumerate(perm)}
@@ -342,7 +257,7 @@ def read_bvh(
         offsets=offs,
         local_rotmats=rotmats,
         root_translation=root_translation,
-        fps=1.0 / frame_time if frame_time > 0 else float("nan"),
+        fps=1.0 / bvh.frame_time,
     )
 
 
