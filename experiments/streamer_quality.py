@@ -29,11 +29,15 @@ COLUMNS = ("mpjpe_cm", "mpjre_deg", "jitter_km_s3", "gt_jitter_km_s3", "hand_pe_
 
 
 def streamer_predictor(params, config, mode: str):
-    """A predictor for evaluate_split that streams the clip through a fresh Streamer."""
+    """A predictor for evaluate_split that streams each clip through one Streamer, reset
+    between clips (built, and its folded weights compiled, once)."""
+    streamer = Streamer.for_mode(params, config.model, mode, key=jax.random.key(0),
+                                 diffusion_config=config.diffusion)
+
     def predict(seq, key):
-        s = Streamer.for_mode(params, config.model, mode, key=key,
-                               diffusion_config=config.diffusion)
-        return np.stack([np.asarray(s.push(f)) for f in np.asarray(seq["sparse"])])
+        del key  # the Streamer's own key, as a live stream has
+        streamer.reset()
+        return np.stack([np.asarray(streamer.push(f)) for f in np.asarray(seq["sparse"])])
     return predict
 
 
